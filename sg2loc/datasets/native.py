@@ -1,0 +1,179 @@
+"""The native scene/sequence layout (docs/scene-format.md) and its reader.
+
+```
+<root>/index.json
+<root>/<scene>/map/                      SceneGraph.save
+<root>/<scene>/sequences/<seq>/
+    intrinsics.json   {"rgb": Intrinsics, "depth": Intrinsics, "depth_scale": 1000.0}
+    poses_gt.txt      "<frame_id> m00 ... m33"  world_from_cam (scene frame), row-major
+    odometry.txt      "<frame_id> m00 ... m33"  odom_from_cam, drifting but gravity-aligned
+    rgb/<id>.jpg  depth/<id>.png (uint16, Z-depth / depth_scale m, 0 = invalid)
+    labels/<id>.png   GT instance ids at RGB resolution, 0 = no map object (encoder sim / eval only)
+```
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from functools import cached_property, lru_cache
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from ..geometry import Intrinsics
+from ..scene import SceneFormatError, SceneGraph
+
+
+@dataclass(frozen=True, eq=False)
+class Frame:
+    """One query frame. Ground truth fields are for evaluation and the simulated encoder."""
+
+    frame_id: str
+    rgb: np.ndarray  #: (H, W, 3) uint8, RGB order
+    depth: np.ndarray | None  #: (h, w) float32 metres Z-depth, 0 = invalid
+    labels: np.ndarray | None  #: (H, W) int32 GT instance ids, 0 = none
+    world_from_cam_gt: np.ndarray | None  #: (4, 4) float64
+    odom_from_cam: np.ndarray  #: (4, 4) float64 (its tilt is the gravity estimate)
+
+
+def read_pose_file(path: Path) -> tuple[list[str], np.ndarray]:
+    """Lines of "<id> 16 floats" -> (ids, (N, 4, 4) float64)."""
+    ids, mats = [], []
+    for n, line in enumerate(path.read_text().splitlines(), 1):
+        parts = line.split()
+        if not parts or parts[0].startswith("#"):
+            continue
+        if len(parts) != 17:
+            raise SceneFormatError(f"{path}:{n}: expected an id and 16 numbers, got {len(parts)} fields")
+        try:
+            mats.append(np.array([float(x) for x in parts[1:]]).reshape(4, 4))
+        except ValueError:
+            raise SceneFormatError(f"{path}:{n}: not a number in pose line") from None
+        ids.append(parts[0])
+    return ids, np.asarray(mats).reshape(-1, 4, 4)
+
+
+def write_pose_file(path: Path, ids: list[str], poses: np.ndarray) -> None:
+    with open(path, "w") as f:
+        for i, T in zip(ids, poses):
+            f.write(i + " " + " ".join(f"{x:.6f}" for x in np.asarray(T).ravel()) + "\n")
+
+
+class Sequence:
+    """A query sequence on disk; frames are read lazily (and cached)."""
+
+    def __init__(self, folder: str | Path, scene: str):
+        self.folder = Path(folder)
+        self.scene = scene
+        self.name = self.folder.name
+        intr_path = self.folder / "intrinsics.json"
+        if not intr_path.is_file():
+            raise SceneFormatError(f"{self.folder}: not a sequence folder (intrinsics.json missing)")
+        d = json.loads(intr_path.read_text())
+        self.intrinsics = Intrinsics.from_dict(d["rgb"])
+        self.depth_intrinsics = Intrinsics.from_dict(d["depth"]) if d.get("depth") else None
+        self.depth_scale = float(d.get("depth_scale", 1000.0))
+        self.frame_ids, self.odometry = read_pose_file(self.folder / "odometry.txt")
+        gt = self.folder / "poses_gt.txt"
+        self.gt_poses = None
+        if gt.is_file():
+            gids, poses = read_pose_file(gt)
+            if gids != self.frame_ids:
+                raise SceneFormatError(f"{self.folder}: poses_gt.txt and odometry.txt list different frames")
+            self.gt_poses = poses
+
+    def __len__(self) -> int:
+        return len(self.frame_ids)
+
+    def __repr__(self) -> str:
+        return f"Sequence({self.scene}/{self.name}, {len(self)} frames)"
+
+    @lru_cache(maxsize=64)
+    def frame(self, k: int) -> Frame:
+        if not 0 <= k < len(self):
+            raise IndexError(f"{self.scene}/{self.name} has {len(self)} frames; frame {k} does not exist")
+        fid = self.frame_ids[k]
+        bgr = cv2.imread(str(self.folder / "rgb" / f"{fid}.jpg"), cv2.IMREAD_COLOR)
+        if bgr is None:
+            raise SceneFormatError(f"{self.folder}/rgb/{fid}.jpg: missing or unreadable")
+        depth = None
+        dpath = self.folder / "depth" / f"{fid}.png"
+        if dpath.is_file():
+            raw = cv2.imread(str(dpath), cv2.IMREAD_UNCHANGED)
+            depth = raw.astype(np.float32) / self.depth_scale
+        labels = None
+        lpath = self.folder / "labels" / f"{fid}.png"
+        if lpath.is_file():
+            labels = cv2.imread(str(lpath), cv2.IMREAD_UNCHANGED).astype(np.int32)
+        for a in (bgr, depth, labels):
+            if a is not None:
+                a.setflags(write=False)
+        rgb = np.ascontiguousarray(bgr[:, :, ::-1])
+        rgb.setflags(write=False)
+        return Frame(frame_id=fid, rgb=rgb, depth=depth, labels=labels,
+                     world_from_cam_gt=None if self.gt_poses is None else self.gt_poses[k],
+                     odom_from_cam=self.odometry[k])
+
+
+@dataclass(frozen=True)
+class SceneInfo:
+    name: str
+    rescan_of: str | None
+    sequences: tuple[str, ...]
+
+
+class SampleRoot:
+    """A folder of native scenes (e.g. the shipped ``sample_scenes/``)."""
+
+    def __init__(self, root: str | Path):
+        self.root = Path(root)
+        if not self.root.is_dir():
+            raise SceneFormatError(f"{self.root}: no such scene folder")
+
+    @cached_property
+    def scenes(self) -> dict[str, SceneInfo]:
+        out = {}
+        for d in sorted(p for p in self.root.iterdir() if (p / "map" / "graph.json").is_file()):
+            seqs = tuple(sorted(p.name for p in (d / "sequences").glob("*") if p.is_dir())) \
+                if (d / "sequences").is_dir() else ()
+            meta = json.loads((d / "map" / "graph.json").read_text()).get("meta", {})
+            out[d.name] = SceneInfo(d.name, meta.get("rescan_of"), seqs)
+        return out
+
+    def _check(self, scene: str) -> SceneInfo:
+        if scene not in self.scenes:
+            known = ", ".join(self.scenes) or "none"
+            raise SceneFormatError(f"unknown scene {scene!r} (available: {known})")
+        return self.scenes[scene]
+
+    @lru_cache(maxsize=16)
+    def scene_graph(self, scene: str) -> SceneGraph:
+        self._check(scene)
+        return SceneGraph.load(self.root / scene / "map")
+
+    @lru_cache(maxsize=64)
+    def sequence(self, scene: str, seq: str) -> Sequence:
+        info = self._check(scene)
+        if seq not in info.sequences:
+            raise SceneFormatError(f"scene {scene!r} has no sequence {seq!r} (available: {', '.join(info.sequences)})")
+        return Sequence(self.root / scene / "sequences" / seq, scene)
+
+    def map_for(self, scene: str) -> tuple[str, np.ndarray]:
+        """The map a scene's queries are localised against, and map_from_query (4, 4).
+
+        For a rescan this is the original scan (cross-temporal, as the paper evaluates);
+        otherwise the scene's own map with the identity.
+        """
+        info = self._check(scene)
+        if info.rescan_of and info.rescan_of in self.scenes:
+            meta = self.scene_graph(scene).meta
+            T = np.asarray(meta.get("reference_from_scan", np.eye(4)), dtype=np.float64)
+            return info.rescan_of, T
+        return scene, np.eye(4)
+
+
+def default_root() -> Path:
+    """The shipped sample scenes (``sample_scenes/`` next to the package)."""
+    return Path(__file__).resolve().parents[2] / "sample_scenes"

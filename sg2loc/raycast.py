@@ -1,0 +1,173 @@
+"""Embree-backed batched ray casting over a set of meshes (the coarse map, or a detailed model).
+
+One Embree geometry per mesh, so Embree's ``geomID`` *is* the mesh (object) index and no
+face-to-object lookup is needed (spec/performance.md, lever 8). Particles are cast in chunks on
+two Python threads: embreex >= 4.4 releases the GIL inside ``run()``, so threads scale ~2x
+while chunks keep the working set in cache and memory bounded.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+from embreex import rtcore_scene
+from embreex.mesh_construction import TriangleMesh
+
+from .geometry import RayBundle
+
+MISS = -1
+
+
+@dataclass(frozen=True, eq=False)
+class Mesh:
+    """A triangle mesh with per-vertex colours."""
+
+    vertices: np.ndarray  #: (V, 3) float32
+    faces: np.ndarray  #: (F, 3) int32
+    colors: np.ndarray  #: (V, 3) uint8
+
+
+@dataclass(frozen=True, eq=False)
+class Hits:
+    """First hits of N poses x R rays."""
+
+    mesh_index: np.ndarray  #: (N, R) int32, MISS (-1) where nothing was hit
+    range: np.ndarray  #: (N, R) float32 Euclidean distance along the unit ray, inf on a miss
+    rgb: np.ndarray | None  #: (N, R, 3) float32 in [0, 1], 0 on a miss
+    normal: np.ndarray | None  #: (N, R, 3) float32 world geometric normal facing the camera
+
+
+def default_threads() -> int:
+    return max(1, min(2, os.cpu_count() or 1))
+
+
+class RayCaster:
+    """Closest-hit caster. Build once per map (``build_seconds`` is the mapping time).
+
+    ``robust=True`` by default: the fast mode lets rays through shared triangle edges (seen on
+    a plain box room: 5 of 576 rays), i.e. the see-through artifacts of reference bug 9.6.
+    """
+
+    def __init__(self, meshes: Sequence[Mesh], robust: bool = True, threads: int | None = None,
+                 chunk: int = 96):
+        if not meshes:
+            raise ValueError("RayCaster needs at least one mesh")
+        t0 = time.perf_counter()
+        self._scene = rtcore_scene.EmbreeScene(robust=robust)
+        self._keep = []
+        offsets, colors, faces_all = [0], [], []
+        for m in meshes:
+            V = np.ascontiguousarray(m.vertices, dtype=np.float32)
+            F = np.ascontiguousarray(m.faces, dtype=np.int32)
+            if len(F) == 0:
+                # Keep geomIDs aligned with mesh indices: a degenerate single triangle far away.
+                V = np.zeros((3, 3), np.float32) + 1e6
+                F = np.array([[0, 1, 2]], np.int32)
+            TriangleMesh(self._scene, V, F)
+            self._keep.append((V, F))
+            faces_all.append(len(F))
+            offsets.append(offsets[-1] + len(F))
+            c = np.asarray(m.colors, dtype=np.float32) / 255.0
+            if len(c) != len(V):
+                c = np.zeros((len(V), 3), np.float32)
+            colors.append(c[F])  # (F, 3 vertices, 3 channels)
+        self.n_meshes = len(meshes)
+        self.face_offset = np.asarray(offsets, dtype=np.int64)
+        self.face_colors = np.concatenate(colors, axis=0).astype(np.float32)  # (F_total, 3, 3)
+        self.n_triangles = int(self.face_offset[-1])
+        self.n_vertices = int(sum(len(v) for v, _ in self._keep))
+        # Embree commits (builds the BVH) lazily on the first run: do it now to time it.
+        self._scene.run(np.zeros((1, 3), np.float32), np.array([[0, 0, 1]], np.float32))
+        self.build_seconds = time.perf_counter() - t0
+        self.threads = threads or default_threads()
+        self.chunk = chunk
+        self._pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
+        self._lock = threading.Lock()
+
+    # ------------------------------------------------------------------------------------
+    def cast(self, world_from_cam: np.ndarray, bundle: RayBundle, *, rgb: bool = True,
+             normals: bool = False) -> Hits:
+        """Cast ``bundle`` from every pose. world_from_cam (N, 4, 4) -> Hits over (N, R)."""
+        T = np.asarray(world_from_cam, dtype=np.float32)
+        if T.ndim == 2:
+            T = T[None]
+        N, R = len(T), bundle.n_rays
+        mesh = np.empty((N, R), np.int32)
+        rng = np.empty((N, R), np.float32)
+        col = np.empty((N, R, 3), np.float32) if rgb else None
+        nrm = np.empty((N, R, 3), np.float32) if normals else None
+        # Big bundles (stride 1 renders) get smaller particle chunks to bound memory.
+        chunk = max(1, min(self.chunk, (1 << 18) // max(R, 1) or 1))
+        spans = [(i, min(i + chunk, N)) for i in range(0, N, chunk)]
+
+        def work(span):
+            a, b = span
+            self._cast_chunk(T[a:b], bundle, mesh[a:b], rng[a:b],
+                             None if col is None else col[a:b], None if nrm is None else nrm[a:b])
+
+        if self._pool is not None and len(spans) > 1:
+            list(self._pool.map(work, spans))
+        else:
+            for s in spans:
+                work(s)
+        return Hits(mesh_index=mesh, range=rng, rgb=col, normal=nrm)
+
+    def _cast_chunk(self, T, bundle, out_mesh, out_range, out_rgb, out_normal):
+        n = len(T)
+        R3 = T[:, :3, :3]
+        dirs = np.einsum("nij,rj->nri", R3, bundle.dirs_cam, optimize=False).reshape(-1, 3)
+        dirs = np.ascontiguousarray(dirs, dtype=np.float32)
+        orig = np.ascontiguousarray(np.repeat(T[:, :3, 3], bundle.n_rays, axis=0), dtype=np.float32)
+        res = self._scene.run(orig, dirs, output=1)
+        geom = res["geomID"].reshape(n, -1)
+        hit = geom >= 0
+        out_mesh[:] = np.where(hit, geom, MISS)
+        out_range[:] = np.where(hit, res["tfar"].reshape(n, -1), np.inf)
+        if out_rgb is not None:
+            prim = res["primID"].reshape(n, -1)
+            gface = np.where(hit, self.face_offset[np.maximum(geom, 0)] + prim, 0)
+            u = res["u"].reshape(n, -1, 1).astype(np.float32)
+            v = res["v"].reshape(n, -1, 1).astype(np.float32)
+            fc = self.face_colors[gface]  # (n, R, 3, 3)
+            c = (1.0 - u - v) * fc[:, :, 0] + u * fc[:, :, 1] + v * fc[:, :, 2]
+            out_rgb[:] = np.where(hit[..., None], c, 0.0)
+        if out_normal is not None:
+            ng = res["Ng"].reshape(n, -1, 3).astype(np.float32)
+            ng /= np.maximum(np.linalg.norm(ng, axis=-1, keepdims=True), 1e-12)
+            d = dirs.reshape(n, -1, 3)
+            flip = np.sum(ng * d, axis=-1, keepdims=True) > 0
+            ng = np.where(flip, -ng, ng)
+            out_normal[:] = np.where(hit[..., None], ng, 0.0)
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=False)
+            self._pool = None
+
+
+def patch_labels(mesh_index: np.ndarray, bundle: RayBundle, n_labels: int,
+                 min_fraction: float = 0.5) -> np.ndarray:
+    """Per (pose, patch) majority label with the "mixed" rule.
+
+    mesh_index (N, R) int (MISS = -1) -> (N, P) int32: the most frequent label among the rays
+    of each patch, or MISS when no label covers at least ``min_fraction`` of the patch's rays
+    (mixed) or the patch is mostly empty. A vectorised bincount over (pose, patch, label) keys.
+    """
+    N, R = mesh_index.shape
+    P = bundle.n_patches
+    K = n_labels + 1  # last bin = miss
+    lab = np.where(mesh_index < 0, n_labels, mesh_index).astype(np.int64)
+    keys = (np.arange(N, dtype=np.int64)[:, None] * P + bundle.patch_index[None, :]) * K + lab
+    hist = np.bincount(keys.ravel(), minlength=N * P * K).reshape(N, P, K)
+    hist[:, :, n_labels] = 0  # misses never win
+    best = hist.argmax(axis=2)
+    count = np.take_along_axis(hist, best[..., None], axis=2)[..., 0]
+    need = min_fraction * bundle.patch_counts[None, :]
+    out = np.where((count >= need) & (count > 0), best, MISS)
+    return out.astype(np.int32)
