@@ -9,7 +9,6 @@ while chunks keep the working set in cache and memory bounded.
 from __future__ import annotations
 
 import os
-import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -88,7 +87,6 @@ class RayCaster:
         self.threads = threads or default_threads()
         self.chunk = chunk
         self._pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
-        self._lock = threading.Lock()
 
     # ------------------------------------------------------------------------------------
     def cast(self, world_from_cam: np.ndarray, bundle: RayBundle, *, rgb: bool = True,
@@ -102,21 +100,35 @@ class RayCaster:
         rng = np.empty((N, R), np.float32)
         col = np.empty((N, R, 3), np.float32) if rgb else None
         nrm = np.empty((N, R, 3), np.float32) if normals else None
-        # Big bundles (stride 1 renders) get smaller particle chunks to bound memory.
-        chunk = max(1, min(self.chunk, (1 << 18) // max(R, 1) or 1))
-        spans = [(i, min(i + chunk, N)) for i in range(0, N, chunk)]
 
-        def work(span):
-            a, b = span
+        def work(a: int, b: int) -> None:
             self._cast_chunk(T[a:b], bundle, mesh[a:b], rng[a:b],
                              None if col is None else col[a:b], None if nrm is None else nrm[a:b])
 
-        if self._pool is not None and len(spans) > 1:
-            list(self._pool.map(work, spans))
-        else:
-            for s in spans:
-                work(s)
+        # Big bundles (stride-1 renders) get smaller particle chunks to bound memory.
+        self.map_chunks(work, N, max(1, min(self.chunk, (1 << 18) // max(R, 1))))
         return Hits(mesh_index=mesh, range=rng, rgb=col, normal=nrm)
+
+    def cast_chunk(self, world_from_cam: np.ndarray, bundle: RayBundle, *, rgb: bool = True,
+                   normals: bool = False) -> Hits:
+        """Like :meth:`cast`, on the calling thread (for work already spread by map_chunks)."""
+        T = np.asarray(world_from_cam, dtype=np.float32).reshape(-1, 4, 4)
+        N, R = len(T), bundle.n_rays
+        out = Hits(mesh_index=np.empty((N, R), np.int32), range=np.empty((N, R), np.float32),
+                   rgb=np.empty((N, R, 3), np.float32) if rgb else None,
+                   normal=np.empty((N, R, 3), np.float32) if normals else None)
+        self._cast_chunk(T, bundle, out.mesh_index, out.range, out.rgb, out.normal)
+        return out
+
+    def map_chunks(self, fn, n: int, chunk: int) -> None:
+        """Run ``fn(start, stop)`` over [0, n) in chunks, on the caster's worker threads."""
+        spans = [(i, min(i + chunk, n)) for i in range(0, n, chunk)]
+        if self._pool is not None and len(spans) > 1:
+            for f in [self._pool.submit(fn, a, b) for a, b in spans]:
+                f.result()  # re-raises a worker's exception here
+        else:
+            for a, b in spans:
+                fn(a, b)
 
     def _cast_chunk(self, T, bundle, out_mesh, out_range, out_rgb, out_normal):
         n = len(T)

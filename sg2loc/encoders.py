@@ -1,0 +1,167 @@
+"""Patch encoders: query frame -> one embedding per patch of the image's patch grid.
+
+The SceneGraphLoc image encoder (DINOv2 + trained patch head) cannot ship (no weights can be
+downloaded), so :class:`SimulatedEncoder` stands in for it: from the frame's *own* ground-truth
+instance labels it takes each patch's majority object and emits a noisy embedding near that
+object's scene-graph embedding, pointing to a wrong object (more often one of the same class)
+at a configurable rate. :class:`PrecomputedEncoder` reads stored features (real data).
+
+Layout: embeddings are always returned in *image* layout, row-major over the patch grid
+(row 0 = top of the image). Stored features in another layout (3RScan's rotated 16 x 9 grid)
+are converted by one explicit mapping applied to the whole feature array, so labels and
+similarities can never be indexed in different orders (reference bug 9.1).
+"""
+
+from __future__ import annotations
+
+import zlib
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from .scene import SceneGraph
+
+
+@dataclass(frozen=True, eq=False)
+class PatchEmbeddings:
+    """Per-patch query embeddings on a (cols x rows) grid, image layout, row-major."""
+
+    embeddings: np.ndarray  #: (P, D) float32, L2-normalised rows
+    valid: np.ndarray  #: (P,) bool; False = the encoder saw no object there (never matches)
+    grid: tuple[int, int]  #: (cols, rows)
+    true_ids: np.ndarray | None = None  #: (P,) int32 GT instance id per patch (display/eval only)
+
+
+class PatchEncoder(Protocol):
+    def encode(self, frame, key: str) -> PatchEmbeddings:
+        """Embed one query frame; ``key`` identifies it (e.g. "scene/seq/000012")."""
+
+
+def patch_majority(labels: np.ndarray, grid: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """Majority id per patch of an (H, W) id image and its pixel share.
+
+    -> (ids (P,) int32, share (P,) float32), row-major over the (cols, rows) grid. Pixels are
+    assigned to patches by their coordinate, as the rays are.
+    """
+    H, W = labels.shape
+    cols, rows = grid
+    pr = np.minimum((np.arange(H) * rows) // H, rows - 1)
+    pc = np.minimum((np.arange(W) * cols) // W, cols - 1)
+    pidx = (pr[:, None] * cols + pc[None, :]).ravel()
+    vals, inv = np.unique(labels.ravel(), return_inverse=True)
+    P, K = rows * cols, len(vals)
+    hist = np.bincount(pidx * K + inv.ravel(), minlength=P * K).reshape(P, K)
+    best = hist.argmax(1)
+    share = hist[np.arange(P), best] / np.maximum(hist.sum(1), 1)
+    return vals[best].astype(np.int32), share.astype(np.float32)
+
+
+@dataclass(frozen=True)
+class SimulatedEncoderConfig:
+    accuracy: float = 0.6
+    """Probability that a patch's embedding points to its true object."""
+    same_class_share: float = 0.6
+    """Of the wrong patches, the share pointing to another object of the same class (when one
+    exists): the confusions a real encoder makes between two chairs."""
+    noise: float = 0.3
+    """Std. dev. of the Gaussian added to the target embedding (relative to its unit norm)."""
+    min_share: float = 0.3
+    """A patch whose majority object covers less than this share of its pixels is treated
+    as background (no object)."""
+    seed: int = 0
+    """Seed; combined with the frame key so every frame's output is reproducible."""
+
+
+class SimulatedEncoder:
+    """Stand-in for the SceneGraphLoc patch encoder (see module docstring).
+
+    It sees the query frame's own GT instance labels and the map's object embeddings, nothing
+    else (no pose, no depth, no other frame).
+    """
+
+    def __init__(self, scene: SceneGraph, grid: tuple[int, int] = (16, 9),
+                 config: SimulatedEncoderConfig | None = None):
+        self.scene = scene
+        self.grid = tuple(grid)
+        self.config = config or SimulatedEncoderConfig()
+        self._emb = scene.embeddings
+        self._labels = np.array(scene.labels())
+        self._index = scene.index_of_id
+
+    def encode(self, frame, key: str) -> PatchEmbeddings:
+        if frame.labels is None:
+            raise ValueError(f"{key}: the simulated encoder needs GT instance labels for this frame")
+        c = self.config
+        rng = np.random.default_rng([c.seed, zlib.crc32(key.encode())])
+        ids, share = patch_majority(frame.labels, self.grid)
+        P, D = len(ids), self._emb.shape[1]
+        O = len(self._emb)
+        valid = (ids > 0) & (share >= c.min_share)
+        target = np.full(P, -1, np.int64)
+        u_correct, u_same, u_pick, noise = rng.random(P), rng.random(P), rng.random(P), rng.normal(size=(P, D))
+        for p in np.flatnonzero(valid):
+            true = self._index.get(int(ids[p]), -1)
+            if true >= 0 and u_correct[p] < c.accuracy:
+                target[p] = true
+                continue
+            # A wrong object: same class if possible (or for objects absent from the map: a
+            # map object of the class the encoder would confuse it with, when one exists).
+            if true >= 0:
+                same = np.flatnonzero((self._labels == self._labels[true]) & (np.arange(O) != true))
+                others = np.flatnonzero(np.arange(O) != true)
+            else:
+                same = np.array([], np.int64)
+                others = np.arange(O)
+            pool = same if (len(same) and u_same[p] < c.same_class_share) else others
+            target[p] = pool[min(int(u_pick[p] * len(pool)), len(pool) - 1)]
+        emb = np.zeros((P, D), np.float32)
+        v = target >= 0
+        e = self._emb[target[v]] + c.noise * noise[v] / np.sqrt(D)
+        emb[v] = e / np.linalg.norm(e, axis=1, keepdims=True)
+        return PatchEmbeddings(embeddings=emb, valid=v, grid=self.grid,
+                               true_ids=np.where(valid, ids, 0).astype(np.int32))
+
+
+# ------------------------------------------------------------------------------------------
+# Stored features
+
+
+def to_image_layout(features: np.ndarray, grid: tuple[int, int], layout: str) -> np.ndarray:
+    """Reorder stored patch features (P, D) into image layout, row-major over (cols, rows).
+
+    ``layout``: "image" (already image layout; ScanNet), or "rot90cw" (3RScan: the features
+    were computed on the image rotated 90° clockwise, i.e. a grid of ``cols`` rows x ``rows``
+    columns, row-major over the rotated image).
+    """
+    cols, rows = grid
+    f = np.asarray(features)
+    if layout == "image":
+        return f.reshape(rows * cols, -1)
+    if layout == "rot90cw":
+        # Rotated image R = rot90cw(I): R[i, j] = I[rows - 1 - j, i], R has `cols` rows.
+        rot = f.reshape(cols, rows, -1)
+        img = np.rot90(rot, k=1, axes=(0, 1))  # undo the clockwise rotation
+        return np.ascontiguousarray(img).reshape(rows * cols, -1)
+    raise ValueError(f"unknown feature layout {layout!r} (use 'image' or 'rot90cw')")
+
+
+class PrecomputedEncoder:
+    """Reads stored per-frame patch features (already projected to the object-embedding space).
+
+    ``features``: mapping key -> (P, D) array in ``layout``; rows are L2-normalised here.
+    """
+
+    def __init__(self, features: dict, grid: tuple[int, int], layout: str = "image"):
+        self.features = features
+        self.grid = tuple(grid)
+        self.layout = layout
+
+    def encode(self, frame, key: str) -> PatchEmbeddings:
+        if key not in self.features:
+            raise KeyError(f"no stored patch features for {key}")
+        f = to_image_layout(np.asarray(self.features[key], np.float32), self.grid, self.layout)
+        n = np.linalg.norm(f, axis=1, keepdims=True)
+        valid = n[:, 0] > 0
+        return PatchEmbeddings(embeddings=(f / np.maximum(n, 1e-12)).astype(np.float32),
+                               valid=valid, grid=self.grid)

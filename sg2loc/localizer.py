@@ -1,0 +1,380 @@
+"""Coarse-to-fine SG2Loc localization as a steppable state machine emitting frozen snapshots.
+
+``Localizer.step(state) -> (state', snapshot)`` is a pure function of the explicit state (its
+particles, its phase and the serialised state of its ``np.random.Generator``): calling it
+twice on the same state gives the same result, so any snapshot's state can be resumed, also
+with another config (``Localizer(..., config=changed).step(snapshot.state)``).
+
+Phases of round r over a window of L frames (paper Sec. 3.5, Fig. 3):
+``init`` (round 0: uniform over the floor; round r > 0: ``reinit`` in a cube around the previous
+round's MLE brought back to the first frame through the odometry), then for each frame k:
+``predict`` (k > 0, odometry motion + noise), ``update`` (frame 0 is scored too; reference bug
+9.8) and ``resample`` (KLD, not after the last frame, whose weights give the round's MLE).
+After the last round: ``refine`` (PnP) and ``done``.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+from typing import Iterator
+
+import numpy as np
+
+from .config import LocalizerConfig
+from .encoders import PatchEmbeddings, PatchEncoder
+from .filter import (ParticleSet, ResampleInfo, init_box, init_uniform, inject, kld_resample,
+                     predict, top_modes, update)
+from .geometry import (Intrinsics, RayBundle, gravity_in_camera, oplus, pose_errors,
+                       pose_from_state, ray_bundle, relative_motion, tilt_from_gravity)
+from .observation import FrameObservation, Scores, prepare_frame, score_poses
+from .raycast import patch_labels
+from .scene import SceneGraph
+
+PHASES = ("init", "reinit", "predict", "update", "resample", "refine", "done")
+
+
+@dataclass(frozen=True, eq=False)
+class QueryWindow:
+    """The frames of one query sequence window, as the localizer may use them.
+
+    GT poses are only for snapshots and evaluation; the filter reads odometry and gravity.
+    """
+
+    frames: tuple  #: Frame objects (datasets.native.Frame)
+    keys: tuple[str, ...]  #: encoder keys, e.g. "scene/seq/000012"
+    intrinsics: Intrinsics
+    depth_intrinsics: Intrinsics | None
+    map_from_query: np.ndarray = field(default_factory=lambda: np.eye(4))  #: (4, 4) GT -> map frame
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def motion(self, k: int) -> np.ndarray:
+        """4-DoF odometry motion (4,) from frame k-1 to frame k."""
+        return relative_motion(self.frames[k - 1].odom_from_cam, self.frames[k].odom_from_cam)
+
+    def motion_between(self, a: int, b: int) -> np.ndarray:
+        return relative_motion(self.frames[a].odom_from_cam, self.frames[b].odom_from_cam)
+
+    def tilt(self, k: int) -> np.ndarray:
+        """(3, 3) tilt of frame k from the gravity direction in its camera frame (odometry/IMU)."""
+        return tilt_from_gravity(gravity_in_camera(self.frames[k].odom_from_cam))
+
+    def gt(self, k: int) -> np.ndarray | None:
+        T = self.frames[k].world_from_cam_gt
+        return None if T is None else self.map_from_query @ T
+
+
+@dataclass(frozen=True, eq=False)
+class RefineSummary:
+    """Outcome of the PnP refinement (set on the ``refine`` snapshot)."""
+
+    world_from_cam: np.ndarray  #: (4, 4) final pose of the last frame
+    accepted: bool
+    best_frame: int
+    inliers: int
+    matches: int
+    reason: str
+    per_frame: tuple = ()  #: (frame, inliers, matches, accepted) per refined frame
+
+
+@dataclass(frozen=True, eq=False)
+class FilterState:
+    """Everything the next step depends on. Immutable: steps return new states."""
+
+    round: int
+    frame: int  #: window index of the current frame (-1 before the first update)
+    next_phase: str
+    particles: ParticleSet | None
+    rng_state: dict
+    step_index: int = 0
+    round_mles: tuple = ()  #: (4, 4) MLE at the last frame of each finished round
+    frame_mles: tuple = ()  #: (round, frame, (4, 4)) MLE after every update
+    last_scores: Scores | None = None  #: scores of the last update (aligned with particles)
+    last_resample: ResampleInfo | None = None
+    refine: RefineSummary | None = None
+    final_pose: np.ndarray | None = None
+    round_particles: tuple = ()  #: particle count per update (all rounds)
+
+    @property
+    def done(self) -> bool:
+        return self.next_phase == "done" and self.final_pose is not None
+
+
+@dataclass(frozen=True, eq=False)
+class Snapshot:
+    """What one phase did, for the CLI, API and viewer (display copies, capped)."""
+
+    step: int
+    round: int
+    n_rounds: int
+    frame: int
+    phase: str
+    stride: int
+    n_particles: int
+    ess: float
+    entropy: float
+    xyz: np.ndarray  #: (M, 3) float32 displayed particles (highest weight first), M <= cap
+    yaw: np.ndarray  #: (M,) float32
+    weight: np.ndarray  #: (M,) float32 normalised weights of the displayed particles
+    score_semantic: np.ndarray | None  #: (M,) per-term scores of the displayed particles
+    score_depth: np.ndarray | None
+    score_rgb: np.ndarray | None
+    mle_pose: np.ndarray | None  #: (4, 4) world_from_cam of the MLE at this frame
+    gt_pose: np.ndarray | None
+    pos_error: float | None
+    rot_error: float | None
+    kld_bins: int | None
+    predicted_labels: np.ndarray | None  #: (rows, cols) instance ids predicted by the encoder
+    rendered_labels_mle: np.ndarray | None  #: (rows, cols) instance ids ray-cast at the MLE
+    rendered_labels_gt: np.ndarray | None
+    box: tuple | None  #: (centre (3,), edge) of the round's search cube, when re-initialised
+    timings: dict  #: seconds per stage of this step
+    state: FilterState = field(repr=False)
+    refine: RefineSummary | None = None
+
+    @property
+    def done(self) -> bool:
+        return self.phase == "done"
+
+
+class Localizer:
+    """SG2Loc over one query window against one map."""
+
+    def __init__(self, scene: SceneGraph, window: QueryWindow, encoder: PatchEncoder,
+                 config: LocalizerConfig | None = None):
+        if len(window) < 1:
+            raise ValueError("a query window needs at least one frame")
+        self.scene = scene
+        self.window = window
+        self.config = config or LocalizerConfig()
+        self.encoder = encoder
+        self._emb: dict[int, PatchEmbeddings] = {}
+        self._obs: dict[tuple[int, int], FrameObservation] = {}
+        self.n_objects = len(scene.objects)
+        self.caster = scene.caster
+
+    # ---- configuration-dependent caches ---------------------------------------------------
+    @property
+    def n_rounds(self) -> int:
+        return len(self.config.rounds.strides)
+
+    def with_config(self, config: LocalizerConfig) -> "Localizer":
+        """A localizer on the same data with another config (encoder outputs are reused)."""
+        other = Localizer(self.scene, self.window, self.encoder, config)
+        if tuple(config.patch_grid) == tuple(self.config.patch_grid):
+            other._emb = self._emb
+        return other
+
+    def bundle(self, round_: int) -> RayBundle:
+        intr, grid = self.window.intrinsics, tuple(self.config.patch_grid)
+        if self.config.patch_centre_rays:
+            cols, rows = grid
+            return ray_bundle(intr, min(intr.width // cols, intr.height // rows), grid)
+        return ray_bundle(intr, int(self.config.rounds.strides[round_]), grid)
+
+    def embeddings(self, k: int) -> PatchEmbeddings:
+        if k not in self._emb:
+            self._emb[k] = self.encoder.encode(self.window.frames[k], self.window.keys[k])
+        return self._emb[k]
+
+    def observation(self, k: int, round_: int) -> FrameObservation:
+        b = self.bundle(round_)
+        key = (k, b.stride)
+        if key not in self._obs:
+            f = self.window.frames[k]
+            self._obs[key] = prepare_frame(self.embeddings(k), self.scene.embeddings, b, f.rgb,
+                                           f.depth, self.window.depth_intrinsics, self.config.observation)
+        return self._obs[key]
+
+    # ---- running ------------------------------------------------------------------------
+    def initial_state(self, seed: int | None = None) -> FilterState:
+        rng = np.random.default_rng(self.config.seed if seed is None else seed)
+        return FilterState(round=0, frame=-1, next_phase="init", particles=None,
+                           rng_state=rng.bit_generator.state)
+
+    def run(self, seed: int | None = None, state: FilterState | None = None) -> Iterator[Snapshot]:
+        """Yield a snapshot per phase until done."""
+        state = state or self.initial_state(seed)
+        while True:
+            state, snap = self.step(state)
+            yield snap
+            if snap.done:
+                return
+
+    def localize(self, seed: int | None = None) -> Snapshot:
+        """Run to the end; the ``done`` snapshot."""
+        snap = None
+        for snap in self.run(seed):
+            pass
+        return snap
+
+    def step(self, state: FilterState) -> tuple[FilterState, Snapshot]:
+        """Run the next phase of ``state``. Pure: ``state`` is not modified."""
+        rng = np.random.default_rng()
+        rng.bit_generator.state = state.rng_state
+        phase = state.next_phase
+        t0 = time.perf_counter()
+        timings: dict[str, float] = {}
+        cfg = self.config
+        L = len(self.window)
+        r, k = state.round, state.frame
+        box = None
+        scores = None
+        if phase == "done":
+            new = state
+            snap_phase = "done"
+        elif phase in ("init", "reinit"):
+            if phase == "init":
+                ps = init_uniform(self.scene, cfg.init, rng)
+            else:
+                ps, box = self._reinit(state, rng)
+            new = replace(state, frame=0, particles=ps, next_phase="update", last_scores=None,
+                          last_resample=None)
+            snap_phase = phase
+        elif phase == "predict":
+            k = state.frame + 1
+            ps = predict(state.particles, self.window.motion(k), cfg.motion, rng)
+            new = replace(state, frame=k, particles=ps, next_phase="update", last_scores=None)
+            snap_phase = phase
+        elif phase == "update":
+            k = state.frame
+            obs = self.observation(k, r)
+            timings["prepare"] = time.perf_counter() - t0
+            T = self._poses(state.particles, k)
+            scores, _ = score_poses(self.caster, T, obs, cfg.observation, self.n_objects, timings=timings)
+            ps = update(state.particles, scores.log_likelihood)
+            mle = self._poses_of(ps, [ps.mle_index], k)[0]
+            last = k == L - 1
+            nxt = "resample" if not last else ("reinit" if r + 1 < self.n_rounds else
+                                               ("refine" if cfg.refine.enabled else "done"))
+            new = replace(state, particles=ps, next_phase=nxt, last_scores=scores,
+                          frame_mles=state.frame_mles + ((r, k, mle),),
+                          round_particles=state.round_particles + (len(ps),))
+            if last:
+                new = replace(new, round_mles=state.round_mles + (mle,))
+                if nxt == "reinit":
+                    new = replace(new, round=r + 1)
+                elif nxt == "done":
+                    new = replace(new, final_pose=mle)
+            snap_phase = phase
+        elif phase == "resample":
+            ps, info = kld_resample(state.particles, cfg.resample, rng)
+            rs = cfg.resample
+            if rs.inject_count > 0 and rs.inject_every > 0 and k > 0 and k % rs.inject_every == 0:
+                ps = inject(ps, self.scene, rs.inject_count, cfg.init.heights, rng)
+            new = replace(state, particles=ps, next_phase="predict", last_resample=info, last_scores=None)
+            snap_phase = phase
+        elif phase == "refine":
+            summary = self._refine(state)
+            new = replace(state, refine=summary, final_pose=summary.world_from_cam, next_phase="done")
+            snap_phase = phase
+        else:
+            raise ValueError(f"unknown phase {phase!r}")
+        timings["total"] = time.perf_counter() - t0
+        new = replace(new, rng_state=rng.bit_generator.state, step_index=state.step_index + 1)
+        if phase == "done":
+            new = replace(new, next_phase="done")
+        return new, self._snapshot(new, snap_phase, scores, box, timings)
+
+    # ---- helpers ------------------------------------------------------------------------
+    def _poses_of(self, ps: ParticleSet, idx, k: int) -> np.ndarray:
+        idx = np.asarray(idx)
+        return pose_from_state(ps.xyz[idx], ps.yaw[idx], self.window.tilt(k))
+
+    def _poses(self, ps: ParticleSet, k: int) -> np.ndarray:
+        return pose_from_state(ps.xyz, ps.yaw, self.window.tilt(k))
+
+    def back_to_first(self, xyz: np.ndarray, yaw: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """Bring states at frame k back to frame 0 through the odometry (no GT)."""
+        if k == 0:
+            return np.asarray(xyz, float), np.asarray(yaw, float)
+        return oplus(np.atleast_2d(xyz), np.atleast_1d(yaw), self.window.motion_between(k, 0))
+
+    def _reinit(self, state: FilterState, rng: np.random.Generator):
+        cfg, rc = self.config, self.config.rounds
+        r = state.round
+        prev = state.particles
+        L = len(self.window)
+        edge = float(rc.box_sizes[r - 1])
+        ysig = float(rc.yaw_sigmas[r - 1])
+        n = rc.reinit_count if rc.reinit_count is not None else len(prev)
+        n = int(np.clip(n, cfg.resample.min_particles, cfg.resample.max_particles))
+        modes = top_modes(prev, rc.reinit_modes, rc.mode_separation, rc.mode_yaw_separation)
+        idx = np.array([i for i, _ in modes])
+        mass = np.array([m for _, m in modes])
+        mass = mass / mass.sum()
+        if len(modes) > 1:
+            floor = n // (4 * len(modes))
+            counts = np.maximum(floor, np.round(mass * n)).astype(int)
+        else:
+            counts = np.array([n])
+        counts[0] += n - counts.sum()  # the heaviest mode absorbs the rounding
+        counts = np.maximum(counts, 0)
+        xyz0, yaw0 = self.back_to_first(prev.xyz[idx], prev.yaw[idx], L - 1)
+        ps = init_box(xyz0, yaw0, counts, edge, ysig, rng,
+                      lo=np.array([*self.scene.bounds_min[:2], self.scene.floor_z]),
+                      hi=self.scene.bounds_max)
+        return ps, (xyz0[0].copy(), edge)
+
+    def _refine(self, state: FilterState) -> RefineSummary:
+        from .refine import refine_window
+
+        return refine_window(self, state)
+
+    def _snapshot(self, st: FilterState, phase: str, scores: Scores | None, box, timings) -> Snapshot:
+        cfg = self.config
+        ps = st.particles
+        k = max(st.frame, 0)
+        rround = min(st.round, self.n_rounds - 1)
+        if phase == "update" and st.frame == len(self.window) - 1 and st.next_phase == "reinit":
+            rround = st.round - 1  # the update that closed a round belongs to it
+        b = self.bundle(rround)
+        order = np.argsort(-ps.log_w)[: cfg.display_cap] if ps is not None else np.zeros(0, int)
+        w = ps.weights[order] if ps is not None else np.zeros(0)
+        gt = self.window.gt(k)
+        mle = None
+        if phase in ("refine", "done") and st.final_pose is not None:
+            mle = np.asarray(st.final_pose, float)
+        elif ps is not None:
+            mle = self._poses_of(ps, [ps.mle_index], k)[0].astype(float)
+        pe = re = None
+        if mle is not None and gt is not None:
+            pe, re = pose_errors(mle, gt)
+        # Patch labels (instance ids) of the query prediction and ray-cast at the MLE and GT.
+        emb = self.embeddings(k)
+        obs = self.observation(k, rround)
+        ids = self.scene.instance_ids
+        rows, cols = b.patch_rows, b.patch_cols
+        pred = np.where(obs.pred >= 0, ids[np.maximum(obs.pred, 0)], 0).reshape(rows, cols)
+        rend_mle = rend_gt = None
+        poses = [p for p in (mle, gt) if p is not None]
+        if poses:
+            hits = self.caster.cast(np.stack(poses), b, rgb=False)
+            lab = patch_labels(hits.mesh_index, b, self.n_objects, cfg.observation.patch_min_fraction)
+            lab = np.where(lab >= 0, ids[np.maximum(lab, 0)], 0).reshape(len(poses), rows, cols)
+            j = 0
+            if mle is not None:
+                rend_mle, j = lab[0], 1
+            if gt is not None:
+                rend_gt = lab[j]
+        del emb
+
+        def sel(a):
+            return None if a is None else np.asarray(a)[order].astype(np.float32)
+
+        sc = scores if scores is not None else None
+        return Snapshot(
+            step=st.step_index, round=rround, n_rounds=self.n_rounds, frame=k, phase=phase,
+            stride=b.stride, n_particles=0 if ps is None else len(ps),
+            ess=0.0 if ps is None else ps.ess, entropy=0.0 if ps is None else ps.entropy,
+            xyz=np.zeros((0, 3), np.float32) if ps is None else ps.xyz[order].astype(np.float32),
+            yaw=np.zeros(0, np.float32) if ps is None else ps.yaw[order].astype(np.float32),
+            weight=w.astype(np.float32),
+            score_semantic=sel(sc.semantic) if sc else None, score_depth=sel(sc.depth) if sc else None,
+            score_rgb=sel(sc.rgb) if sc else None,
+            mle_pose=mle, gt_pose=gt, pos_error=pe, rot_error=re,
+            kld_bins=st.last_resample.k_bins if (phase == "resample" and st.last_resample) else None,
+            predicted_labels=pred, rendered_labels_mle=rend_mle, rendered_labels_gt=rend_gt,
+            box=box, timings=timings, state=st, refine=st.refine)

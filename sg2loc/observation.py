@@ -1,0 +1,280 @@
+"""The observation model: semantic, depth and SSIM colour scores and the combined likelihood.
+
+Query-side work (similarity table, depth and colour sampled at the rays) is done once per
+frame and stride in :func:`prepare_frame`; :func:`score_poses` then casts the coarse map from
+every particle in chunks and scores each chunk on the caster's thread pool.
+
+Scores (paper Sec. 3.3-3.4):
+- semantic s   = (1/P) Σ_p (1 + cos(ê_p, e_pred(p))) · [pred(p) == raycast(p)]  in [0, 2]
+- depth   s_d  = 1 - mean_r |Z_render(r) - Z_query(r)|  over rays with valid query depth
+  ("reference" mode: 2 (1 - min(mean clip(|.|, cap), cap) / cap), in [0, 2])
+- colour  s_i  = rgb_scale · SSIM(render, query), misses excluded
+- L = exp(-(s_max - (λ0 s + λ1 s_d + λ2 s_i))² / 2σ²), kept as a log-likelihood.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from .config import ObservationConfig
+from .encoders import PatchEmbeddings
+from .geometry import Intrinsics, RayBundle
+from .raycast import RayCaster, patch_labels
+
+SSIM_C1 = 0.01 ** 2
+SSIM_C2 = 0.03 ** 2
+
+
+@dataclass(frozen=True, eq=False)
+class FrameObservation:
+    """Query-side quantities of one frame at one ray bundle."""
+
+    bundle: RayBundle
+    sims: np.ndarray  #: (P, O) float32 cosine similarity patch x map object
+    pred: np.ndarray  #: (P,) int32 top-1 object index, -1 where the encoder saw nothing
+    pred_sim: np.ndarray  #: (P,) float32 1 + top-1 cosine, 0 where invalid
+    valid: np.ndarray  #: (P,) bool
+    depth: np.ndarray | None  #: (R,) float32 query Z-depth at each ray, nan = no valid depth
+    rgb: np.ndarray  #: (rows, cols, C) float32 query colour area-averaged to the ray cells
+    ssim_gray: bool
+
+
+@dataclass(frozen=True, eq=False)
+class Scores:
+    """Per-particle score terms (N,) float32; absent terms are None."""
+
+    semantic: np.ndarray
+    depth: np.ndarray | None
+    rgb: np.ndarray | None
+    combined: np.ndarray
+    log_likelihood: np.ndarray
+    s_max: float
+
+
+def to_gray(rgb: np.ndarray) -> np.ndarray:
+    """(..., 3) -> (..., 1) luminance (BT.601)."""
+    return (rgb[..., :1] * 0.299 + rgb[..., 1:2] * 0.587 + rgb[..., 2:3] * 0.114).astype(np.float32)
+
+
+def _cell_average(img: np.ndarray, bundle: RayBundle) -> np.ndarray:
+    """Area-average an image (H', W', C) onto the bundle's cell grid (rows, cols, C).
+
+    The cells (centred, margins split evenly) are mapped to the image by scale, so the query
+    may have another resolution than the one the bundle was made for.
+    """
+    H, W = img.shape[:2]
+    sx, sy = W / bundle.width, H / bundle.height
+    x0 = (bundle.width - bundle.cols * bundle.stride) / 2 * sx
+    y0 = (bundle.height - bundle.rows * bundle.stride) / 2 * sy
+    x1, y1 = x0 + bundle.cols * bundle.stride * sx, y0 + bundle.rows * bundle.stride * sy
+    i0, j0 = int(round(y0)), int(round(x0))
+    i1, j1 = max(i0 + 1, int(round(y1))), max(j0 + 1, int(round(x1)))
+    crop = np.ascontiguousarray(img[i0:i1, j0:j1], dtype=np.float32)
+    out = cv2.resize(crop, (bundle.cols, bundle.rows), interpolation=cv2.INTER_AREA)
+    return out.reshape(bundle.rows, bundle.cols, -1)
+
+
+def sample_depth(depth: np.ndarray, depth_intr: Intrinsics, bundle: RayBundle) -> np.ndarray:
+    """Query Z-depth (R,) at each ray, hole-aware box average over the ray's cell footprint.
+
+    The ray direction is projected with the *depth* intrinsics (registered depth, shared
+    optical centre), so a depth image of another size or K is sampled at the right place
+    (reference bug 9.4). Invalid (0) pixels are excluded; rays whose footprint is less than
+    half valid get nan.
+    """
+    d = np.asarray(depth, np.float32)
+    valid = (d > 1e-3).astype(np.float32)
+    H, W = d.shape
+    dirs = bundle.dirs_cam
+    u = depth_intr.fx * dirs[:, 0] / dirs[:, 2] + depth_intr.cx
+    v = depth_intr.fy * dirs[:, 1] / dirs[:, 2] + depth_intr.cy
+    half_u = max(0.5, bundle.stride * depth_intr.width / bundle.width / 2)
+    half_v = max(0.5, bundle.stride * depth_intr.height / bundle.height / 2)
+    # Integral images (H+1, W+1): the sum over rows [a, b) is S[b] - S[a].
+    Sd = cv2.integral(d * valid, sdepth=cv2.CV_64F)
+    Sv = cv2.integral(valid, sdepth=cv2.CV_64F)
+    # Pixel i is in the box when its centre lies in [u - half, u + half): indices [a, b).
+    a_u = np.clip(np.ceil(u - half_u), 0, W - 1).astype(np.int64)
+    b_u = np.clip(np.ceil(u + half_u), a_u + 1, W).astype(np.int64)
+    a_v = np.clip(np.ceil(v - half_v), 0, H - 1).astype(np.int64)
+    b_v = np.clip(np.ceil(v + half_v), a_v + 1, H).astype(np.int64)
+
+    def box(S):
+        return S[b_v, b_u] - S[a_v, b_u] - S[b_v, a_u] + S[a_v, a_u]
+
+    area = np.maximum((b_u - a_u) * (b_v - a_v), 1)
+    nv = box(Sv)
+    mean = box(Sd) / np.maximum(nv, 1e-9)
+    out = np.where(nv / area >= 0.5, mean, np.nan).astype(np.float32)
+    return out
+
+
+def prepare_frame(emb: PatchEmbeddings, object_embeddings: np.ndarray, bundle: RayBundle,
+                  rgb: np.ndarray, depth: np.ndarray | None, depth_intr: Intrinsics | None,
+                  cfg: ObservationConfig) -> FrameObservation:
+    """Everything query-side that the per-particle scoring needs, once per frame and bundle."""
+    if emb.embeddings.shape[0] != bundle.n_patches:
+        raise ValueError(f"encoder gives {emb.embeddings.shape[0]} patches but the bundle has "
+                         f"{bundle.n_patches}; patch grids differ")
+    sims = (emb.embeddings @ object_embeddings.T).astype(np.float32)  # (P, O) once per frame
+    pred = np.where(emb.valid, sims.argmax(1), -1).astype(np.int32)
+    pred_sim = np.where(emb.valid, 1.0 + sims.max(1), 0.0).astype(np.float32)
+    q = _cell_average(np.asarray(rgb, np.float32) / 255.0, bundle)
+    if cfg.ssim_gray:
+        q = to_gray(q)
+    qd = None
+    if depth is not None and depth_intr is not None and cfg.lambda_depth > 0:
+        qd = sample_depth(depth, depth_intr, bundle)
+    return FrameObservation(bundle=bundle, sims=sims, pred=pred, pred_sim=pred_sim,
+                            valid=emb.valid, depth=qd, rgb=q, ssim_gray=cfg.ssim_gray)
+
+
+# ------------------------------------------------------------------------------------------
+# Terms
+
+
+def semantic_score(labels: np.ndarray, obs: FrameObservation, top1: bool = True) -> np.ndarray:
+    """labels (N, P) ray-cast object index per patch (-1 none/mixed) -> (N,) in [0, 2]."""
+    P = labels.shape[1]
+    if top1:
+        match = (labels == obs.pred[None, :]) & (labels >= 0)
+        return (match * obs.pred_sim[None, :]).sum(1).astype(np.float32) / P
+    ok = (labels >= 0) & obs.valid[None, :]
+    s = 1.0 + obs.sims[np.arange(P)[None, :], np.maximum(labels, 0)]
+    return (np.where(ok, s, 0.0).sum(1) / P).astype(np.float32)
+
+
+def depth_score(ranges: np.ndarray, obs: FrameObservation, cfg: ObservationConfig) -> np.ndarray:
+    """ranges (N, R) ray ranges (inf = miss) -> (N,) depth score (see module docstring)."""
+    qd = obs.depth
+    sup = np.isfinite(qd)
+    if not sup.any():
+        return np.zeros(len(ranges), np.float32)
+    z = ranges[:, sup] * obs.bundle.z_factor[sup][None, :]  # range -> Z-depth
+    err = np.abs(z - qd[sup][None, :])
+    err = np.where(np.isfinite(err), err, cfg.depth_cap)  # a miss counts as the cap
+    if cfg.depth_mode == "reference":
+        e = np.minimum(err, cfg.depth_cap).mean(1)
+        return (2.0 * (1.0 - np.minimum(e, cfg.depth_cap) / cfg.depth_cap)).astype(np.float32)
+    return (1.0 - err.mean(1)).astype(np.float32)
+
+
+def ssim_score(render: np.ndarray, hit: np.ndarray, obs: FrameObservation, window: int) -> np.ndarray:
+    """Mean SSIM (N,) of renders (N, rows, cols, C) against the query, misses excluded.
+
+    Box window, valid region (windows touching a miss or the border are left out), sample
+    variance correction w²/(w²-1), C1 = 0.01², C2 = 0.03²; channel mean. Images are stacked
+    vertically so one cv2.blur call filters the whole chunk; rows next to a seam are cropped.
+    """
+    N, rows, cols, C = render.shape
+    h = window // 2
+    if rows < window or cols < window:
+        return np.zeros(N, np.float32)
+    y = obs.rgb
+
+    def blur(a):
+        a2 = np.ascontiguousarray(a.reshape(N * rows, cols, -1), dtype=np.float32)
+        b = cv2.blur(a2, (window, window), borderType=cv2.BORDER_REFLECT)
+        return b.reshape(N, rows, cols, -1)[:, h:rows - h, h:cols - h]
+
+    x = render.astype(np.float32)
+    mx, my = blur(x), blur(np.broadcast_to(y, x.shape))
+    corr = window * window / (window * window - 1.0)
+    sxx = (blur(x * x) - mx * mx) * corr
+    syy = (blur(np.broadcast_to(y * y, x.shape)) - my * my) * corr
+    sxy = (blur(x * y[None]) - mx * my) * corr
+    ssim = ((2 * mx * my + SSIM_C1) * (2 * sxy + SSIM_C2)) / ((mx * mx + my * my + SSIM_C1) * (sxx + syy + SSIM_C2))
+    ssim = ssim.mean(-1)
+    full = blur(hit.astype(np.float32)[..., None])[..., 0] > 1.0 - 1e-4
+    n = full.sum((1, 2))
+    return np.where(n > 0, (ssim * full).sum((1, 2)) / np.maximum(n, 1), 0.0).astype(np.float32)
+
+
+def s_max_of(cfg: ObservationConfig, has_depth: bool) -> float:
+    if cfg.s_max is not None:
+        return float(cfg.s_max)
+    dmax = 2.0 if cfg.depth_mode == "reference" else 1.0
+    return (2.0 * cfg.lambda_semantic + (dmax * cfg.lambda_depth if has_depth else 0.0)
+            + cfg.rgb_scale * cfg.lambda_rgb)
+
+
+def combine(sem: np.ndarray, dep: np.ndarray | None, rgb: np.ndarray | None,
+            cfg: ObservationConfig) -> tuple[np.ndarray, np.ndarray, float]:
+    """-> (weighted score (N,), log-likelihood (N,), s_max)."""
+    s = cfg.lambda_semantic * sem.astype(np.float64)
+    if dep is not None and cfg.lambda_depth > 0:
+        s = s + cfg.lambda_depth * dep
+    if rgb is not None and cfg.lambda_rgb > 0:
+        s = s + cfg.lambda_rgb * rgb
+    smax = s_max_of(cfg, dep is not None)
+    if cfg.depth_mode == "reference":
+        s = np.clip(s, 0.0, smax)  # the reference clips the sum to [0, s_max]
+    loglik = -((smax - s) ** 2) / (2.0 * cfg.sigma ** 2)
+    return s.astype(np.float32), loglik, smax
+
+
+# ------------------------------------------------------------------------------------------
+# Per-particle scoring
+
+
+def score_poses(caster: RayCaster, world_from_cam: np.ndarray, obs: FrameObservation,
+                cfg: ObservationConfig, n_objects: int, chunk: int = 96,
+                keep_labels: bool = False, timings: dict | None = None) -> tuple[Scores, np.ndarray | None]:
+    """Ray-cast every pose (N, 4, 4) and score it. -> (Scores, patch labels (N, P) or None).
+
+    ``timings`` (if given) receives the thread-seconds spent per stage ("raycast", "semantic",
+    "depth", "ssim", summed over the worker threads) and the wall time ("score_wall").
+    """
+    import threading
+    import time
+
+    t_wall = time.perf_counter()
+    stage = {"raycast": 0.0, "semantic": 0.0, "depth": 0.0, "ssim": 0.0}
+    lock = threading.Lock()
+    T = np.asarray(world_from_cam, np.float32)
+    N = len(T)
+    b = obs.bundle
+    use_rgb = cfg.lambda_rgb > 0
+    use_depth = obs.depth is not None and cfg.lambda_depth > 0
+    sem = np.zeros(N, np.float32)
+    dep = np.zeros(N, np.float32) if use_depth else None
+    col = np.zeros(N, np.float32) if use_rgb else None
+    labels_out = np.zeros((N, b.n_patches), np.int32) if keep_labels else None
+
+    def work(a: int, e: int) -> None:
+        t = [time.perf_counter()]
+
+        def lap(name):
+            now = time.perf_counter()
+            with lock:
+                stage[name] += now - t[0]
+            t[0] = now
+
+        hits = caster.cast_chunk(T[a:e], b, rgb=use_rgb)
+        lap("raycast")
+        lab = patch_labels(hits.mesh_index, b, n_objects, cfg.patch_min_fraction)
+        sem[a:e] = semantic_score(lab, obs, cfg.semantic_top1)
+        if labels_out is not None:
+            labels_out[a:e] = lab
+        lap("semantic")
+        if dep is not None:
+            dep[a:e] = depth_score(hits.range, obs, cfg)
+            lap("depth")
+        if col is not None:
+            img = hits.rgb.reshape(e - a, b.rows, b.cols, 3)
+            if obs.ssim_gray:
+                img = to_gray(img)
+            hit = (hits.mesh_index >= 0).reshape(e - a, b.rows, b.cols)
+            col[a:e] = cfg.rgb_scale * ssim_score(img, hit, obs, cfg.ssim_window)
+            lap("ssim")
+
+    caster.map_chunks(work, N, chunk)
+    if timings is not None:
+        timings.update(stage)
+        timings["score_wall"] = time.perf_counter() - t_wall
+    combined, loglik, smax = combine(sem, dep, col, cfg)
+    return Scores(semantic=sem, depth=dep, rgb=col, combined=combined, log_likelihood=loglik,
+                  s_max=smax), labels_out
