@@ -1,0 +1,295 @@
+"""The `sg2loc` command: scenes, render, samples build, localize, eval, serve."""
+
+from __future__ import annotations
+
+import os
+
+for _v in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_v, "1")  # before numpy: no nested BLAS pools (spec/performance.md)
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+
+class UserError(Exception):
+    """An error the user can fix; printed as one line, no traceback."""
+
+
+def _root(args):
+    from .datasets.native import SampleRoot, default_root
+
+    return SampleRoot(args.root or os.environ.get("SG2LOC_SCENES") or default_root())
+
+
+def cmd_scenes(args) -> int:
+    from .scene import SceneGraph
+
+    root = _root(args)
+    rows = []
+    for name, info in root.scenes.items():
+        sg = root.scene_graph(name)
+        frames = sum(len(root.sequence(name, s)) for s in info.sequences)
+        rows.append({"name": name, "objects": len(sg.objects), "sequences": len(info.sequences),
+                     "frames": frames, "map_vertices": sg.n_vertices,
+                     "storage_bytes": SceneGraph.storage_bytes(root.root / name / "map"),
+                     "rescan_of": info.rescan_of, "sequence_names": list(info.sequences)})
+    if args.json:
+        print(json.dumps(rows, indent=1))
+        return 0
+    print(f"{'scene':<16}{'objects':>8}{'seqs':>6}{'frames':>8}{'map verts':>11}{'storage':>11}  rescan of")
+    for r in rows:
+        print(f"{r['name']:<16}{r['objects']:>8}{r['sequences']:>6}{r['frames']:>8}{r['map_vertices']:>11}"
+              f"{r['storage_bytes'] / 1e6:>9.2f}MB  {r['rescan_of'] or '-'}")
+    return 0
+
+
+def cmd_render(args) -> int:
+    import cv2
+
+    from .visualize import side_by_side
+
+    root = _root(args)
+    sg = root.scene_graph(args.scene)
+    seq = root.sequence(args.scene, args.sequence)
+    f = seq.frame(args.frame)
+    if f.world_from_cam_gt is None:
+        raise UserError(f"{args.scene}/{args.sequence} has no ground-truth poses to render at")
+    if args.map:
+        from .evaluate import pairings
+
+        pr = [p for p in pairings(root, [args.scene])][0]
+        sg = root.scene_graph(pr.map_scene)
+        T = pr.map_from_query @ f.world_from_cam_gt
+    else:
+        T = f.world_from_cam_gt
+    img = side_by_side(f, sg, T, seq.intrinsics)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(out), img[:, :, ::-1]):
+        raise UserError(f"could not write {out}")
+    print(f"wrote {out} ({img.shape[1]}x{img.shape[0]}): map {sg.name} at the GT pose of "
+          f"{args.scene}/{args.sequence} frame {args.frame}")
+    return 0
+
+
+def cmd_samples_build(args) -> int:
+    from .synth.build import build_samples
+
+    t0 = time.perf_counter()
+    build_samples(Path(args.out), seed=args.seed)
+    print(f"built sample scenes into {args.out} in {time.perf_counter() - t0:.1f} s")
+    return 0
+
+
+def _config(args):
+    from .config import parse_set_args, preset, with_overrides
+
+    cfg = preset(args.preset)
+    over = parse_set_args(args.set)
+    if args.seed is not None:
+        over["seed"] = str(args.seed)
+    return with_overrides(cfg, over)
+
+
+def cmd_localize(args) -> int:
+    import numpy as np
+    from tqdm import tqdm
+
+    from .encoders import SimulatedEncoder, SimulatedEncoderConfig
+    from .evaluate import make_window, pairings
+    from .localizer import Localizer
+
+    cfg = _config(args)
+    root = _root(args)
+    pr = pairings(root, [args.scene])[0]
+    if args.map:
+        from .geometry import invert
+
+        if args.map == args.scene:
+            pr = type(pr)(args.scene, args.scene, np.eye(4))
+        else:
+            raise UserError("--map can only be the scene itself (or leave it out for the cross-temporal pairing)")
+    sequence = args.sequence or root.scenes[args.scene].sequences[0]
+    seq = root.sequence(args.scene, sequence)
+    length = args.length or min(10, len(seq) - args.start)
+    win = make_window(root, pr, sequence, args.start, length)
+    sg = root.scene_graph(pr.map_scene)
+    enc = SimulatedEncoder(sg, tuple(cfg.patch_grid), SimulatedEncoderConfig(seed=cfg.seed))
+    loc = Localizer(sg, win, enc, cfg)
+    print(f"localizing {args.scene}/{sequence} frames {args.start}..{args.start + length - 1} "
+          f"against map {pr.map_scene} ({len(sg.objects)} objects), preset {args.preset}")
+    snaps, stage = [], {}
+    bar, cur = None, None
+    t0 = time.perf_counter()
+    for s in loc.run():
+        snaps.append(s)
+        for k, v in s.timings.items():
+            stage[k] = stage.get(k, 0.0) + v
+        if s.phase in ("update",) or s.phase in ("refine", "done"):
+            if cur != s.round and s.phase == "update":
+                if bar:
+                    bar.close()
+                cur = s.round
+                bar = tqdm(total=length, desc=f"round {s.round + 1}/{s.n_rounds} stride {s.stride}",
+                           unit="frame", file=sys.stderr, leave=True)
+            if bar and s.phase == "update":
+                err = "" if s.pos_error is None else f"{s.pos_error:.2f} m {s.rot_error:.1f}°"
+                bar.set_postfix_str(f"N={s.n_particles} ESS={s.ess:.0f} {err}")
+                bar.update(1)
+    if bar:
+        bar.close()
+    total = time.perf_counter() - t0
+    done = snaps[-1]
+    st = done.state
+    res = {
+        "scene": args.scene, "map": pr.map_scene, "sequence": sequence, "start": args.start,
+        "length": length, "preset": args.preset, "seed": cfg.seed,
+        "final_pose": np.asarray(done.mle_pose).tolist(),
+        "position_error_m": done.pos_error, "rotation_error_deg": done.rot_error,
+        "coarse_pose": np.asarray(st.round_mles[-1]).tolist(),
+        "refine": None if st.refine is None else {
+            "accepted": st.refine.accepted, "best_frame": st.refine.best_frame,
+            "inliers": st.refine.inliers, "matches": st.refine.matches, "reason": st.refine.reason},
+        "particles_per_update": list(st.round_particles),
+        "timings_s": {k: round(v, 4) for k, v in sorted(stage.items())},
+        "seconds_total": total, "seconds_per_frame": total / length,
+    }
+    from .geometry import pose_errors
+
+    if done.gt_pose is not None:
+        cpe, cre = pose_errors(st.round_mles[-1], done.gt_pose)
+        res["coarse_position_error_m"], res["coarse_rotation_error_deg"] = cpe, cre
+    print("final pose (world_from_cam):")
+    for row in np.asarray(done.mle_pose):
+        print("  " + " ".join(f"{v:+.4f}" for v in row))
+    if done.pos_error is not None:
+        print(f"error: {done.pos_error:.3f} m, {done.rot_error:.2f}°   (filter before PnP: "
+              f"{res['coarse_position_error_m']:.3f} m, {res['coarse_rotation_error_deg']:.2f}°)")
+    if st.refine is not None:
+        print(f"PnP refinement: {'accepted' if st.refine.accepted else 'not accepted'} — {st.refine.reason}")
+    print("particles per update: " + " ".join(str(n) for n in st.round_particles))
+    print("time per stage (s; raycast/semantic/depth/ssim are thread-seconds on "
+          f"{loc.caster.threads} threads): " + ", ".join(f"{k} {v:.2f}" for k, v in sorted(stage.items())))
+    print(f"total {total:.2f} s, {total / length:.2f} s/frame")
+    if args.json:
+        Path(args.json).write_text(json.dumps(res, indent=1) + "\n")
+        print(f"wrote {args.json}")
+    if args.record:
+        from .recording import write_recording
+
+        write_recording(args.record, snaps, {"result": res, "config": cfg.to_dict()})
+        print(f"recorded {len(snaps)} snapshots to {args.record}")
+    return 0
+
+
+def cmd_eval(args) -> int:
+    from .encoders import SimulatedEncoderConfig
+    from .evaluate import run_benchmark
+
+    cfg = _config(args)
+    root = _root(args)
+    for s in args.scenes or []:
+        root._check(s)
+
+    def progress(msg):
+        print(msg, file=sys.stderr, flush=True)
+
+    t0 = time.perf_counter()
+    res = run_benchmark(root, cfg, args.lengths, Path(args.out), scenes=args.scenes, ablation=args.ablation,
+                        preset_name=args.preset, encoder_cfg=SimulatedEncoderConfig(seed=cfg.seed),
+                        max_sequences=args.max_sequences, progress=None if args.quiet else progress)
+    print((Path(args.out) / "table.md").read_text())
+    print(f"wrote {args.out}/results.json, table.md, error_cdf.png and per-sequence CSVs "
+          f"in {time.perf_counter() - t0:.0f} s")
+    del res
+    return 0
+
+
+def cmd_serve(args) -> int:
+    try:
+        from app.server import serve
+    except ImportError as e:
+        raise UserError(f"the explorer is not available ({e})")
+    return serve(host=args.host, port=args.port, scene=args.scene, root=args.root)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="sg2loc", description="SG2Loc: sequential visual localization on 3D scene graphs")
+    p.add_argument("--root", help="scene folder (default: the shipped sample_scenes/, or $SG2LOC_SCENES)")
+    sub = p.add_subparsers(dest="cmd", required=True)
+
+    s = sub.add_parser("scenes", help="list the available scenes")
+    s.add_argument("--json", action="store_true")
+    s.set_defaults(fn=cmd_scenes)
+
+    s = sub.add_parser("render", help="query vs coarse map at the GT pose, side by side (PNG)")
+    s.add_argument("--scene", required=True)
+    s.add_argument("--sequence", required=True)
+    s.add_argument("--frame", type=int, default=0)
+    s.add_argument("--out", required=True)
+    s.add_argument("--map", action="store_true", help="render the map the scene is evaluated against (cross-temporal)")
+    s.set_defaults(fn=cmd_render)
+
+    s = sub.add_parser("samples", help="sample scenes")
+    ss = s.add_subparsers(dest="samples_cmd", required=True)
+    b = ss.add_parser("build", help="regenerate the sample scenes (deterministic)")
+    b.add_argument("--out", default=str(Path(__file__).resolve().parents[1] / "sample_scenes"))
+    b.add_argument("--seed", type=int, default=0)
+    b.set_defaults(fn=cmd_samples_build)
+
+    def common(sp):
+        sp.add_argument("--preset", default="paper")
+        sp.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config field (repeatable)")
+        sp.add_argument("--seed", type=int)
+
+    s = sub.add_parser("localize", help="localize one sequence window")
+    s.add_argument("--scene", required=True)
+    s.add_argument("--sequence")
+    s.add_argument("--start", type=int, default=0)
+    s.add_argument("--length", type=int)
+    s.add_argument("--map", help="localize against this scene's own map instead of the cross-temporal one")
+    s.add_argument("--record", help="write the snapshots to this file")
+    s.add_argument("--json", help="write the result as JSON")
+    common(s)
+    s.set_defaults(fn=cmd_localize)
+
+    s = sub.add_parser("eval", help="evaluate over the benchmark")
+    s.add_argument("--scenes", nargs="*")
+    s.add_argument("--lengths", type=int, nargs="+", default=[5, 10, 25])
+    s.add_argument("--ablation", action="store_true")
+    s.add_argument("--max-sequences", type=int, help="cap per length (quick checks)")
+    s.add_argument("--out", required=True)
+    s.add_argument("--quiet", action="store_true")
+    common(s)
+    s.set_defaults(fn=cmd_eval)
+
+    s = sub.add_parser("serve", help="start the web explorer")
+    s.add_argument("--host", default="127.0.0.1")
+    s.add_argument("--port", type=int, default=8000)
+    s.add_argument("--scene")
+    s.set_defaults(fn=cmd_serve)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    from .config import ConfigError
+    from .scene import SceneFormatError
+
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.fn(args) or 0)
+    except (UserError, ConfigError, SceneFormatError, FileNotFoundError, IndexError, ValueError) as e:
+        if os.environ.get("SG2LOC_DEBUG"):
+            raise
+        print(f"sg2loc: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("sg2loc: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

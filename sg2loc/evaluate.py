@@ -1,0 +1,166 @@
+"""Batch evaluation over a native benchmark (the shipped sample scenes by default).
+
+Query/map pairing is cross-temporal where a rescan exists: a rescan's queries are localised
+against the original's map and the original's queries against the rescan's map (with the
+stored reference_from_scan alignment bringing GT into the map frame); other scenes use their
+own coarse map (their queries still come from a separate detailed model).
+Sequences are the non-overlapping windows of length L of every query sequence, scored at the
+last frame as in the paper (Table 1).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from .config import LocalizerConfig, with_overrides
+from .datasets.native import SampleRoot
+from .encoders import SimulatedEncoder, SimulatedEncoderConfig
+from .geometry import invert, pose_errors
+from .localizer import Localizer, QueryWindow
+from .metrics import markdown_table, summarize
+
+ABLATIONS = {
+    "semantic": {"observation.lambda_depth": 0.0, "observation.lambda_rgb": 0.0, "refine.enabled": False},
+    "semantic+depth": {"observation.lambda_rgb": 0.0, "refine.enabled": False},
+    "semantic+depth+rgb": {"refine.enabled": False},
+    "full": {},
+}
+
+
+@dataclass(frozen=True)
+class Pairing:
+    query_scene: str
+    map_scene: str
+    map_from_query: np.ndarray
+
+
+def pairings(root: SampleRoot, scenes: list[str] | None = None) -> list[Pairing]:
+    names = scenes or list(root.scenes)
+    out = []
+    for name in names:
+        info = root._check(name)
+        if info.rescan_of and info.rescan_of in root.scenes:
+            m, T = root.map_for(name)
+            out.append(Pairing(name, m, T))
+            continue
+        rescans = [s for s, i in root.scenes.items() if i.rescan_of == name]
+        if rescans:
+            T = np.asarray(root.scene_graph(rescans[0]).meta.get("reference_from_scan", np.eye(4)), float)
+            out.append(Pairing(name, rescans[0], invert(T)))
+        else:
+            out.append(Pairing(name, name, np.eye(4)))
+    return out
+
+
+def make_window(root: SampleRoot, pairing: Pairing, seq: str, start: int, length: int) -> QueryWindow:
+    s = root.sequence(pairing.query_scene, seq)
+    if start < 0 or length < 1 or start + length > len(s):
+        raise ValueError(f"{pairing.query_scene}/{seq} has {len(s)} frames; cannot take {length} from frame {start}")
+    frames = tuple(s.frame(k) for k in range(start, start + length))
+    keys = tuple(f"{pairing.query_scene}/{seq}/{f.frame_id}" for f in frames)
+    return QueryWindow(frames=frames, keys=keys, intrinsics=s.intrinsics,
+                       depth_intrinsics=s.depth_intrinsics, map_from_query=pairing.map_from_query)
+
+
+def run_benchmark(root: SampleRoot, cfg: LocalizerConfig, lengths: list[int], out_dir: Path,
+                  scenes: list[str] | None = None, ablation: bool = False, preset_name: str = "paper",
+                  encoder_cfg: SimulatedEncoderConfig | None = None, max_sequences: int | None = None,
+                  progress: Callable[[str], None] | None = None) -> dict:
+    """Run every variant x length x window; write results.json, CSVs, a table and a CDF plot."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    variants = ABLATIONS if ablation else {"full": {}}
+    results: dict = {"preset": preset_name, "lengths": {}, "ablation": {}}
+    per_seq_rows: dict[str, list] = {}
+    cdf: dict[str, tuple] = {}
+    for vname, ov in variants.items():
+        vcfg = with_overrides(cfg, ov)
+        per_len = {}
+        for L in lengths:
+            rows, pos, rot, secs, frames = [], [], [], 0.0, 0
+            for pr in pairings(root, scenes):
+                scene = root.scene_graph(pr.map_scene)
+                enc = SimulatedEncoder(scene, tuple(vcfg.patch_grid), encoder_cfg)
+                for seq in root.scenes[pr.query_scene].sequences:
+                    n = len(root.sequence(pr.query_scene, seq))
+                    for start in range(0, n - L + 1, L):
+                        if max_sequences is not None and len(rows) >= max_sequences:
+                            break
+                        win = make_window(root, pr, seq, start, L)
+                        t0 = time.perf_counter()
+                        loc = Localizer(scene, win, enc, vcfg)
+                        done = loc.localize(seed=vcfg.seed)
+                        dt = time.perf_counter() - t0
+                        gt = win.gt(L - 1)
+                        pe, re = pose_errors(done.mle_pose, gt)
+                        st = done.state
+                        coarse = st.round_mles[-1]
+                        cpe, cre = pose_errors(coarse, gt)
+                        rows.append({
+                            "ScanID": f"{pr.query_scene}/{seq}", "MapID": pr.map_scene,
+                            "FrameID": win.frames[-1].frame_id, "Start": start, "Length": L,
+                            "RotationError": re, "PositionError": pe,
+                            "CoarseRotationError": cre, "CoarsePositionError": cpe,
+                            "Refined": bool(st.refine.accepted) if st.refine else False,
+                            "Seconds": dt, "MeanParticles": float(np.mean(st.round_particles)),
+                            **{f"MLEPose_{i}": float(v) for i, v in enumerate(np.asarray(done.mle_pose).ravel())},
+                        })
+                        pos.append(pe)
+                        rot.append(re)
+                        secs += dt
+                        frames += L
+                        if progress:
+                            progress(f"{vname} L={L} {pr.query_scene}/{seq}@{start}: {pe:.2f} m {re:.1f}° ({dt:.1f} s)")
+            summary = summarize(pos, rot, secs / max(frames, 1))
+            summary["mean_particles"] = float(np.mean([r["MeanParticles"] for r in rows])) if rows else float("nan")
+            per_len[str(L)] = summary
+            per_seq_rows[f"{vname}_L{L}"] = rows
+            cdf[f"{vname} L={L}"] = (np.array(pos), np.array(rot))
+        if vname == "full":
+            results["lengths"] = per_len
+        if ablation:
+            results["ablation"][vname] = per_len
+    (out_dir / "results.json").write_text(json.dumps(results, indent=2) + "\n")
+    for key, rows in per_seq_rows.items():
+        if rows:
+            with open(out_dir / f"sequence_poses_and_errors_{key}.csv", "w", newline="") as f:
+                w = csv.DictWriter(f, fieldnames=list(rows[0]))
+                w.writeheader()
+                w.writerows(rows)
+    table_rows = {f"SG2Loc ({preset_name})": results["lengths"]}
+    if ablation:
+        table_rows = {name: per for name, per in results["ablation"].items()}
+    (out_dir / "table.md").write_text(markdown_table(table_rows, lengths))
+    plot_cdfs(cdf, out_dir / "error_cdf.png")
+    return results
+
+
+def plot_cdfs(cdf: dict[str, tuple], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(1, 2, figsize=(11, 4))
+    for name, (pos, rot) in cdf.items():
+        if len(pos) == 0:
+            continue
+        for a, v in ((ax[0], pos), (ax[1], rot)):
+            s = np.sort(v)
+            a.plot(s, np.arange(1, len(s) + 1) / len(s), label=name)
+    ax[0].set(xscale="log", xlabel="position error (m)", ylabel="fraction of sequences", xlim=(0.01, 10))
+    ax[1].set(xscale="log", xlabel="rotation error (deg)", xlim=(0.1, 180))
+    for a, t in ((ax[0], 0.25), (ax[1], 2.0)):
+        a.axvline(t, color="gray", ls="--", lw=0.8)
+        a.grid(alpha=0.3)
+    ax[1].legend(fontsize=7, loc="lower right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

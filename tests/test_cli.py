@@ -1,0 +1,65 @@
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from sg2loc.cli import main
+from sg2loc.recording import read_recording
+
+from render_fixture import write_native_root
+
+
+@pytest.fixture(scope="module")
+def root(tiny_scene, tmp_path_factory):
+    return write_native_root(tiny_scene, tmp_path_factory.mktemp("scenes"))
+
+
+def test_scenes_json(root, capsys):
+    assert main(["--root", str(root), "scenes", "--json"]) == 0
+    rows = json.loads(capsys.readouterr().out)
+    assert rows[0]["name"] == "tiny" and rows[0]["objects"] == 9 and rows[0]["frames"] == 6
+    assert rows[0]["storage_bytes"] > 0 and rows[0]["rescan_of"] is None
+
+
+def test_render_side_by_side(root, tmp_path):
+    out = tmp_path / "r.png"
+    assert main(["--root", str(root), "render", "--scene", "tiny", "--sequence", "seq0", "--frame", "2", "--out", str(out)]) == 0
+    img = cv2.imread(str(out))
+    assert img.shape == (360, 960, 3)
+    # The query and the map rendered at its GT pose are the same picture here.
+    q, m = img[:180, :320].astype(int), img[180:, :320].astype(int)
+    assert np.abs(q[30:] - m[30:]).mean() < 12
+
+
+def test_localize_record_and_json(root, tmp_path, capsys):
+    rec, js = tmp_path / "run.sg2rec", tmp_path / "r.json"
+    rc = main(["--root", str(root), "localize", "--scene", "tiny", "--sequence", "seq0", "--length", "4",
+               "--preset", "ci", "--set", "refine.enabled=false", "--record", str(rec), "--json", str(js)])
+    assert rc == 0
+    res = json.loads(js.read_text())
+    assert res["position_error_m"] < 0.3
+    snaps, meta = read_recording(rec)
+    assert snaps[-1].phase == "done" and meta["result"]["length"] == 4
+    assert np.allclose(snaps[-1].mle_pose, res["final_pose"])
+    assert snaps[-1].state.particles is not None
+
+
+@pytest.mark.parametrize("argv,msg", [
+    (["scenes"], None),
+    (["localize", "--scene", "nope"], "unknown scene 'nope'"),
+    (["localize", "--scene", "tiny", "--sequence", "seq9"], "has no sequence 'seq9'"),
+    (["localize", "--scene", "tiny", "--preset", "fast"], "unknown preset 'fast'"),
+    (["localize", "--scene", "tiny", "--set", "observation.sigmaa=1"], "unknown setting"),
+    (["localize", "--scene", "tiny", "--set", "observation.sigma=abc"], "bad value"),
+    (["localize", "--scene", "tiny", "--start", "5", "--length", "4"], "cannot take 4 from frame 5"),
+    (["render", "--scene", "tiny", "--sequence", "seq0", "--frame", "99", "--out", "/tmp/x.png"], "frame 99 does not exist"),
+])
+def test_bad_input_is_one_line(root, argv, msg, capsys):
+    rc = main(["--root", str(root)] + argv)
+    err = capsys.readouterr().err
+    if msg is None:
+        assert rc == 0
+        return
+    assert rc == 2
+    assert msg in err and err.count("\n") == 1 and "Traceback" not in err

@@ -1,0 +1,89 @@
+import numpy as np
+import pytest
+
+from sg2loc.config import preset, with_overrides
+from sg2loc.encoders import SimulatedEncoder, SimulatedEncoderConfig
+from sg2loc.geometry import pose_errors, state_from_pose
+from sg2loc.localizer import Localizer
+
+from render_fixture import tiny_window
+
+
+@pytest.fixture(scope="module")
+def setup(tiny_scene):
+    win = tiny_window(tiny_scene)
+    enc = SimulatedEncoder(tiny_scene, (16, 9), SimulatedEncoderConfig(accuracy=0.8))
+    cfg = with_overrides(preset("ci"), {"refine.enabled": "false"})
+    return tiny_scene, win, enc, cfg
+
+
+def test_phases_in_order_and_frame0_scored(setup):
+    scene, win, enc, cfg = setup
+    loc = Localizer(scene, win, enc, cfg)
+    snaps = list(loc.run(seed=1))
+    phases = [(s.round, s.frame, s.phase) for s in snaps]
+    L = len(win)
+    r0 = [("init", 0)] + [x for k in range(L) for x in ([("predict", k)] if k else []) + [("update", k)] + ([("resample", k)] if k < L - 1 else [])]
+    assert [(p, f) for r, f, p in phases if r == 0] == r0
+    assert (0, 0, "update") in phases  # frame 0 is scored (reference bug 9.8)
+    assert [p for _, _, p in phases].count("reinit") == len(cfg.rounds.strides) - 1
+    assert snaps[-1].phase == "done"
+    strides = {s.round: s.stride for s in snaps}
+    assert strides == {0: 20, 1: 10}
+
+
+def test_localizes_the_tiny_room(setup):
+    scene, win, enc, cfg = setup
+    done = Localizer(scene, win, enc, cfg).localize(seed=0)
+    pe, re = pose_errors(done.mle_pose, win.gt(len(win) - 1))
+    assert pe < 0.3 and re < 10, (pe, re)
+
+
+def test_step_is_pure_and_resumable(setup):
+    scene, win, enc, cfg = setup
+    loc = Localizer(scene, win, enc, cfg)
+    st = loc.initial_state(seed=5)
+    snaps = []
+    for _ in range(6):
+        st, s = loc.step(st)
+        snaps.append(s)
+    mid = snaps[2].state
+    a1, sa = loc.step(mid)
+    a2, sb = loc.step(mid)  # same input state -> same output
+    assert np.array_equal(sa.xyz, sb.xyz) and np.array_equal(sa.weight, sb.weight)
+    assert sa.phase == snaps[3].phase and np.array_equal(sa.xyz, snaps[3].xyz)
+    # Resume with a changed config: the same state steps under the new sigma.
+    loc2 = loc.with_config(with_overrides(cfg, {"observation.sigma": 1.0}))
+    s_upd = [s for s in snaps if s.phase == "update"][0]
+    before = [s for s in snaps if s.step == s_upd.step - 1][0].state
+    _, u1 = loc.step(before)
+    _, u2 = loc2.step(before)
+    assert u1.phase == u2.phase == "update"
+    assert u2.ess > u1.ess  # a wider likelihood keeps more particles alive
+
+
+def test_no_gt_heading_in_particles(setup):
+    """Regression for reference bug 9.5: the particle rotations use only gravity in the camera
+    frame; the odometry frame's arbitrary heading cannot leak into them."""
+    scene, win, enc, cfg = setup
+    loc = Localizer(scene, win, enc, cfg)
+    for k in range(len(win)):
+        _, _, tilt_gt = state_from_pose(win.gt(k))
+        assert np.allclose(win.tilt(k), tilt_gt, atol=1e-6)
+    # Shuffling the GT poses (which the filter must not read) changes nothing.
+    import dataclasses
+    frames = tuple(dataclasses.replace(f, world_from_cam_gt=np.eye(4)) for f in win.frames)
+    blind = dataclasses.replace(win, frames=frames)
+    a = Localizer(scene, win, enc, cfg).localize(seed=3)
+    b = Localizer(scene, blind, enc, cfg).localize(seed=3)
+    assert np.allclose(a.mle_pose, b.mle_pose)
+
+
+def test_back_propagation_through_odometry(setup):
+    scene, win, enc, cfg = setup
+    loc = Localizer(scene, win, enc, cfg)
+    L = len(win)
+    xyz, yaw, _ = state_from_pose(win.gt(L - 1))
+    x0, y0 = loc.back_to_first(xyz[None], np.array([yaw]), L - 1)
+    g0, gy, _ = state_from_pose(win.gt(0))
+    assert np.allclose(x0[0], g0, atol=1e-4) and abs(y0[0] - gy) < 1e-4
