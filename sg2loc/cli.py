@@ -21,7 +21,8 @@ class UserError(Exception):
 def _root(args):
     from .datasets.native import SampleRoot, default_root
 
-    return SampleRoot(args.root or os.environ.get("SG2LOC_SCENES") or default_root())
+    return SampleRoot(getattr(args, "root_dataset", None) or args.root or os.environ.get("SG2LOC_SCENES")
+                      or default_root())
 
 
 def cmd_scenes(args) -> int:
@@ -257,6 +258,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(fn=cmd_localize)
 
     s = sub.add_parser("eval", help="evaluate over the benchmark")
+    s.add_argument("--dataset", dest="root_dataset", help="a native dataset folder (e.g. made by `sg2loc import`); same as --root")
     s.add_argument("--scenes", nargs="*")
     s.add_argument("--lengths", type=int, nargs="+", default=[5, 10, 25])
     s.add_argument("--ablation", action="store_true")
