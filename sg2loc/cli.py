@@ -201,7 +201,8 @@ def cmd_eval(args) -> int:
     t0 = time.perf_counter()
     res = run_benchmark(root, cfg, args.lengths, Path(args.out), scenes=args.scenes, ablation=args.ablation,
                         preset_name=args.preset, encoder_cfg=SimulatedEncoderConfig(seed=cfg.seed),
-                        max_sequences=args.max_sequences, progress=None if args.quiet else progress)
+                        max_sequences=args.max_sequences, progress=None if args.quiet else progress,
+                        ablation_lengths=args.ablation_lengths)
     print((Path(args.out) / "table.md").read_text())
     print(f"wrote {args.out}/results.json, table.md, error_cdf.png and per-sequence CSVs "
           f"in {time.perf_counter() - t0:.0f} s")
@@ -261,13 +262,16 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--dataset", dest="root_dataset", help="a native dataset folder (e.g. made by `sg2loc import`); same as --root")
     s.add_argument("--scenes", nargs="*")
     s.add_argument("--lengths", type=int, nargs="+", default=[5, 10, 25])
-    s.add_argument("--ablation", action="store_true")
+    s.add_argument("--ablation", action="store_true", help="add the paper's Table 6 rows: semantic, +depth, +depth+RGB, +PnP")
+    s.add_argument("--ablation-lengths", type=int, nargs="+", help="run the ablation rows only at these lengths")
     s.add_argument("--max-sequences", type=int, help="cap per length (quick checks)")
     s.add_argument("--out", required=True)
     s.add_argument("--quiet", action="store_true")
     common(s)
     s.set_defaults(fn=cmd_eval)
 
+    from .cli_import import add_import_parser
+    add_import_parser(sub)
     s = sub.add_parser("serve", help="start the web explorer")
     s.add_argument("--host", default="127.0.0.1")
     s.add_argument("--port", type=int, default=8000)

@@ -72,19 +72,26 @@ def make_window(root: SampleRoot, pairing: Pairing, seq: str, start: int, length
 def run_benchmark(root: SampleRoot, cfg: LocalizerConfig, lengths: list[int], out_dir: Path,
                   scenes: list[str] | None = None, ablation: bool = False, preset_name: str = "paper",
                   encoder_cfg: SimulatedEncoderConfig | None = None, max_sequences: int | None = None,
-                  progress: Callable[[str], None] | None = None) -> dict:
+                  progress: Callable[[str], None] | None = None,
+                  ablation_lengths: list[int] | None = None) -> dict:
     """Run every variant x length x window; write results.json, CSVs, a table and a CDF plot."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    variants = ABLATIONS if ablation else {"full": {}}
+    # "semantic+depth+rgb" is the full run's filter pose before PnP: the refinement runs after
+    # the filter and draws no random numbers from it, so the same run gives both rows.
+    variants = {k: v for k, v in ABLATIONS.items() if k != "semantic+depth+rgb"} if ablation else {"full": {}}
+    if ablation and ablation_lengths:
+        lengths_for = {k: (lengths if k == "full" else [L for L in lengths if L in ablation_lengths]) for k in variants}
+    else:
+        lengths_for = {k: lengths for k in variants}
     results: dict = {"preset": preset_name, "lengths": {}, "ablation": {}}
     per_seq_rows: dict[str, list] = {}
     cdf: dict[str, tuple] = {}
     for vname, ov in variants.items():
         vcfg = with_overrides(cfg, ov)
-        per_len = {}
-        for L in lengths:
-            rows, pos, rot, secs, frames = [], [], [], 0.0, 0
+        per_len, per_len_coarse = {}, {}
+        for L in lengths_for[vname]:
+            rows, pos, rot, cpos, crot, secs, frames = [], [], [], [], [], 0.0, 0
             for pr in pairings(root, scenes):
                 scene = root.scene_graph(pr.map_scene)
                 enc = SimulatedEncoder(scene, tuple(vcfg.patch_grid), encoder_cfg)
@@ -114,18 +121,26 @@ def run_benchmark(root: SampleRoot, cfg: LocalizerConfig, lengths: list[int], ou
                         })
                         pos.append(pe)
                         rot.append(re)
+                        cpos.append(cpe)
+                        crot.append(cre)
                         secs += dt
                         frames += L
                         if progress:
                             progress(f"{vname} L={L} {pr.query_scene}/{seq}@{start}: {pe:.2f} m {re:.1f}° ({dt:.1f} s)")
             summary = summarize(pos, rot, secs / max(frames, 1))
             summary["mean_particles"] = float(np.mean([r["MeanParticles"] for r in rows])) if rows else float("nan")
+            summary["refined_fraction"] = float(np.mean([r["Refined"] for r in rows])) if rows else float("nan")
             per_len[str(L)] = summary
+            per_len_coarse[str(L)] = {**summarize(cpos, crot, secs / max(frames, 1)),
+                                      "mean_particles": summary["mean_particles"]}
             per_seq_rows[f"{vname}_L{L}"] = rows
             cdf[f"{vname} L={L}"] = (np.array(pos), np.array(rot))
         if vname == "full":
             results["lengths"] = per_len
         if ablation:
+            if vname == "full":
+                results["ablation"]["semantic+depth+rgb"] = {k: v for k, v in per_len_coarse.items()
+                                                             if k in map(str, lengths_for["semantic"])}
             results["ablation"][vname] = per_len
     (out_dir / "results.json").write_text(json.dumps(results, indent=2) + "\n")
     for key, rows in per_seq_rows.items():
@@ -136,7 +151,7 @@ def run_benchmark(root: SampleRoot, cfg: LocalizerConfig, lengths: list[int], ou
                 w.writerows(rows)
     table_rows = {f"SG2Loc ({preset_name})": results["lengths"]}
     if ablation:
-        table_rows = {name: per for name, per in results["ablation"].items()}
+        table_rows = {name: results["ablation"][name] for name in ABLATIONS if name in results["ablation"]}
     (out_dir / "table.md").write_text(markdown_table(table_rows, lengths))
     plot_cdfs(cdf, out_dir / "error_cdf.png")
     return results

@@ -75,7 +75,9 @@ class RayCaster:
             c = np.asarray(m.colors, dtype=np.float32) / 255.0
             if len(c) != len(V):
                 c = np.zeros((len(V), 3), np.float32)
-            colors.append(c[F])  # (F, 3 vertices, 3 channels)
+            fcol = c[F]  # (F, 3 vertices, 3 channels)
+            # Stored as (c0, c1 - c0, c2 - c0): the barycentric blend is then c0 + u d1 + v d2.
+            colors.append(np.stack([fcol[:, 0], fcol[:, 1] - fcol[:, 0], fcol[:, 2] - fcol[:, 0]], 1))
         self.n_meshes = len(meshes)
         self.face_offset = np.asarray(offsets, dtype=np.int64)
         self.face_colors = np.concatenate(colors, axis=0).astype(np.float32)  # (F_total, 3, 3)
@@ -132,9 +134,8 @@ class RayCaster:
 
     def _cast_chunk(self, T, bundle, out_mesh, out_range, out_rgb, out_normal):
         n = len(T)
-        R3 = T[:, :3, :3]
-        dirs = np.einsum("nij,rj->nri", R3, bundle.dirs_cam, optimize=False).reshape(-1, 3)
-        dirs = np.ascontiguousarray(dirs, dtype=np.float32)
+        # (R, 3) @ (n, 3, 3)^T as one batched float32 matmul (einsum here was 15x slower).
+        dirs = np.matmul(bundle.dirs_cam[None], np.swapaxes(T[:, :3, :3], 1, 2)).reshape(-1, 3)
         orig = np.ascontiguousarray(np.repeat(T[:, :3, 3], bundle.n_rays, axis=0), dtype=np.float32)
         res = self._scene.run(orig, dirs, output=1)
         geom = res["geomID"].reshape(n, -1)
@@ -146,8 +147,8 @@ class RayCaster:
             gface = np.where(hit, self.face_offset[np.maximum(geom, 0)] + prim, 0)
             u = res["u"].reshape(n, -1, 1).astype(np.float32)
             v = res["v"].reshape(n, -1, 1).astype(np.float32)
-            fc = self.face_colors[gface]  # (n, R, 3, 3)
-            c = (1.0 - u - v) * fc[:, :, 0] + u * fc[:, :, 1] + v * fc[:, :, 2]
+            fc = self.face_colors[gface]  # (n, R, 3, 3) rows: c0, c1 - c0, c2 - c0
+            c = fc[:, :, 0] + u * fc[:, :, 1] + v * fc[:, :, 2]
             out_rgb[:] = np.where(hit[..., None], c, 0.0)
         if out_normal is not None:
             ng = res["Ng"].reshape(n, -1, 3).astype(np.float32)

@@ -63,3 +63,25 @@ def test_bad_input_is_one_line(root, argv, msg, capsys):
         return
     assert rc == 2
     assert msg in err and err.count("\n") == 1 and "Traceback" not in err
+
+
+def test_eval_writes_schema(root, tmp_path, capsys):
+    out = tmp_path / "ev"
+    rc = main(["--root", str(root), "eval", "--lengths", "3", "--preset", "ci", "--ablation", "--quiet",
+               "--set", "refine.n_views=2", "--out", str(out)])
+    assert rc == 0
+    res = json.loads((out / "results.json").read_text())
+    assert res["preset"] == "ci"
+    per = res["lengths"]["3"]
+    assert per["sequences"] == 2  # 6 frames -> two non-overlapping windows of 3
+    assert set(per["recall"]) == {"0.25m,2deg", "0.25m", "2deg", "0.1m,5deg", "0.25m,10deg"}
+    for k in ("median_pos_m", "median_rot_deg", "sec_per_frame"):
+        assert isinstance(per[k], float)
+    assert list(res["ablation"]) == ["semantic", "semantic+depth", "semantic+depth+rgb", "full"] or \
+        set(res["ablation"]) == {"semantic", "semantic+depth", "semantic+depth+rgb", "full"}
+    assert res["ablation"]["full"]["3"] == per
+    table = (out / "table.md").read_text()
+    assert "semantic+depth" in table and "R@0.25m" in table
+    assert (out / "error_cdf.png").stat().st_size > 1000
+    rows = (out / "sequence_poses_and_errors_full_L3.csv").read_text().splitlines()
+    assert rows[0].startswith("ScanID,MapID,FrameID") and "MLEPose_15" in rows[0] and len(rows) == 3

@@ -1,0 +1,96 @@
+import numpy as np
+import pytest
+
+from sg2loc.config import ObservationConfig
+from sg2loc.encoders import (PrecomputedEncoder, SimulatedEncoder, SimulatedEncoderConfig,
+                             patch_majority, to_image_layout)
+from sg2loc.geometry import ray_bundle
+from sg2loc.observation import prepare_frame, score_poses
+
+from render_fixture import INTR, tiny_window
+
+
+def test_rot90_layout_round_trip_3rscan_convention():
+    """Regression for reference bug 9.1 (3RScan fixture convention, spec §2/§10): features are
+    stored row-major over the image rotated 90° clockwise (16 rows x 9 cols); converting them
+    must give the raw landscape layout (9 rows x 16 cols) for *every* array, labels and
+    similarities alike."""
+    img = np.arange(144).reshape(9, 16)          # patch ids in image layout
+    rotated = np.rot90(img, k=-1)                # 90° clockwise: 16 rows x 9 cols
+    assert rotated.shape == (16, 9) and rotated[0, 0] == img[8, 0]
+    feats = np.eye(144, dtype=np.float32)[rotated.ravel()]  # feature row i identifies its patch
+    back = to_image_layout(feats, (16, 9), "rot90cw")
+    assert np.array_equal(back.argmax(1), img.ravel())
+    assert np.array_equal(to_image_layout(feats, (16, 9), "image"), feats)
+    with pytest.raises(ValueError):
+        to_image_layout(feats, (16, 9), "sideways")
+
+
+def test_rotated_features_score_like_image_layout(tiny_scene):
+    """The semantic score at GT is identical whether features arrive rotated or not."""
+    win = tiny_window(tiny_scene, 2)
+    f = win.frames[1]
+    sim = SimulatedEncoder(tiny_scene, (16, 9), SimulatedEncoderConfig(accuracy=1.0, noise=0.0)).encode(f, "k")
+    rot = np.rot90(sim.embeddings.reshape(9, 16, -1), k=-1).reshape(144, -1)
+    pre = PrecomputedEncoder({"k": rot}, (16, 9), layout="rot90cw").encode(f, "k")
+    b = ray_bundle(INTR, 10, (16, 9))
+    cfg = ObservationConfig(lambda_depth=0, lambda_rgb=0)
+    gt = win.gt(1)[None]
+    scores = []
+    for e in (sim, pre):
+        obs = prepare_frame(e, tiny_scene.embeddings, b, f.rgb, None, None, cfg)
+        scores.append(score_poses(tiny_scene.caster, gt, obs, cfg, len(tiny_scene.objects))[0].semantic[0])
+    assert scores[0] == pytest.approx(scores[1], abs=1e-6)
+    assert scores[0] > 1.5  # a perfect encoder at the GT pose nearly reaches the maximum 2
+    # A feature grid taken in the wrong layout scores much worse (what bug 9.1 did on ScanNet).
+    wrong = PrecomputedEncoder({"k": rot}, (16, 9), layout="image").encode(f, "k")
+    obs = prepare_frame(wrong, tiny_scene.embeddings, b, f.rgb, None, None, cfg)
+    bad = score_poses(tiny_scene.caster, gt, obs, cfg, len(tiny_scene.objects))[0].semantic[0]
+    assert bad < scores[0] - 0.3
+
+
+def test_patch_majority():
+    lab = np.zeros((4, 8), np.int32)
+    lab[:, :4] = 7
+    lab[:3, 4:] = 9
+    ids, share = patch_majority(lab, (2, 1))
+    assert ids.tolist() == [7, 9] and share.tolist() == [1.0, 0.75]
+
+
+def test_simulated_encoder_accuracy_confusion_and_determinism(tiny_scene):
+    win = tiny_window(tiny_scene, 2)
+    f = win.frames[0]
+    enc = SimulatedEncoder(tiny_scene, (16, 9), SimulatedEncoderConfig(accuracy=0.6, seed=3))
+    a, b = enc.encode(f, "x"), enc.encode(f, "x")
+    assert np.array_equal(a.embeddings, b.embeddings)  # reproducible per frame key
+    c = enc.encode(f, "y")
+    assert not np.array_equal(a.embeddings, c.embeddings)
+    # Over many frames the top-1 object is the true one ~accuracy of the time.
+    idx = tiny_scene.index_of_id
+    hits = total = 0
+    for key in range(60):
+        e = enc.encode(f, f"k{key}")
+        pred = (e.embeddings @ tiny_scene.embeddings.T).argmax(1)
+        for p in np.flatnonzero(e.valid):
+            total += 1
+            hits += pred[p] == idx[int(e.true_ids[p])]
+    assert 0.5 < hits / total < 0.72
+    # Patches without a map object get no embedding.
+    lab = np.zeros_like(f.labels)
+    from dataclasses import replace
+    empty = enc.encode(replace(f, labels=lab), "z")
+    assert not empty.valid.any()
+
+
+def test_same_class_confusion(tiny_scene):
+    """Wrong patches prefer objects of the same class (the 4 walls here)."""
+    win = tiny_window(tiny_scene, 1)
+    f = win.frames[0]
+    enc = SimulatedEncoder(tiny_scene, (16, 9), SimulatedEncoderConfig(accuracy=0.0, same_class_share=1.0, noise=0.0))
+    e = enc.encode(f, "w")
+    labels = np.array(tiny_scene.labels())
+    pred = (e.embeddings @ tiny_scene.embeddings.T).argmax(1)
+    walls = [p for p in np.flatnonzero(e.valid) if labels[tiny_scene.index_of_id[int(e.true_ids[p])]] == "wall"]
+    assert walls
+    for p in walls:
+        assert labels[pred[p]] == "wall" and tiny_scene.instance_ids[pred[p]] != e.true_ids[p]
