@@ -191,9 +191,11 @@ def _reference() -> LocalizerConfig:
 
 
 def _teaching() -> LocalizerConfig:
+    # One ray per patch centre, one camera height, <= 1000 particles: steps are interactive.
     return LocalizerConfig(
         init=InitConfig(cell_size=0.4, heights=(1.6,), samples_per_cell=3),
-        observation=ObservationConfig(ssim_gray=True),
+        observation=ObservationConfig(ssim_gray=True, ssim_window=3),
+        patch_centre_rays=True,
         resample=ResampleConfig(min_particles=200, max_particles=1000),
         rounds=RoundConfig(strides=(20, 12), box_sizes=(1.2,), yaw_sigmas=(0.2,)),
         refine=RefineConfig(frames="last", n_views=3),

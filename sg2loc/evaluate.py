@@ -119,6 +119,9 @@ def run_benchmark(root: SampleRoot, cfg: LocalizerConfig, lengths: list[int], ou
                             "Seconds": dt, "MeanParticles": float(np.mean(st.round_particles)),
                             **{f"MLEPose_{i}": float(v) for i, v in enumerate(np.asarray(done.mle_pose).ravel())},
                         })
+                        with open(out_dir / "progress.jsonl", "a") as fh:  # survives an interrupted run
+                            fh.write(json.dumps({"variant": vname, **{k: v for k, v in rows[-1].items()
+                                                                      if not k.startswith("MLEPose")}}) + "\n")
                         pos.append(pe)
                         rot.append(re)
                         cpos.append(cpe)
