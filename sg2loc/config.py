@@ -30,6 +30,10 @@ class InitConfig:
     Not specified by the paper."""
     clearance: float = 0.1
     """Margin (m) around object boxes for ``drop_inside_objects``. Not specified by the paper."""
+    drop_outside_floor: bool = True
+    """Drop samples with no map geometry straight below them (outside the room: the bounding
+    box of a rotated or non-convex room covers more than its floor; reference bug 9.10).
+    Not specified by the paper."""
 
 
 @dataclass(frozen=True)
@@ -183,7 +187,8 @@ def _paper() -> LocalizerConfig:
 
 def _reference() -> LocalizerConfig:
     return LocalizerConfig(
-        init=InitConfig(cell_size=0.1, samples_per_cell=4, drop_inside_objects=False),
+        init=InitConfig(cell_size=0.1, samples_per_cell=4, drop_inside_objects=False,
+                        drop_outside_floor=False),
         observation=ObservationConfig(sigma=0.6, s_max=6.0, depth_mode="reference", rgb_scale=2.0),
         resample=ResampleConfig(inject_count=2000, inject_every=5),
         rounds=RoundConfig(strides=(20, 12, 20), reinit_modes=8),

@@ -83,6 +83,12 @@ def inside_objects(scene: SceneGraph, xyz: np.ndarray, clearance: float) -> np.n
     return out
 
 
+def above_geometry(scene: SceneGraph, xyz: np.ndarray) -> np.ndarray:
+    """(N,) bool: a ray cast straight down from the position hits the map (inside the room)."""
+    down = np.repeat(np.array([[0.0, 0.0, -1.0]], np.float32), len(xyz), axis=0)
+    return scene.caster.any_hit(xyz, down)
+
+
 def init_uniform(scene: SceneGraph, cfg: InitConfig, rng: np.random.Generator) -> ParticleSet:
     """Paper Sec. 3.1: cells of ``cell_size`` over the floor region, at each camera height,
     ``samples_per_cell`` poses uniform in the cell, yaw uniform in [-pi, pi)."""
@@ -101,6 +107,9 @@ def init_uniform(scene: SceneGraph, cfg: InitConfig, rng: np.random.Generator) -
     yaw = rng.uniform(-np.pi, np.pi, n)
     if cfg.drop_inside_objects:
         keep = ~inside_objects(scene, xyz, cfg.clearance)
+        xyz, yaw = xyz[keep], yaw[keep]
+    if cfg.drop_outside_floor and len(yaw):
+        keep = above_geometry(scene, xyz)
         xyz, yaw = xyz[keep], yaw[keep]
     if len(yaw) == 0:
         raise ValueError(f"scene {scene.name!r}: no free space for initial particles")

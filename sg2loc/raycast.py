@@ -122,6 +122,12 @@ class RayCaster:
         self._cast_chunk(T, bundle, out.mesh_index, out.range, out.rgb, out.normal)
         return out
 
+    def any_hit(self, origins: np.ndarray, directions: np.ndarray) -> np.ndarray:
+        """(N,) bool: does the ray from each origin (N, 3) along each direction (N, 3) hit?"""
+        prim = self._scene.run(np.ascontiguousarray(origins, np.float32),
+                               np.ascontiguousarray(directions, np.float32))
+        return np.asarray(prim) >= 0
+
     def map_chunks(self, fn, n: int, chunk: int) -> None:
         """Run ``fn(start, stop)`` over [0, n) in chunks, on the caster's worker threads."""
         spans = [(i, min(i + chunk, n)) for i in range(0, n, chunk)]

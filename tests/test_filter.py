@@ -100,3 +100,14 @@ def test_top_modes():
     modes = top_modes(ParticleSet(xyz, np.zeros(4), w), 8, 0.75, 0.785)
     assert [i for i, _ in modes] == [0, 2]
     assert [round(m, 6) for _, m in modes] == [0.7, 0.3]
+
+
+def test_init_drops_samples_outside_the_room(tiny_scene):
+    """A rotated/larger bounding box than the floor must not put particles outside the room."""
+    import dataclasses
+    wide = dataclasses.replace(tiny_scene, bounds_min=np.array([-2.0, -2.0, 0.0]), bounds_max=np.array([6.0, 5.0, 2.6]))
+    ps = init_uniform(wide, InitConfig(), np.random.default_rng(0))
+    x, y = ps.xyz[:, 0], ps.xyz[:, 1]
+    assert x.min() > -0.05 and x.max() < 4.05 and y.min() > -0.05 and y.max() < 3.05  # walls are 2 cm thick
+    kept = init_uniform(wide, InitConfig(drop_outside_floor=False), np.random.default_rng(0))
+    assert len(kept) > 3 * len(ps)
