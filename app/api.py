@@ -1,0 +1,350 @@
+"""REST API of the explorer (pydantic models; OpenAPI at /docs).
+
+Every error answers ``{"detail": "<one line>"}`` with a 4xx status (404 unknown scene/session/
+snapshot, 400/422 bad input, 409 a step failed, 429 session cap); the server keeps serving.
+Viewer sessions (one per browser client) are listed here too, under the id the viewer shows.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Literal, Union
+
+import cv2
+import numpy as np
+from fastapi import APIRouter, Path, Query, Request
+from fastapi.responses import Response
+from pydantic import BaseModel, ConfigDict, Field
+
+from sg2loc.config import field_docs
+from sg2loc.visualize import depth_image, label_image
+
+from .session import SessionError, SessionSpec, flatten_config, snapshot_summary
+from .thumbnails import png_bytes
+
+IMAGE_KINDS = ("query", "depth", "predicted_labels", "rendered_labels_mle", "rendered_labels_gt")
+STEP_TIMEOUT_S = 600.0
+
+OverrideValue = Union[bool, int, float, str, list[Union[int, float]], None]
+
+
+# ---- models ------------------------------------------------------------------------------
+class SequenceInfo(BaseModel):
+    name: str
+    frames: int
+
+
+class SceneSummary(BaseModel):
+    name: str
+    rescan_of: str | None = None
+    map_scene: str = Field(description="the map this scene's queries are localised against")
+    objects: int
+    sequences: list[SequenceInfo]
+    thumbnail: str = Field(description="URL of a PNG overview of the scene's own map")
+
+
+class ObjectInfo(BaseModel):
+    instance_id: int
+    label: str
+    semantic_class: int
+
+
+class SceneDetail(SceneSummary):
+    floor_z: float
+    bounds_min: list[float]
+    bounds_max: list[float]
+    edges: int
+    object_list: list[ObjectInfo]
+
+
+class EncoderSettings(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    accuracy: float | None = Field(None, ge=0, le=1, description="P(a patch points to its true object)")
+    same_class_share: float | None = Field(None, ge=0, le=1, description="share of wrong patches on the same class")
+    noise: float | None = Field(None, ge=0, le=5, description="embedding noise std. dev.")
+
+    def given(self) -> dict:
+        return {k: v for k, v in self.model_dump().items() if v is not None}
+
+
+class CreateSession(BaseModel):
+    model_config = ConfigDict(extra="forbid", json_schema_extra={
+        "examples": [{"scene": "studio_rescan", "sequence": None, "start": 0, "length": 8, "preset": "teaching",
+                      "overrides": {"observation.sigma": 0.3}}]})
+    scene: str = Field(min_length=1, max_length=200)
+    sequence: str | None = Field(None, max_length=200)
+    start: int | None = Field(None, ge=0, le=1_000_000)
+    length: int | None = Field(None, ge=1, le=100_000)
+    preset: str | None = Field(None, max_length=40, description="paper | reference | teaching (default) | ci")
+    overrides: dict[str, OverrideValue] | None = Field(
+        None, description='dotted config keys, e.g. {"observation.sigma": 0.3, "rounds.strides": "20,8"}')
+    seed: int | None = Field(None, ge=0, lt=2 ** 32)
+    encoder: EncoderSettings | None = None
+
+
+class SessionCreated(BaseModel):
+    id: str
+
+
+class StepRequest(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    unit: Literal["phase", "frame", "round", "all"] = "phase"
+
+
+class ResetRequest(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    seed: int | None = Field(None, ge=0, lt=2 ** 32, description="a new seed (default: keep)")
+
+
+class PlayRequest(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    playing: bool = True
+    speed: float | None = Field(None, gt=0, le=60, description="steps per second")
+
+
+class ConfigureRequest(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    preset: str | None = Field(None, max_length=40, description="replaces all overrides with this preset")
+    overrides: dict[str, OverrideValue] | None = None
+    encoder: EncoderSettings | None = None
+
+
+class SessionState(BaseModel):
+    id: str
+    kind: Literal["viewer", "api"]
+    scene: str
+    map_scene: str
+    sequence: str
+    start: int
+    length: int
+    preset: str
+    seed: int
+    snapshots: int = Field(description="snapshots recorded; the latest is snapshots - 1")
+    playing: bool
+    busy: bool
+    next_phase: str
+    done: bool
+    last_error: str | None = None
+    step: int | None = None
+    round: int | None = None
+    n_rounds: int | None = None
+    frame: int | None = None
+    phase: str | None = None
+    stride: int | None = None
+    n_particles: int | None = None
+    ess: float | None = None
+    entropy: float | None = None
+    mle_pose: list[list[float]] | None = Field(None, description="world_from_cam (4x4) of the MLE")
+    gt_pose: list[list[float]] | None = Field(None, description="world_from_cam (4x4), map frame")
+    pos_error: float | None = Field(None, description="m")
+    rot_error: float | None = Field(None, description="degrees")
+    kld_bins: int | None = None
+    timings: dict[str, float] = Field(default_factory=dict, description="seconds per stage")
+
+
+class Particles(BaseModel):
+    shown: int
+    total: int
+    xyz: list[list[float]]
+    yaw: list[float]
+    weight: list[float]
+
+
+class SnapshotOut(BaseModel):
+    index: int = Field(description="position in the session's history (0 = the init snapshot)")
+    step: int
+    round: int
+    n_rounds: int
+    frame: int
+    phase: str
+    stride: int
+    n_particles: int
+    ess: float
+    entropy: float
+    mle_pose: list[list[float]] | None
+    gt_pose: list[list[float]] | None
+    pos_error: float | None
+    rot_error: float | None
+    kld_bins: int | None
+    timings: dict[str, float]
+    box: dict | None = Field(None, description="search cube {centre, edge} on reinit")
+    predicted_labels: list[list[int]] | None
+    rendered_labels_mle: list[list[int]] | None
+    rendered_labels_gt: list[list[int]] | None
+    particles: Particles
+
+
+class ConfigOut(BaseModel):
+    preset: str
+    overrides: dict[str, Any]
+    config: dict[str, Any]
+    encoder: dict[str, float]
+    log: list[dict]
+
+
+class Deleted(BaseModel):
+    id: str
+    deleted: bool = True
+
+
+# ---- routes ------------------------------------------------------------------------------
+def build_router(explorer) -> APIRouter:
+    r = APIRouter(prefix="/api")
+
+    def scene_summary(name: str) -> dict:
+        root = explorer.root
+        if name not in root.scenes:
+            raise SessionError(f"unknown scene {name!r} (available: {', '.join(root.scenes) or 'none'})", 404)
+        info = root.scenes[name]
+        m = explorer.map_scene(name)
+        g = root.scene_graph(m)
+        return {"name": name, "rescan_of": info.rescan_of, "map_scene": m, "objects": len(g.objects),
+                "sequences": [{"name": s, "frames": len(root.sequence(name, s))} for s in info.sequences],
+                "thumbnail": f"/api/scenes/{name}/thumbnail.png"}
+
+    @r.get("/scenes", response_model=list[SceneSummary], summary="The sample scenes")
+    def list_scenes():
+        return [scene_summary(n) for n in explorer.root.scenes]
+
+    @r.get("/scenes/{name}", response_model=SceneDetail, summary="One scene with its map's objects")
+    def get_scene(name: str = Path(max_length=200)):
+        d = scene_summary(name)
+        g = explorer.root.scene_graph(d["map_scene"])
+        d.update(floor_z=float(g.floor_z), bounds_min=[float(x) for x in g.bounds_min],
+                 bounds_max=[float(x) for x in g.bounds_max], edges=len(g.edges),
+                 object_list=[{"instance_id": int(o.instance_id), "label": o.label,
+                               "semantic_class": int(o.semantic_class)} for o in g.objects])
+        return d
+
+    @r.get("/scenes/{name}/thumbnail.png", response_class=Response, summary="PNG overview of the scene's map",
+           responses={200: {"content": {"image/png": {}}}})
+    def scene_thumbnail(name: str = Path(max_length=200)):
+        scene_summary(name)
+        return Response(explorer.thumbnail_png(name), media_type="image/png",
+                        headers={"Cache-Control": "max-age=3600"})
+
+    @r.get("/sessions", response_model=list[SessionState], summary="All sessions (viewer and API)")
+    def list_sessions():
+        return [s.describe() for s in explorer.sessions.list()]
+
+    @r.post("/sessions", response_model=SessionCreated, status_code=201,
+            summary="Open a session (runs its init phase)")
+    def create_session(body: CreateSession):
+        spec = SessionSpec(scene=body.scene, sequence=body.sequence, start=body.start or 0, length=body.length,
+                           preset=body.preset or explorer.default_preset, overrides=dict(body.overrides or {}),
+                           seed=body.seed, encoder=body.encoder.given() if body.encoder else {})
+        s = explorer.sessions.create(spec, kind="api")
+        return {"id": s.id}
+
+    @r.post("/sessions/{sid}/step", response_model=SessionState,
+            summary="Advance: one phase, to the next frame, to the end of the round, or to the end")
+    def step(sid: str, body: StepRequest | None = None):
+        s = explorer.sessions.get(sid)
+        fut = s.step((body or StepRequest()).unit)
+        try:
+            fut.result(timeout=STEP_TIMEOUT_S)
+        except TimeoutError:
+            raise SessionError(f"step did not finish in {STEP_TIMEOUT_S:.0f} s; it goes on in the background", 504)
+        return s.describe()
+
+    @r.post("/sessions/{sid}/reset", response_model=SessionState,
+            summary="Start over (same scene, window and parameters; optionally a new seed)")
+    def reset(sid: str, body: ResetRequest | None = None):
+        s = explorer.sessions.get(sid)
+        s.reset(seed=(body or ResetRequest()).seed).result(timeout=STEP_TIMEOUT_S)
+        return s.describe()
+
+    @r.post("/sessions/{sid}/play", response_model=SessionState, summary="Play (or pause) at a speed")
+    def play(sid: str, body: PlayRequest):
+        s = explorer.sessions.get(sid)
+        (s.play(body.speed) if body.playing else s.pause()).result(timeout=60)
+        return s.describe()
+
+    @r.get("/sessions/{sid}/state", response_model=SessionState, summary="Where the filter stands")
+    def state(sid: str):
+        return explorer.sessions.get(sid).describe()
+
+    @r.get("/sessions/{sid}/config", response_model=ConfigOut, summary="Current parameters and the change log")
+    def get_config(sid: str):
+        return config_out(explorer.sessions.get(sid))
+
+    @r.post("/sessions/{sid}/config", response_model=ConfigOut,
+            summary="Change parameters; they apply from the next step and are logged")
+    def set_config(sid: str, body: ConfigureRequest):
+        s = explorer.sessions.get(sid)
+        s.configure(preset=body.preset, overrides=dict(body.overrides or {}),
+                    encoder=body.encoder.given() if body.encoder else None, source="api").result(timeout=60)
+        return config_out(s)
+
+    @r.get("/sessions/{sid}/snapshots/{k}", response_model=SnapshotOut, summary="Snapshot k (0 = init)")
+    def snapshot(sid: str, k: int = Path(ge=-1_000_000, le=1_000_000),
+                 particles: int = Query(100, ge=0, le=20000, description="particles to include, heaviest first")):
+        s = explorer.sessions.get(sid)
+        snap = s.snapshot(k)
+        index = k if k >= 0 else s.n_snapshots + k
+        return snapshot_out(snap, index, particles)
+
+    @r.get("/sessions/{sid}/images/{kind}.png", response_class=Response,
+           responses={200: {"content": {"image/png": {}}}},
+           summary="query | depth | predicted_labels | rendered_labels_mle | rendered_labels_gt")
+    def image(sid: str, kind: str = Path(max_length=40), k: int | None = Query(None, description="snapshot (default latest)")):
+        s = explorer.sessions.get(sid)
+        if kind not in IMAGE_KINDS:
+            raise SessionError(f"unknown image {kind!r} (choose from {', '.join(IMAGE_KINDS)})", 404)
+        snap = s.snapshot(-1 if k is None else k)
+        return Response(png_bytes(session_image(s, snap, kind)), media_type="image/png")
+
+    @r.delete("/sessions/{sid}", response_model=Deleted, summary="Close a session")
+    def delete(sid: str):
+        explorer.close_session(sid)
+        return {"id": sid, "deleted": True}
+
+    @r.get("/config/fields", summary="Documentation of every config field (dotted keys)")
+    def config_fields() -> dict[str, str]:
+        return field_docs()
+
+    @r.get("/health", summary="Liveness")
+    def health(request: Request) -> dict:
+        return {"ok": True, "sessions": len(explorer.sessions), "max_sessions": explorer.sessions.max_sessions}
+
+    return r
+
+
+def config_out(s) -> dict:
+    return {"preset": s.spec.preset, "overrides": s.overrides(), "config": flatten_config(s.config),
+            "encoder": {k: float(getattr(s.encoder_config, k)) for k in ("accuracy", "same_class_share", "noise")},
+            "log": [{k: v for k, v in e.items()} for e in s.log[-200:]]}
+
+
+def _ids(a) -> list | None:
+    return None if a is None else np.asarray(a).astype(int).tolist()
+
+
+def snapshot_out(snap, index: int, n_particles: int) -> dict:
+    d = snapshot_summary(snap)
+    m = min(n_particles, len(snap.xyz))
+    d.update(index=index, box=None if snap.box is None else {
+        "centre": [float(x) for x in snap.box[0]], "edge": float(snap.box[1])},
+        predicted_labels=_ids(snap.predicted_labels), rendered_labels_mle=_ids(snap.rendered_labels_mle),
+        rendered_labels_gt=_ids(snap.rendered_labels_gt),
+        particles={"shown": m, "total": int(snap.n_particles),
+                   "xyz": np.asarray(snap.xyz[:m], float).round(4).tolist(),
+                   "yaw": np.asarray(snap.yaw[:m], float).round(5).tolist(),
+                   "weight": [float(w) for w in snap.weight[:m]]})
+    return d
+
+
+def session_image(s, snap, kind: str) -> np.ndarray:
+    """(H, W, 3) uint8 RGB image of one kind for a snapshot of a session."""
+    f = s.window.frames[int(snap.frame)]
+    if kind == "query":
+        return np.asarray(f.rgb)
+    if kind == "depth":
+        d = f.depth if f.depth is not None else np.zeros(f.rgb.shape[:2], np.float32)
+        return depth_image(d)
+    ids = {"predicted_labels": snap.predicted_labels, "rendered_labels_mle": snap.rendered_labels_mle,
+           "rendered_labels_gt": snap.rendered_labels_gt}[kind]
+    if ids is None:
+        raise SessionError(f"snapshot {snap.step} has no {kind.replace('_', ' ')}", 404)
+    img = label_image(ids)
+    scale = max(1, 320 // max(img.shape[1], 1))
+    return cv2.resize(img, (img.shape[1] * scale, img.shape[0] * scale), interpolation=cv2.INTER_NEAREST)

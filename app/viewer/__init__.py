@@ -1,0 +1,285 @@
+"""The explorer's viser viewer: one :class:`Viewer` per browser client, bound to one session.
+
+A viewer builds its scene nodes and GUI once (on ``target``: a viser ``ClientHandle``, or the
+``ViserServer`` itself in tests) and then only updates handles in place: after every step the
+session's worker thread calls :meth:`Viewer.on_snapshot`, which prepares the new values outside
+any lock and assigns them inside one short ``atomic()`` block (one websocket message window).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+
+import viser
+
+from ..session import Session
+from .cameras import CamerasView
+from .controls import Controls
+from .images import ImagesView
+from .particles import SCALES, ParticlesView
+from .plots import PlotsView
+from .scene import COLOR_MODES, WALL_MODES, MapView
+
+log = logging.getLogger("sg2loc.app")
+
+PHASE_TEXT = {
+    "init": "init: particles spread uniformly over the floor",
+    "reinit": "reinit: particles re-drawn in a cube around the last round's MLE",
+    "predict": "predict: particles moved by the odometry plus noise",
+    "update": "update: particles weighted by how well their rendered view matches the query",
+    "resample": "resample: particles redrawn by weight (KLD sets the count)",
+    "refine": "refine: PnP on rendered views refines the final pose",
+    "done": "done",
+}
+
+
+def format_timings(t: dict) -> str:
+    if not t:
+        return ""
+    total = t.get("total", 0.0)
+    parts = [f"{k} {v * 1e3:.0f}" for k, v in t.items() if k != "total" and v * 1e3 >= 0.5]
+    return f"{total * 1e3:.0f} ms" + (f" ({', '.join(parts)})" if parts else "")
+
+
+def status_text(session: Session, snap, draw_ms: float | None = None) -> str:
+    """One status line (markdown): round, frame, phase, counts, errors, timings."""
+    if snap is None:
+        return "no step yet"
+    L = len(session.window)
+    err = "" if snap.pos_error is None else f" · error **{snap.pos_error:.2f} m / {snap.rot_error:.1f}°**"
+    nxt = session.state.next_phase
+    t = format_timings(snap.timings)
+    draw = "" if draw_ms is None else f" · draw {draw_ms:.0f} ms"
+    return (f"round **{snap.round + 1}/{snap.n_rounds}** · frame **{snap.frame + 1}/{L}** · "
+            f"phase **{snap.phase}** (next: {nxt}) · stride {snap.stride}  \n"
+            f"N **{snap.n_particles}** · ESS {snap.ess:.1f} · entropy {snap.entropy:.2f}{err}  \n"
+            f"<small>step {snap.step}: filter {t}{draw}</small>  \n"
+            f"<small>{PHASE_TEXT.get(snap.phase, '')}</small>")
+
+
+def history_text(entries: list[dict], n: int = 8) -> str:
+    lines = []
+    for e in entries[-n:][::-1]:
+        ev = e.get("event")
+        if ev == "config":
+            ch = {**e.get("changes", {}), **{f"encoder.{k}": v for k, v in e.get("encoder", {}).items()}}
+            desc = ", ".join(f"{k} {_short(a)} → {_short(b)}" for k, (a, b) in list(ch.items())[:4])
+            if len(ch) > 4:
+                desc += f" (+{len(ch) - 4} more)"
+            if not ch:
+                desc = f"preset {e.get('preset')}"
+            lines.append(f"- step {e['step']}: {desc} <small>({e.get('source', '')})</small>")
+        elif ev == "open":
+            lines.append(f"- opened {e['scene']}/{e['sequence']} frames {e['start']}+{e['length']}")
+        elif ev == "reset":
+            lines.append(f"- reset (seed {e.get('seed')})")
+        elif ev == "error":
+            lines.append(f"- step {e['step']}: **error** {e.get('message', '')}")
+        elif ev in ("play", "pause"):
+            continue
+        else:
+            lines.append(f"- step {e['step']}: {ev}")
+    return "\n".join(lines) if lines else "<small>parameter changes apply from the next step and are listed here</small>"
+
+
+def _short(v) -> str:
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    if isinstance(v, list):
+        return ",".join(_short(x) for x in v)
+    return str(v)
+
+
+class Viewer:
+    """All panels of one browser client, bound to one session (a session listener)."""
+
+    def __init__(self, target, session: Session, client: viser.ClientHandle | None = None,
+                 scenes: list[str] | None = None, set_camera: bool = True):
+        self.target = target
+        self.client = client
+        self.session = session
+        self.notices: list[tuple[str, str]] = []
+        self.closed = False
+        self.last_draw_ms: float | None = None
+        self.renders = 0
+        self.pov: str | None = None  #: "mle" / "gt" while looking through that camera
+        g = target.gui
+        scenes = scenes or list(session.root.scenes)
+
+        self.map = MapView(target)
+        self.map.load(session.graph)
+        self.cameras = CamerasView(target, session.window.intrinsics)
+
+        self.header = g.add_markdown(self._header())
+        self.status = g.add_markdown("starting…")
+        self.particles = ParticlesView(target)
+        self.controls = Controls(self, scenes)
+        self.controls.build_run()
+        with g.add_folder("Plots", expand_by_default=True):
+            self.plots = PlotsView(target)
+        self.controls.build_query()
+        self.controls.build_params()
+        with g.add_folder("View", expand_by_default=False):
+            self.color_mode = g.add_dropdown("map colours", options=COLOR_MODES, initial_value="instance")
+            self.show_graph = g.add_checkbox("scene graph", initial_value=True,
+                                             hint="Objects as labelled spheres, relations as lines")
+            self.walls = g.add_dropdown("walls", options=WALL_MODES, initial_value="translucent")
+            self.show_ceiling = g.add_checkbox("ceiling", initial_value=False)
+            self.weight_scale = g.add_dropdown("weight colour scale", options=SCALES, initial_value="log")
+            self.show_ticks = g.add_checkbox("heading ticks (top particles)", initial_value=True)
+            self.point_size = g.add_slider("particle size", 0.01, 0.2, 0.01, 0.06)
+            self.btn_view_mle = g.add_button("View from MLE camera", icon=viser.Icon.CAMERA)
+            self.btn_view_gt = g.add_button("View from GT camera", icon=viser.Icon.CAMERA)
+            self.btn_view_home = g.add_button("Overview", icon=viser.Icon.HOME)
+        with g.add_folder("History", expand_by_default=True):
+            self.history = g.add_markdown(history_text([]))
+
+        self.color_mode.on_update(lambda ev: self.map.set_color_mode(self.color_mode.value))
+        self.show_graph.on_update(lambda ev: self.map.set_graph_visible(self.show_graph.value))
+        self.walls.on_update(lambda ev: self.map.set_structure(walls=self.walls.value))
+        self.show_ceiling.on_update(lambda ev: self.map.set_structure(ceiling=self.show_ceiling.value))
+        self.weight_scale.on_update(lambda ev: self.particles.set_scale(self.weight_scale.value))
+        self.show_ticks.on_update(lambda ev: self.particles.set_ticks(self.show_ticks.value))
+        self.point_size.on_update(lambda ev: self.particles.set_point_size(self.point_size.value))
+        self.btn_view_mle.on_click(lambda ev: self._view_from(ev, "mle"))
+        self.btn_view_gt.on_click(lambda ev: self._view_from(ev, "gt"))
+        self.btn_view_home.on_click(lambda ev: self._overview(ev))
+
+        self.image_panel = g.add_panel()
+        with self.image_panel.add_tab("Query and patch labels", viser.Icon.PHOTO):
+            self.images = ImagesView(target, self._names())
+        self.image_panel.dock_left()
+        self.image_panel.set_width(320)
+
+        if set_camera:
+            self.home_camera(client)
+        session.add_listener(self)
+        snap = session.latest()
+        if snap is not None:
+            self.render(snap)
+
+    # ---- helpers -------------------------------------------------------------------------
+    def _header(self) -> str:
+        s = self.session
+        return (f"**SG2Loc explorer** · session `{s.id}`  \n"
+                f"<small>{s.spec.scene} queries on the {s.pairing.map_scene} map · "
+                f"API: /api/sessions/{s.id}/state</small>")
+
+    def _names(self) -> dict[int, str]:
+        return {int(o.instance_id): o.label for o in self.session.graph.objects}
+
+    def notify(self, title: str, body: str, error: bool = False) -> None:
+        self.notices.append((title, body))
+        del self.notices[:-50]
+        if self.client is not None and not self.closed:
+            try:
+                self.client.add_notification(title, body, auto_close_seconds=6.0 if error else 3.0,
+                                             color="red" if error else "blue")
+            except Exception:  # the client may be gone
+                log.debug("notification failed", exc_info=True)
+
+    def home_camera(self, client) -> None:
+        pos, target = self.map.home_view()
+        if client is None:
+            srv = self.target if isinstance(self.target, viser.ViserServer) else None
+            if srv is not None:
+                srv.initial_camera.position = tuple(pos)
+                srv.initial_camera.look_at = tuple(target)
+            return
+        with client.atomic():
+            client.camera.position = pos
+            client.camera.look_at = target
+            client.camera.up_direction = (0.0, 0.0, 1.0)
+
+    def _view_from(self, ev, which: str) -> None:
+        """Look through the MLE or GT camera. The frustums (whose images would fill the view),
+        the particles (which sit at the camera) and the scene graph are hidden meanwhile;
+        "Overview" brings them back."""
+        client = ev.client or self.client
+        if not self.cameras.view_from(client, which):
+            self.notify("No camera yet", f"there is no {which.upper()} pose to look from yet")
+            return
+        self.pov = which
+        with self.target.atomic():
+            self._hide_for_pov()
+        self.notify(f"Viewing from the {which.upper()} camera",
+                    "frustums and particles are hidden; press Overview to return")
+
+    def _hide_for_pov(self) -> None:
+        if self.pov is None:
+            return
+        self.cameras.mle_frustum.visible = False  # both: they nearly coincide when converged
+        self.cameras.gt_frustum.visible = False
+        self.particles.cloud.visible = False
+        self.particles.ticks.visible = False
+        m = self.map
+        for h in [*m.nodes, *m.labels] + ([m.edges] if m.edges is not None else []):
+            h.visible = False
+
+    def _overview(self, ev) -> None:
+        self.pov = None
+        self.map.refresh()
+        self.home_camera(ev.client or self.client)
+        snap = self.session.latest()
+        if snap is not None:
+            self.render(snap)
+
+    # ---- session listener (worker thread) ------------------------------------------------
+    def render(self, snap) -> None:
+        if self.closed:
+            return
+        t0 = time.perf_counter()
+        s = self.session
+        try:
+            tilt = s.window.tilt(int(snap.frame))
+        except Exception:
+            tilt = None
+        pp = self.particles.prepare(snap, tilt)
+        cp = self.cameras.prepare(s, snap)
+        ip = self.images.prepare(s, snap)
+        plp = self.plots.prepare(s.snapshots())
+        status = status_text(s, snap, self.last_draw_ms)
+        with self.target.atomic():
+            self.particles.apply(pp)
+            self.cameras.apply(cp)
+            self.images.apply(ip)
+            self.plots.apply(plp)
+            self.status.content = status
+            self._hide_for_pov()
+        self.last_draw_ms = (time.perf_counter() - t0) * 1e3
+        self.renders += 1
+
+    def on_snapshot(self, session: Session, snap) -> None:
+        self.render(snap)
+
+    def on_event(self, session: Session, kind: str, info: dict) -> None:
+        if self.closed:
+            return
+        if kind == "opened":
+            if info.get("map_changed"):
+                self.map.load(session.graph)
+                self.map.refresh()
+                self.images.set_names(self._names())
+                self.home_camera(self.client)
+            self.cameras.set_intrinsics(session.window.intrinsics)
+            self.images.reset()
+            self.header.content = self._header()
+            self.controls.sync_from_session()
+        elif kind == "reset":
+            self.cameras.reset()
+            self.images.reset()
+            self.controls.sync_from_session()
+        elif kind == "config":
+            self.controls.sync_from_session(skip=info.get("origin") if info.get("source") == "viewer" else None)
+            if info.get("source") != "viewer":
+                self.notify("Parameters changed", "applied from the next step (see History)")
+        elif kind == "error":
+            self.notify("Filter error", info.get("message", ""), error=True)
+        elif kind == "playing":
+            self.controls.set_playing(bool(info.get("playing")))
+        self.history.content = history_text(session.log)
+
+    def close(self) -> None:
+        self.closed = True
+        self.session.remove_listener(self)

@@ -1,0 +1,135 @@
+"""Cameras: the GT frustum (green) carrying the query image, the MLE frustum (blue) carrying
+the coarse map rendered at the MLE, both trajectories, the round's search box, and moving a
+client's camera to the MLE or GT pose."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from sg2loc.visualize import render_map
+
+from .common import BOX_COLOR, GT_COLOR, MLE_COLOR, pose_to_viser, resize_width
+
+IMAGE_WIDTH = 200  #: px of the images drawn on the frustums
+RENDER_WIDTH = 160  #: px of the MLE render (a full ray cast per step; kept small)
+
+
+@dataclass
+class CameraPayload:
+    gt: tuple | None  #: (position, wxyz)
+    mle: tuple | None
+    gt_image: np.ndarray | None  #: only when the frame changed
+    mle_image: np.ndarray | None
+    gt_path: np.ndarray | None  #: (S, 2, 3) or None (hidden)
+    est_path: np.ndarray | None
+    box: tuple | None  #: (centre (3,), edge) or None (hidden)
+
+
+def _segments(points: list) -> np.ndarray | None:
+    if len(points) < 2:
+        return None
+    P = np.asarray(points, np.float32)
+    return np.stack([P[:-1], P[1:]], 1)
+
+
+class CamerasView:
+    def __init__(self, target, intrinsics, scale: float = 0.5):
+        self.target = target
+        self.set_intrinsics(intrinsics, scale)
+        self._frame_key = None
+        self._box: tuple | None = None  # (round, centre, edge)
+        self.last_gt: np.ndarray | None = None
+        self.last_mle: np.ndarray | None = None
+
+    def set_intrinsics(self, intr, scale: float = 0.5) -> None:
+        """(Re)create the frustums for a camera model (on open / scene change)."""
+        for name in ("gt_frustum", "mle_frustum", "gt_path", "est_path", "box"):
+            h = getattr(self, name, None)
+            if h is not None:
+                h.remove()
+        self.intr = intr
+        fov = float(2 * np.arctan2(intr.height / 2, intr.fy))
+        aspect = intr.width / intr.height
+        sc = self.target.scene
+        blank = np.zeros((max(1, int(IMAGE_WIDTH / aspect)), IMAGE_WIDTH, 3), np.uint8)
+        self.gt_frustum = sc.add_camera_frustum("/cams/gt", fov=fov, aspect=aspect, scale=scale, color=GT_COLOR,
+                                                image=blank, format="jpeg", thickness=0.02,
+                                                cast_shadow=False, receive_shadow=False, visible=False)
+        self.mle_frustum = sc.add_camera_frustum("/cams/mle", fov=fov, aspect=aspect, scale=scale, color=MLE_COLOR,
+                                                 image=blank, format="jpeg", thickness=0.02,
+                                                 cast_shadow=False, receive_shadow=False, visible=False)
+        z = np.zeros((1, 2, 3), np.float32)
+        self.gt_path = sc.add_line_segments("/cams/gt_path", z, GT_COLOR, thickness=0.02, visible=False)
+        self.est_path = sc.add_line_segments("/cams/est_path", z, MLE_COLOR, thickness=0.02, visible=False)
+        self.box = sc.add_box("/cams/search_box", color=BOX_COLOR, dimensions=(1.0, 1.0, 1.0), wireframe=True,
+                              cast_shadow=False, receive_shadow=False, visible=False)
+        self._render_intr = intr.scaled(RENDER_WIDTH, max(1, int(round(RENDER_WIDTH * intr.height / intr.width))))
+        self._frame_key = None
+        self._box = None
+
+    def prepare(self, session, snap) -> CameraPayload:
+        win = session.window
+        k = int(snap.frame)
+        gt = pose_to_viser(snap.gt_pose) if snap.gt_pose is not None else None
+        mle = pose_to_viser(snap.mle_pose) if snap.mle_pose is not None else None
+        self.last_gt = None if snap.gt_pose is None else np.asarray(snap.gt_pose, float)
+        self.last_mle = None if snap.mle_pose is None else np.asarray(snap.mle_pose, float)
+        key = (id(win), k)
+        gt_img = None
+        if key != self._frame_key:
+            gt_img = resize_width(np.asarray(win.frames[k].rgb), IMAGE_WIDTH)
+            self._frame_key = key
+        mle_img = None
+        if snap.mle_pose is not None:
+            rgb, _, _ = render_map(session.graph, snap.mle_pose, self._render_intr)
+            mle_img = rgb
+        gts = [win.gt(j)[:3, 3] for j in range(k + 1) if win.gt(j) is not None]
+        est = [T[:3, 3] for r, f, T in snap.state.frame_mles if r == snap.round]
+        if snap.box is not None:
+            self._box = (snap.round, np.asarray(snap.box[0], float), float(snap.box[1]))
+        box = None
+        if self._box is not None and self._box[0] == snap.round and snap.phase not in ("refine", "done") \
+                and snap.round > 0:
+            box = (self._box[1], self._box[2])
+        return CameraPayload(gt, mle, gt_img, mle_img, _segments(gts), _segments(est), box)
+
+    def apply(self, p: CameraPayload) -> None:
+        for fr, pose, img in ((self.gt_frustum, p.gt, p.gt_image), (self.mle_frustum, p.mle, p.mle_image)):
+            if pose is None:
+                fr.visible = False
+                continue
+            fr.position, fr.wxyz = pose
+            if img is not None:
+                fr.image = img
+            fr.visible = True
+        for h, seg in ((self.gt_path, p.gt_path), (self.est_path, p.est_path)):
+            if seg is None:
+                h.visible = False
+            else:
+                h.points = seg
+                h.visible = True
+        if p.box is None:
+            self.box.visible = False
+        else:
+            c, e = p.box
+            self.box.position = tuple(float(v) for v in c)
+            self.box.dimensions = (e, e, e)
+            self.box.visible = True
+
+    def reset(self) -> None:
+        self._frame_key = None
+        self._box = None
+
+    def view_from(self, client, which: str) -> bool:
+        """Move ``client``'s camera to the MLE or GT pose (False if there is none yet)."""
+        T = self.last_mle if which == "mle" else self.last_gt
+        if T is None or client is None:
+            return False
+        pos, wxyz = pose_to_viser(T)
+        with client.atomic():
+            client.camera.position = pos  # position first: the wxyz setter derives look_at from it
+            client.camera.wxyz = wxyz
+            client.camera.fov = float(2 * np.arctan2(self.intr.height / 2, self.intr.fy))
+        return True

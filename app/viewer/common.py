@@ -1,0 +1,138 @@
+"""Small helpers shared by the viewer panels: poses, colour maps, image scaling, legends."""
+
+from __future__ import annotations
+
+import colorsys
+
+import cv2
+import numpy as np
+import viser.transforms as vtf
+
+from sg2loc.visualize import instance_color
+
+GT_COLOR = (30, 170, 60)  #: ground truth: green everywhere (frustum, path, plots)
+MLE_COLOR = (40, 100, 235)  #: estimate: blue everywhere
+BOX_COLOR = (235, 140, 20)
+
+
+def pose_to_viser(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """world_from_cam (4, 4) (OpenCV camera) -> (position (3,), wxyz (4,)) for viser nodes."""
+    T = np.asarray(T, np.float64)
+    R = T[:3, :3]
+    u, _, vt = np.linalg.svd(R)  # re-orthonormalise: SO3.from_matrix expects a rotation
+    R = u @ vt
+    return T[:3, 3].copy(), np.asarray(vtf.SO3.from_matrix(R).wxyz)
+
+
+def look_at(eye, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
+    """world_from_cam (4, 4), OpenCV camera at ``eye`` looking at ``target``."""
+    eye, target = np.asarray(eye, float), np.asarray(target, float)
+    z = target - eye
+    z /= np.linalg.norm(z)
+    x = np.cross(z, np.asarray(up, float))
+    if np.linalg.norm(x) < 1e-6:
+        x = np.cross(z, [0.0, 1.0, 0.0])
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    T = np.eye(4)
+    T[:3, :3] = np.stack([x, y, z], 1)
+    T[:3, 3] = eye
+    return T
+
+
+def _lut(cmap: int) -> np.ndarray:
+    v = np.arange(256, dtype=np.uint8).reshape(-1, 1)
+    return cv2.applyColorMap(v, cmap)[:, 0, ::-1].copy()  # (256, 3) RGB
+
+
+WEIGHT_LUT = _lut(cv2.COLORMAP_PLASMA)
+LOG_DECADES = 6.0  #: the log scale spans this many decades below the top weight
+
+
+def weight_values(weight: np.ndarray, scale: str) -> tuple[np.ndarray, tuple[float, float]]:
+    """Weights -> values in [0, 1] for the colour map, and the (low, high) weight range shown.
+
+    "log": log10(w) from max-LOG_DECADES (0) to the top weight (1).
+    "rank": rank among the displayed particles, lowest 0, highest 1 (SG2Loc's GIF).
+    """
+    w = np.asarray(weight, np.float64)
+    if len(w) == 0:
+        return np.zeros(0), (0.0, 0.0)
+    if scale == "rank":
+        order = np.argsort(np.argsort(w, kind="stable"), kind="stable")
+        v = order / max(len(w) - 1, 1)
+        return v, (float(w.min()), float(w.max()))
+    top = float(np.log10(max(w.max(), 1e-300)))
+    lw = np.log10(np.maximum(w, 1e-300))
+    v = np.clip((lw - (top - LOG_DECADES)) / LOG_DECADES, 0.0, 1.0)
+    return v, (10 ** (top - LOG_DECADES), 10 ** top)
+
+
+def colorize(values: np.ndarray) -> np.ndarray:
+    """Values in [0, 1] (N,) -> (N, 3) uint8 from the weight colour map."""
+    idx = np.clip(np.round(np.asarray(values) * 255), 0, 255).astype(np.intp)
+    return WEIGHT_LUT[idx]
+
+
+def colorbar(scale: str, lo: float, hi: float, width: int = 300, height: int = 46) -> np.ndarray:
+    """A horizontal colour bar legend (H, W, 3) uint8 with end labels."""
+    img = np.full((height, width, 3), 255, np.uint8)
+    bar = np.linspace(0, 1, width - 20)
+    img[4:20, 10:width - 10] = colorize(bar)[None]
+    if scale == "rank":
+        left, right, mid = "lowest", "highest weight", "rank"
+    else:
+        left, right, mid = f"{lo:.0e}", f"{hi:.0e}", "weight (log)"
+    font = cv2.FONT_HERSHEY_SIMPLEX
+    cv2.putText(img, left, (8, 38), font, 0.42, (40, 40, 40), 1, cv2.LINE_AA)
+    (tw, _), _ = cv2.getTextSize(right, font, 0.42, 1)
+    cv2.putText(img, right, (width - 8 - tw, 38), font, 0.42, (40, 40, 40), 1, cv2.LINE_AA)
+    (mw, _), _ = cv2.getTextSize(mid, font, 0.42, 1)
+    cv2.putText(img, mid, ((width - mw) // 2, 38), font, 0.42, (110, 110, 110), 1, cv2.LINE_AA)
+    return img
+
+
+def class_color(semantic_class: int) -> tuple[int, int, int]:
+    """A colour per semantic class (a different palette from the instance colours)."""
+    h = (semantic_class * 0.381966 + 0.13) % 1.0
+    r, g, b = colorsys.hsv_to_rgb(h, 0.5, 0.85)
+    return int(r * 255), int(g * 255), int(b * 255)
+
+
+def hex_color(rgb) -> str:
+    return "#%02x%02x%02x" % tuple(int(c) for c in rgb[:3])
+
+
+def upscale_nearest(img: np.ndarray, width: int) -> np.ndarray:
+    """Upscale a small image (patch labels) to ``width`` px wide with nearest neighbour."""
+    h, w = img.shape[:2]
+    f = max(1, int(round(width / max(w, 1))))
+    return np.ascontiguousarray(np.repeat(np.repeat(img, f, axis=0), f, axis=1))
+
+
+def resize_width(img: np.ndarray, width: int, nearest: bool = False) -> np.ndarray:
+    h, w = img.shape[:2]
+    if w == width:
+        return np.ascontiguousarray(img)
+    height = max(1, int(round(h * width / w)))
+    interp = cv2.INTER_NEAREST if nearest else cv2.INTER_AREA
+    return np.ascontiguousarray(cv2.resize(img, (width, height), interpolation=interp))
+
+
+def patch_grid_image(ids: np.ndarray, width: int = 288) -> np.ndarray:
+    """(rows, cols) instance ids -> upscaled colour image with thin white patch borders."""
+    ids = np.asarray(ids)
+    rows, cols = ids.shape
+    lut = {int(i): instance_color(int(i)) for i in np.unique(ids)}
+    small = np.array([[lut[int(v)] for v in row] for row in ids], np.uint8).reshape(rows, cols, 3)
+    big = upscale_nearest(small, width)
+    f = big.shape[1] // cols
+    if f >= 6:
+        big[::f, :] = 255
+        big[:, ::f] = 255
+    return big
+
+
+__all__ = ["GT_COLOR", "MLE_COLOR", "BOX_COLOR", "pose_to_viser", "look_at", "weight_values",
+           "colorize", "colorbar", "class_color", "hex_color", "upscale_nearest", "resize_width",
+           "patch_grid_image", "instance_color"]

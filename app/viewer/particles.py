@@ -1,0 +1,112 @@
+"""Particles: one point cloud coloured by weight (log or rank scale) with a colour-bar legend,
+optional heading ticks for the top particles, and an honest "showing N of M"."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from sg2loc.geometry import pose_from_state
+
+from .common import colorbar, colorize, weight_values
+
+SCALES = ("log", "rank")
+TICKS = 60  #: heading ticks drawn for the top particles
+TICK_LEN = 0.28  #: m
+
+
+@dataclass
+class ParticlePayload:
+    points: np.ndarray
+    colors: np.ndarray
+    ticks: np.ndarray | None
+    tick_colors: np.ndarray | None
+    legend: np.ndarray | None
+    legend_key: tuple
+    shown: int
+    total: int
+    cap: int
+
+
+class ParticlesView:
+    def __init__(self, target, point_size: float = 0.06):
+        self.target = target
+        self.scale = "log"
+        self.show_ticks = True
+        self.cloud = target.scene.add_point_cloud(
+            "/particles", points=np.zeros((1, 3), np.float32), colors=np.zeros((1, 3), np.uint8),
+            point_size=point_size, point_shape="circle", precision="float32", visible=False)
+        self.ticks = target.scene.add_line_segments(
+            "/particle_ticks", np.zeros((1, 2, 3), np.float32), (0, 0, 0), thickness=0.012, visible=False)
+        self.count_md = target.gui.add_markdown("particles: –")
+        self.legend = target.gui.add_image(colorbar("log", 1e-6, 1.0), label=None, format="png")
+        self._legend_key: tuple = ("log", "", "")
+        self._last = None  # (snapshot, tilt) to recolour without a new step
+
+    def prepare(self, snap, tilt: np.ndarray | None) -> ParticlePayload:
+        self._last = (snap, tilt)
+        xyz = np.asarray(snap.xyz, np.float32)
+        w = np.asarray(snap.weight, np.float64)
+        vals, (lo, hi) = weight_values(w, self.scale)
+        colors = colorize(vals)
+        ticks = tcols = None
+        if self.show_ticks and len(xyz) and tilt is not None:
+            k = min(TICKS, len(xyz))
+            T = pose_from_state(xyz[:k].astype(np.float64), np.asarray(snap.yaw[:k], np.float64), tilt)
+            fwd = T[:, :3, 2].copy()
+            fwd[:, 2] = 0.0
+            n = np.linalg.norm(fwd, axis=1, keepdims=True)
+            fwd = np.where(n > 1e-6, fwd / np.maximum(n, 1e-9), 0.0)
+            ticks = np.stack([xyz[:k], xyz[:k] + TICK_LEN * fwd.astype(np.float32)], 1).astype(np.float32)
+            tcols = np.repeat(colors[:k, None, :], 2, axis=1)
+        if self.scale == "log":
+            key = ("log", f"{lo:.0e}", f"{hi:.0e}")
+        else:
+            key = ("rank", "", "")
+        legend = colorbar(self.scale, lo, hi) if key != self._legend_key else None
+        return ParticlePayload(xyz, colors, ticks, tcols, legend, key, len(xyz), int(snap.n_particles),
+                               int(len(xyz)))
+
+    def apply(self, p: ParticlePayload) -> None:
+        if p.shown:
+            self.cloud.points = p.points
+            self.cloud.colors = p.colors
+            self.cloud.visible = True
+        else:
+            self.cloud.visible = False
+        if p.ticks is not None and len(p.ticks):
+            self.ticks.points = p.ticks
+            self.ticks.colors = p.tick_colors
+            self.ticks.visible = True
+        else:
+            self.ticks.visible = False
+        if p.legend is not None:
+            self.legend.image = p.legend
+            self._legend_key = p.legend_key
+        if p.shown < p.total:
+            self.count_md.content = (f"particles: showing **{p.shown}** of **{p.total}** "
+                                     f"(the {p.shown} heaviest; display cap)")
+        else:
+            self.count_md.content = f"particles: showing **{p.shown}** of **{p.total}**"
+
+    def redraw(self) -> None:
+        """Recolour the last snapshot (after a scale or tick toggle)."""
+        if self._last is None:
+            return
+        p = self.prepare(*self._last)
+        with self.target.atomic():
+            self.apply(p)
+
+    def set_scale(self, scale: str) -> None:
+        if scale not in SCALES:
+            raise ValueError(f"unknown weight scale {scale!r}")
+        self.scale = scale
+        self.redraw()
+
+    def set_ticks(self, on: bool) -> None:
+        self.show_ticks = bool(on)
+        self.redraw()
+
+    def set_point_size(self, size: float) -> None:
+        self.cloud.point_size = float(size)

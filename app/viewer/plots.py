@@ -1,0 +1,114 @@
+"""Live plots (viser's bundled uPlot): position and rotation error, ESS and particle count,
+weight entropy, per step; rounds are marked by alternating shading with sharp edges at the
+round boundaries."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import viser.uplot as up
+
+from .common import GT_COLOR, MLE_COLOR
+
+SHADE = "rgba(120, 120, 120, 0.13)"
+
+
+def _css(rgb) -> str:
+    return "rgb(%d, %d, %d)" % tuple(rgb)
+
+
+@dataclass
+class PlotPayload:
+    errors: tuple
+    particles: tuple
+    entropy: tuple
+
+
+def series_from_history(snaps) -> dict[str, np.ndarray]:
+    """Per-snapshot series; at each round change two extra samples at x = b - 0.5 (values
+    interpolated) carry the shading's step, so the data lines are unchanged."""
+    xs, pos, rot, ess, n, ent, shade = [], [], [], [], [], [], []
+    prev = None
+    last_pe = last_re = 0.0
+    for i, s in enumerate(snaps):
+        pe = s.pos_error if s.pos_error is not None else last_pe
+        re = s.rot_error if s.rot_error is not None else last_re
+        last_pe, last_re = pe, re
+        cur = (float(i), float(pe), float(re), float(s.ess), float(s.n_particles), float(s.entropy))
+        r = int(s.round) + (1 if s.phase in ("refine", "done") else 0)
+        if prev is not None and r != prev[1]:
+            mid = [(a + b) / 2 for a, b in zip(prev[0], cur)]
+            mid[0] = i - 0.5
+            for par in (prev[1] % 2, r % 2):
+                xs.append(mid[0]); pos.append(mid[1]); rot.append(mid[2])
+                ess.append(mid[3]); n.append(mid[4]); ent.append(mid[5]); shade.append(float(par))
+        xs.append(cur[0]); pos.append(cur[1]); rot.append(cur[2])
+        ess.append(cur[3]); n.append(cur[4]); ent.append(cur[5]); shade.append(float(r % 2))
+        prev = (cur, r)
+    f = lambda a: np.asarray(a, np.float64)  # noqa: E731
+    return {"x": f(xs), "pos": f(pos), "rot": f(rot), "ess": f(ess), "n": f(n), "entropy": f(ent),
+            "shade": f(shade)}
+
+
+def _shade_series() -> up.Series:
+    return up.Series(label="rounds 2, 4… (shaded)", scale="shade", stroke="rgba(0,0,0,0)", fill=SHADE, width=0,
+                     points=up.Series_Points(show=False))
+
+
+class PlotsView:
+    def __init__(self, target):
+        g = target.gui
+        z = np.zeros(1)
+        shade_scale = up.Scale(auto=False, range=(0.0, 1.0))
+        x_axis = up.Axis(label="step", size=30, labelSize=14)
+        self.errors = g.add_uplot(
+            data=(z, z, z, z),
+            series=(up.Series(label="step"),
+                    up.Series(label="position error (m)", scale="m", stroke=_css(MLE_COLOR), width=2,
+                              points=up.Series_Points(show=False)),
+                    up.Series(label="rotation error (°)", scale="deg", stroke="rgb(220, 60, 60)", width=1.5,
+                              points=up.Series_Points(show=False)),
+                    _shade_series()),
+            scales={"x": up.Scale(time=False, auto=True), "m": up.Scale(auto=True),
+                    "deg": up.Scale(auto=True), "shade": shade_scale},
+            axes=(x_axis, up.Axis(scale="m", label="m", size=40, labelSize=14),
+                  up.Axis(scale="deg", side=1, label="°", size=36, labelSize=14, grid=up.Axis_Grid(show=False)),
+                  up.Axis(scale="shade", show=False)),
+            title="pose error", aspect=2.2)
+        self.particles = g.add_uplot(
+            data=(z, z, z, z),
+            series=(up.Series(label="step"),
+                    up.Series(label="particles", scale="n", stroke="rgb(90, 90, 90)", width=2,
+                              points=up.Series_Points(show=False)),
+                    up.Series(label="ESS", scale="n", stroke=_css(GT_COLOR), width=2,
+                              points=up.Series_Points(show=False)),
+                    _shade_series()),
+            scales={"x": up.Scale(time=False, auto=True), "n": up.Scale(auto=True),
+                    "shade": shade_scale},
+            axes=(x_axis, up.Axis(scale="n", size=46), up.Axis(scale="shade", show=False)),
+            title="particle count and effective sample size", aspect=2.2)
+        self.entropy = g.add_uplot(
+            data=(z, z, z),
+            series=(up.Series(label="step"),
+                    up.Series(label="weight entropy (nats)", scale="h", stroke="rgb(160, 60, 200)", width=2,
+                              points=up.Series_Points(show=False)),
+                    _shade_series()),
+            scales={"x": up.Scale(time=False, auto=True), "h": up.Scale(auto=True),
+                    "shade": shade_scale},
+            axes=(x_axis, up.Axis(scale="h", size=40), up.Axis(scale="shade", show=False)),
+            title="weight entropy", aspect=3.0)
+
+    def prepare(self, snaps) -> PlotPayload:
+        d = series_from_history(snaps)
+        if len(d["x"]) == 0:
+            z = np.zeros(1)
+            return PlotPayload((z, z, z, z), (z, z, z, z), (z, z, z))
+        return PlotPayload((d["x"], d["pos"], d["rot"], d["shade"]),
+                           (d["x"], d["n"], d["ess"], d["shade"]),
+                           (d["x"], d["entropy"], d["shade"]))
+
+    def apply(self, p: PlotPayload) -> None:
+        self.errors.data = p.errors
+        self.particles.data = p.particles
+        self.entropy.data = p.entropy

@@ -1,0 +1,54 @@
+// Landing page: list the sample scenes from the API, each with its map thumbnail and an
+// "Open in explorer" button per query sequence.
+"use strict";
+
+function el(tag, attrs, ...children) {
+  const e = document.createElement(tag);
+  for (const [k, v] of Object.entries(attrs || {})) {
+    if (k === "text") e.textContent = v; else e.setAttribute(k, v);
+  }
+  for (const c of children) if (c) e.append(c);
+  return e;
+}
+
+function viewerLink(scene, sequence) {
+  const q = new URLSearchParams({ scene });
+  if (sequence) q.set("sequence", sequence);
+  return "/viewer/?" + q.toString();
+}
+
+async function main() {
+  const status = document.getElementById("status");
+  const grid = document.getElementById("scenes");
+  let scenes;
+  try {
+    const r = await fetch("/api/scenes");
+    if (!r.ok) throw new Error((await r.json()).detail || r.statusText);
+    scenes = await r.json();
+  } catch (err) {
+    status.textContent = "Could not load the scenes: " + err.message;
+    status.className = "error";
+    return;
+  }
+  status.textContent = scenes.length + " scene" + (scenes.length === 1 ? "" : "s") +
+    ". Queries of a rescan are localised against the original scan's map (cross-temporal), as in the paper.";
+  for (const s of scenes) {
+    const seqs = el("ul", { class: "seqs" });
+    for (const q of s.sequences) {
+      seqs.append(el("li", {},
+        el("span", { text: q.name + " · " + q.frames + " frames" }),
+        el("a", { class: "button primary small", href: viewerLink(s.name, q.name),
+                  "data-scene": s.name, "data-sequence": q.name, text: "Open in explorer" })));
+    }
+    const meta = "map: " + s.map_scene + " · " + s.objects + " objects" +
+      (s.rescan_of ? " · rescan of " + s.rescan_of : "");
+    grid.append(el("article", { class: "card", "data-scene": s.name },
+      el("img", { src: s.thumbnail, alt: "map of " + s.name, loading: "lazy" }),
+      el("div", { class: "body" },
+        el("h2", { text: s.name }),
+        el("div", { class: "meta", text: meta }),
+        seqs)));
+  }
+}
+
+main();
