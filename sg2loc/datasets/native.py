@@ -83,6 +83,7 @@ class Sequence:
             if gids != self.frame_ids:
                 raise SceneFormatError(f"{self.folder}: poses_gt.txt and odometry.txt list different frames")
             self.gt_poses = poses
+        self._cached_frame = lru_cache(maxsize=64)(self._read_frame)
 
     def __len__(self) -> int:
         return len(self.frame_ids)
@@ -90,8 +91,11 @@ class Sequence:
     def __repr__(self) -> str:
         return f"Sequence({self.scene}/{self.name}, {len(self)} frames)"
 
-    @lru_cache(maxsize=64)
     def frame(self, k: int) -> Frame:
+        """Frame k (cached per sequence, so a closed sequence frees its frames)."""
+        return self._cached_frame(k)
+
+    def _read_frame(self, k: int) -> Frame:
         if not 0 <= k < len(self):
             raise IndexError(f"{self.scene}/{self.name} has {len(self)} frames; frame {k} does not exist")
         fid = self.frame_ids[k]
