@@ -40,6 +40,9 @@ class FrameObservation:
     depth: np.ndarray | None  #: (R,) float32 query Z-depth at each ray, nan = no valid depth
     rgb: np.ndarray  #: (rows, cols, C) float32 query colour area-averaged to the ray cells
     ssim_gray: bool
+    ssim_window: int = 7
+    rgb_mean: np.ndarray | None = None  #: (rows-2h, cols-2h, C) box mean of the query (valid region)
+    rgb_var: np.ndarray | None = None  #: same shape: corrected box variance of the query
 
 
 @dataclass(frozen=True, eq=False)
@@ -128,8 +131,27 @@ def prepare_frame(emb: PatchEmbeddings, object_embeddings: np.ndarray, bundle: R
     qd = None
     if depth is not None and depth_intr is not None and cfg.lambda_depth > 0:
         qd = sample_depth(depth, depth_intr, bundle)
+    # The query's SSIM moments are the same for every particle: once per frame.
+    my = syy = None
+    w, h = cfg.ssim_window, cfg.ssim_window // 2
+    if bundle.rows >= w and bundle.cols >= w:
+        my = _box(q[None], w)[0]
+        syy = (_box((q * q)[None], w)[0] - my * my) * (w * w / (w * w - 1.0))
     return FrameObservation(bundle=bundle, sims=sims, pred=pred, pred_sim=pred_sim,
-                            valid=emb.valid, depth=qd, rgb=q, ssim_gray=cfg.ssim_gray)
+                            valid=emb.valid, depth=qd, rgb=q, ssim_gray=cfg.ssim_gray,
+                            ssim_window=w, rgb_mean=my, rgb_var=syy)
+
+
+def _box(a: np.ndarray, window: int) -> np.ndarray:
+    """Box mean over window x window, valid region. (N, rows, cols, C) -> (N, rows-2h, cols-2h, C).
+
+    The N images are stacked vertically so one cv2.blur call filters them all; the rows next to
+    a seam (within h of an image's border) are cropped away, so the result is exact."""
+    N, rows, cols = a.shape[:3]
+    h = window // 2
+    a2 = np.ascontiguousarray(a.reshape(N * rows, cols, -1), dtype=np.float32)
+    b = cv2.blur(a2, (window, window), borderType=cv2.BORDER_REFLECT)
+    return b.reshape(N, rows, cols, -1)[:, h:rows - h, h:cols - h]
 
 
 # ------------------------------------------------------------------------------------------
@@ -170,25 +192,22 @@ def ssim_score(render: np.ndarray, hit: np.ndarray, obs: FrameObservation, windo
     vertically so one cv2.blur call filters the whole chunk; rows next to a seam are cropped.
     """
     N, rows, cols, C = render.shape
-    h = window // 2
     if rows < window or cols < window:
         return np.zeros(N, np.float32)
     y = obs.rgb
-
-    def blur(a):
-        a2 = np.ascontiguousarray(a.reshape(N * rows, cols, -1), dtype=np.float32)
-        b = cv2.blur(a2, (window, window), borderType=cv2.BORDER_REFLECT)
-        return b.reshape(N, rows, cols, -1)[:, h:rows - h, h:cols - h]
-
+    if obs.rgb_mean is not None and obs.ssim_window == window:
+        my, syy = obs.rgb_mean[None], obs.rgb_var[None]
+    else:
+        my = _box(y[None], window)
+        syy = (_box((y * y)[None], window) - my * my) * (window * window / (window * window - 1.0))
     x = render.astype(np.float32)
-    mx, my = blur(x), blur(np.broadcast_to(y, x.shape))
     corr = window * window / (window * window - 1.0)
-    sxx = (blur(x * x) - mx * mx) * corr
-    syy = (blur(np.broadcast_to(y * y, x.shape)) - my * my) * corr
-    sxy = (blur(x * y[None]) - mx * my) * corr
+    mx = _box(x, window)
+    sxx = (_box(x * x, window) - mx * mx) * corr
+    sxy = (_box(x * y[None], window) - mx * my) * corr
     ssim = ((2 * mx * my + SSIM_C1) * (2 * sxy + SSIM_C2)) / ((mx * mx + my * my + SSIM_C1) * (sxx + syy + SSIM_C2))
     ssim = ssim.mean(-1)
-    full = blur(hit.astype(np.float32)[..., None])[..., 0] > 1.0 - 1e-4
+    full = _box(hit.astype(np.float32)[..., None], window)[..., 0] > 1.0 - 1e-4
     n = full.sum((1, 2))
     return np.where(n > 0, (ssim * full).sum((1, 2)) / np.maximum(n, 1), 0.0).astype(np.float32)
 
