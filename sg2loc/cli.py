@@ -202,7 +202,7 @@ def cmd_eval(args) -> int:
     res = run_benchmark(root, cfg, args.lengths, Path(args.out), scenes=args.scenes, ablation=args.ablation,
                         preset_name=args.preset, encoder_cfg=SimulatedEncoderConfig(seed=cfg.seed),
                         max_sequences=args.max_sequences, progress=None if args.quiet else progress,
-                        ablation_lengths=args.ablation_lengths)
+                        ablation_lengths=args.ablation_lengths, windows_per_sequence=args.windows_per_sequence)
     print((Path(args.out) / "table.md").read_text())
     print(f"wrote {args.out}/results.json, table.md, error_cdf.png and per-sequence CSVs "
           f"in {time.perf_counter() - t0:.0f} s")
@@ -265,6 +265,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--ablation", action="store_true", help="add the paper's Table 6 rows: semantic, +depth, +depth+RGB, +PnP")
     s.add_argument("--ablation-lengths", type=int, nargs="+", help="run the ablation rows only at these lengths")
     s.add_argument("--max-sequences", type=int, help="cap per length (quick checks)")
+    s.add_argument("--windows-per-sequence", type=int, help="only the first K windows of every query sequence (a subset spread over all scenes)")
     s.add_argument("--out", required=True)
     s.add_argument("--quiet", action="store_true")
     common(s)

@@ -73,7 +73,8 @@ def run_benchmark(root: SampleRoot, cfg: LocalizerConfig, lengths: list[int], ou
                   scenes: list[str] | None = None, ablation: bool = False, preset_name: str = "paper",
                   encoder_cfg: SimulatedEncoderConfig | None = None, max_sequences: int | None = None,
                   progress: Callable[[str], None] | None = None,
-                  ablation_lengths: list[int] | None = None) -> dict:
+                  ablation_lengths: list[int] | None = None,
+                  windows_per_sequence: int | None = None) -> dict:
     """Run every variant x length x window; write results.json, CSVs, a table and a CDF plot."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -97,7 +98,8 @@ def run_benchmark(root: SampleRoot, cfg: LocalizerConfig, lengths: list[int], ou
                 enc = SimulatedEncoder(scene, tuple(vcfg.patch_grid), encoder_cfg)
                 for seq in root.scenes[pr.query_scene].sequences:
                     n = len(root.sequence(pr.query_scene, seq))
-                    for start in range(0, n - L + 1, L):
+                    starts = list(range(0, n - L + 1, L))[:windows_per_sequence]
+                    for start in starts:
                         if max_sequences is not None and len(rows) >= max_sequences:
                             break
                         win = make_window(root, pr, seq, start, L)
