@@ -1,0 +1,193 @@
+"""SceneGraphLoc feature files (spec/data-formats.md §4.2-4.4) -> PrecomputedEncoder, with the
+3RScan rotated 16x9 token order, landscape patch annotations, ScanNet's natural 24x32 order,
+numpy-integer Features3D keys, and the native features.npz."""
+
+import pickle
+import warnings
+
+import numpy as np
+import pytest
+
+from sg2loc.datasets import importers as I
+from sg2loc.datasets import scan3r as R3
+from sg2loc.datasets import sgloc as G
+from sg2loc.datasets.native import SampleRoot
+from sg2loc.encoders import patch_majority
+
+from test_import_scan3r import REF, make_3rscan
+
+D = 1536
+
+
+def unit(x):
+    return (x / np.linalg.norm(x, axis=-1, keepdims=True)).astype(np.float32)
+
+
+def rotated(landscape):
+    """(9, 16, D) landscape grid -> the stored (144, D) order: the image turned 90° clockwise."""
+    r = np.rot90(landscape, k=-1)  # == PIL ROTATE_270 == flip(transpose, 1)
+    assert r.shape[:2] == (16, 9)
+    return np.ascontiguousarray(r).reshape(144, -1)
+
+
+def asym_anno():
+    a = np.zeros((9, 16), np.int32)
+    a[:, :5] = 6  # left: chair
+    a[:4, 5:] = 7  # top right: table
+    a[4:, 10:] = 1  # bottom right: floor
+    return a
+
+
+def write_files(files, scan, feats, annos, f3d=None, key_type=np.int32):
+    (files / "Features2D" / "DinoV2_16_9_scan").mkdir(parents=True, exist_ok=True)
+    (files / "patch_anno" / "patch_anno_16_9").mkdir(parents=True, exist_ok=True)
+    with open(files / "Features2D" / "DinoV2_16_9_scan" / f"{scan}.pkl", "wb") as f:
+        pickle.dump(feats, f)
+    with open(files / "patch_anno" / "patch_anno_16_9" / f"{scan}.pkl", "wb") as f:
+        pickle.dump(annos, f)
+    if f3d is not None:
+        (files / "Features3D" / "obj_dinov2_top10_l3").mkdir(parents=True, exist_ok=True)
+        with open(files / "Features3D" / "obj_dinov2_top10_l3" / f"{scan}.pkl", "wb") as f:
+            pickle.dump(f3d, f)
+
+
+def test_rotated_3rscan_features_to_image_layout(tmp_path):
+    rng = np.random.default_rng(0)
+    land = unit(rng.normal(size=(9, 16, D)))
+    write_files(tmp_path, "s", {"000000": rotated(land), "000001": np.rot90(land, k=-1).copy()},
+                {"000000": asym_anno()})
+    feats = G.load_patch_features(tmp_path, "s", "3rscan")
+    assert feats["000000"].shape == (144, D) and feats["000001"].shape == (144, D)  # (16, 9, D) form too
+    for k in feats:
+        img = G.to_image(feats[k], "3rscan")
+        assert np.allclose(img, land.reshape(144, D))  # row-major over the landscape 16 x 9 grid
+    # through the encoder the localizer uses
+    enc = G.encoder_from_files(tmp_path, "s", "3rscan", scene="s", seq="seq00")
+    out = enc.encode(None, "s/seq00/000000")
+    assert out.grid == (16, 9) and np.allclose(out.embeddings, land.reshape(144, D), atol=1e-6)
+
+
+def test_patch_anno_landscape_and_object_prototypes(tmp_path):
+    rng = np.random.default_rng(1)
+    protos = {i: unit(rng.normal(size=D)) for i in (0, 1, 6, 7)}
+    anno = asym_anno()
+    land = np.stack([[protos[anno[r, c]] + 0.2 * unit(rng.normal(size=D)) for c in range(16)] for r in range(9)])
+    write_files(tmp_path, "s", {"000000": rotated(land)}, {"000000": anno})
+    annos = G.load_patch_anno(tmp_path, "s", "3rscan")
+    assert annos["000000"].shape == (9, 16) and np.array_equal(annos["000000"], anno)
+    feats = G.load_patch_features(tmp_path, "s", "3rscan")
+    emb = G.object_embeddings_from_patches(feats, annos, "3rscan", [1, 6, 7, 9])
+    for i in (1, 6, 7):
+        assert float(emb[i] @ protos[i]) > 0.97
+    assert not emb[9].any()  # never annotated: zero vector
+    # the trap: using the stored (rotated) order as if it were the image order mixes objects
+    wrong = {i: unit(feats["000000"][anno.ravel() == i].mean(0)) for i in (1, 6, 7)}
+    assert min(float(wrong[i] @ protos[i]) for i in (1, 6, 7)) < 0.9
+
+
+def test_rotated_annotation_rejected(tmp_path):
+    write_files(tmp_path, "s", {}, {"000000": np.zeros((16, 9), np.int32)})
+    with pytest.raises(I.DatasetError, match="landscape"):
+        G.load_patch_anno(tmp_path, "s", "3rscan")
+
+
+def test_scannet_features_natural_order(tmp_path):
+    rng = np.random.default_rng(2)
+    d = tmp_path / "features_2D" / "dinov2_24_32_s24" / "scene0131_00"
+    d.mkdir(parents=True)
+    grid = unit(rng.normal(size=(24, 32, 64)))
+    np.save(d / "0.npy", grid.reshape(768, 64))
+    np.save(d / "24.npy", grid.reshape(768, 64)[::-1].copy())
+    feats = G.load_patch_features(tmp_path, "scene0131_00", "scannet")
+    assert list(feats) == ["0", "24"]
+    assert np.allclose(G.to_image(feats["0"], "scannet"), grid.reshape(768, 64))
+    (tmp_path / "gt_patch_anno" / "patch_anno_24_32_s24").mkdir(parents=True)
+    a0 = np.full((24, 32), 7, np.uint64)
+    a24 = np.zeros((24, 32), np.uint64)
+    a24[:12] = 9  # 50 % annotated: below the reference's 0.7 frame filter
+    with open(tmp_path / "gt_patch_anno" / "patch_anno_24_32_s24" / "scene0131_00.pkl", "wb") as f:
+        pickle.dump({"0": a0, "24": a24}, f)
+    an = G.load_patch_anno(tmp_path, "scene0131_00", "scannet")
+    assert [k for k, a in an.items() if G.annotated_fraction(a) > 0.7] == ["0"]
+    enc = G.encoder_from_files(tmp_path, "scene0131_00", "scannet", scene="q", seq="seq00")
+    assert set(enc.features) == {"q/seq00/000000", "q/seq00/000024"} and enc.grid == (32, 24)
+
+
+@pytest.mark.parametrize("key_type", [np.int32, np.uint64])
+def test_features3d_numpy_int_keys(tmp_path, key_type):
+    rng = np.random.default_rng(3)
+    v = {f: rng.normal(size=D).astype(np.float32) for f in ("000000", "000001")}
+    f3d = {"obj_image_votes_topK": {key_type(1): ["000001", "000000"], key_type(2): ["000001"]},
+           "obj_visual_emb": {key_type(1): v, key_type(2): {"000001": v["000001"]}}}
+    write_files(tmp_path, "s", {}, {}, f3d)
+    emb, votes = G.load_features3d(tmp_path, "s")
+    assert set(emb) == {1, 2} and all(type(k) is int for k in emb) and votes[1] == ["000001", "000000"]
+    out = G.object_embeddings_from_features3d(emb, votes, [1, 2, 3])
+    assert np.allclose(out[1], unit((v["000000"] + v["000001"]) / 2), atol=1e-6)
+    assert np.allclose(out[2], unit(v["000001"])) and not out[3].any() and out[3].shape == (D,)
+
+
+def test_native_features_roundtrip(tmp_path):
+    rng = np.random.default_rng(4)
+    land = unit(rng.normal(size=(9, 16, 32)))
+    seq = tmp_path / "sc" / "sequences" / "seq00"
+    seq.mkdir(parents=True)
+    G.write_native_features(seq, {"000003": rotated(land)}, "3rscan")
+    feats, grid = G.read_native_features(seq)
+    assert grid == (16, 9) and np.allclose(feats["000003"], land.reshape(144, 32))
+    enc = G.native_encoder(tmp_path)
+    out = enc.encode(None, "sc/seq00/000003")
+    assert np.allclose(out.embeddings, land.reshape(144, 32), atol=1e-6)
+
+
+def test_unreadable_pickle_is_one_line(tmp_path):
+    (tmp_path / "Features2D" / "DinoV2_16_9_scan").mkdir(parents=True)
+    (tmp_path / "Features2D" / "DinoV2_16_9_scan" / "s.pkl").write_bytes(b"not a pickle")
+    with pytest.raises(I.DatasetError, match="unreadable pickle"):
+        G.load_patch_features(tmp_path, "s", "3rscan")
+
+
+def test_import_3rscan_with_features_end_to_end(tmp_path):
+    """Features made from the frames' GT objects (prototype + noise), stored in the rotated
+    order: after import, the precomputed encoder's top-1 object per patch is the patch's GT
+    object, i.e. features, annotations, map embeddings and keys line up."""
+    root = make_3rscan(tmp_path / "src", n=5)
+    sd = root / "scenes" / REF
+    geom = R3.load_geometry(sd)
+    proj = I.LabelProjector(geom.xyz, geom.faces, geom.instance, threads=1)
+    rng = np.random.default_rng(5)
+    Dm = 96
+    protos = {int(i): unit(rng.normal(size=Dm)) for i in [0] + np.unique(geom.instance).tolist()}
+    feats, annos = {}, {}
+    for k in range(5):
+        fid = f"{k:06d}"
+        P = I.read_matrix(sd / "sequence" / f"frame-{fid}.pose.txt")
+        if not np.all(np.isfinite(P)):
+            continue
+        lab = proj.render(P, R3.info_intrinsics(R3.read_info(sd / "sequence" / "_info.txt")))
+        ids, _ = patch_majority(lab, (16, 9))
+        land = np.stack([protos[int(i)] + 0.3 * unit(rng.normal(size=Dm)) for i in ids]).reshape(9, 16, Dm)
+        feats[fid] = rotated(land)
+        annos[fid] = ids.reshape(9, 16)
+    write_files(root / "files", REF, feats, annos)
+    out = tmp_path / "native"
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        R3.import_3rscan(root, out, scans=[REF], rescans=False, features=root / "files",
+                         object_embeddings="patch-mean", min_frames=3)
+    r = SampleRoot(out)
+    sg = r.scene_graph(REF)
+    assert sg.embeddings.shape[1] == Dm and "patch features" in sg.meta["embeddings"]
+    seq = r.scenes[REF].sequences[0]
+    enc = G.native_encoder(out)
+    s = r.sequence(REF, seq)
+    hits = total = 0
+    for k in range(len(s)):
+        f = s.frame(k)
+        e = enc.encode(f, f"{REF}/{seq}/{f.frame_id}")
+        ids, share = patch_majority(f.labels, (16, 9))
+        top = sg.instance_ids[np.argmax(e.embeddings @ sg.embeddings.T, axis=1)]
+        m = (ids > 0) & (share > 0.8)
+        hits += int(np.sum(top[m] == ids[m]))
+        total += int(m.sum())
+    assert total > 100 and hits / total > 0.9
