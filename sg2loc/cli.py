@@ -18,6 +18,23 @@ class UserError(Exception):
     """An error the user can fix; printed as one line, no traceback."""
 
 
+def _scene_folder(args) -> None:
+    """Let --scene name a folder: a scene folder (<dir>/map/graph.json) sets --root to its
+    parent and the scene to its name; a dataset folder (e.g. from `sg2loc import`) becomes the
+    root, with its first scene."""
+    scene = getattr(args, "scene", None)
+    if not scene or not Path(scene).is_dir():
+        return
+    p = Path(scene).resolve()
+    if (p / "map" / "graph.json").is_file():
+        args.root, args.scene = str(p.parent), p.name
+        return
+    scenes = sorted(d.name for d in p.iterdir() if (d / "map" / "graph.json").is_file())
+    if not scenes:
+        raise UserError(f"{scene}: neither a scene folder nor a folder of scenes")
+    args.root, args.scene = str(p), scenes[0]
+
+
 def _root(args):
     from .datasets.native import SampleRoot, default_root
 
@@ -104,6 +121,7 @@ def cmd_localize(args) -> int:
     from .localizer import Localizer
 
     cfg = _config(args)
+    _scene_folder(args)
     root = _root(args)
     pr = pairings(root, [args.scene])[0]
     if args.map:
@@ -215,6 +233,7 @@ def cmd_serve(args) -> int:
         from app.server import serve
     except ImportError as e:
         raise UserError(f"the explorer is not available ({e})")
+    _scene_folder(args)
     return serve(host=args.host, port=args.port, scene=args.scene, root=args.root)
 
 
@@ -248,7 +267,7 @@ def build_parser() -> argparse.ArgumentParser:
         sp.add_argument("--seed", type=int)
 
     s = sub.add_parser("localize", help="localize one sequence window")
-    s.add_argument("--scene", required=True)
+    s.add_argument("--scene", required=True, help="a scene name, a scene folder, or a folder of scenes")
     s.add_argument("--sequence")
     s.add_argument("--start", type=int, default=0)
     s.add_argument("--length", type=int)
@@ -276,7 +295,7 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("serve", help="start the web explorer")
     s.add_argument("--host", default="127.0.0.1")
     s.add_argument("--port", type=int, default=8000)
-    s.add_argument("--scene")
+    s.add_argument("--scene", help="default scene: a name, a scene folder, or a folder of scenes (e.g. from `sg2loc import`)")
     s.set_defaults(fn=cmd_serve)
     return p
 

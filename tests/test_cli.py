@@ -85,3 +85,12 @@ def test_eval_writes_schema(root, tmp_path, capsys):
     assert (out / "error_cdf.png").stat().st_size > 1000
     rows = (out / "sequence_poses_and_errors_full_L3.csv").read_text().splitlines()
     assert rows[0].startswith("ScanID,MapID,FrameID") and "MLEPose_15" in rows[0] and len(rows) == 3
+
+
+def test_scene_may_be_a_folder(root, capsys):
+    args = ["localize", "--scene", str(root / "tiny"), "--length", "3", "--preset", "ci",
+            "--set", "refine.enabled=false"]
+    assert main(args) == 0
+    assert "against map tiny" in capsys.readouterr().out
+    assert main(["localize", "--scene", str(root), "--length", "3", "--preset", "ci", "--set", "refine.enabled=false"]) == 0
+    assert main(["localize", "--scene", str(root / "tiny" / "map")]) == 2
