@@ -56,7 +56,7 @@ def _caption(img: np.ndarray, text: str) -> np.ndarray:
     return out
 
 
-def side_by_side(frame, scene: SceneGraph, world_from_cam_map: np.ndarray, intr) -> np.ndarray:
+def side_by_side(frame, scene: SceneGraph, world_from_cam_map: np.ndarray, intr, pose_label: str = "GT") -> np.ndarray:
     """2 x 3 panel: query RGB, query depth, GT labels / map RGB, map labels, RGB-map overlay."""
     H, W = frame.rgb.shape[:2]
     depth = frame.depth if frame.depth is not None else np.zeros((H, W), np.float32)
@@ -68,6 +68,7 @@ def side_by_side(frame, scene: SceneGraph, world_from_cam_map: np.ndarray, intr)
     overlay[edges] = (255, 255, 0)
     top = np.hstack([_caption(frame.rgb, "query RGB"), _caption(depth_image(depth), "query depth"),
                      _caption(gt, "GT instance labels")])
-    bottom = np.hstack([_caption(mrgb, "coarse map RGB @ GT"), _caption(label_image(mids), "coarse map labels @ GT"),
+    bottom = np.hstack([_caption(mrgb, f"coarse map RGB @ {pose_label}"),
+                        _caption(label_image(mids), f"coarse map labels @ {pose_label}"),
                         _caption(overlay, "query + map label edges")])
     return np.vstack([top, bottom])

@@ -48,4 +48,6 @@ def semantic_class(label: str) -> int:
 
 
 def supercategory(label: str) -> str:
-    return CLASS_TABLE[label][1]
+    """The label's supercategory; a label outside the table is its own supercategory."""
+    entry = CLASS_TABLE.get(label)
+    return entry[1] if entry else label
