@@ -228,15 +228,6 @@ def cmd_eval(args) -> int:
     return 0
 
 
-def cmd_serve(args) -> int:
-    try:
-        from app.server import serve
-    except ImportError as e:
-        raise UserError(f"the explorer is not available ({e})")
-    _scene_folder(args)
-    return serve(host=args.host, port=args.port, scene=args.scene, root=args.root)
-
-
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="sg2loc", description="SG2Loc: sequential visual localization on 3D scene graphs")
     p.add_argument("--root", help="scene folder (default: the shipped sample_scenes/, or $SG2LOC_SCENES)")
@@ -292,11 +283,15 @@ def build_parser() -> argparse.ArgumentParser:
 
     from .cli_import import add_import_parser
     add_import_parser(sub)
-    s = sub.add_parser("serve", help="start the web explorer")
-    s.add_argument("--host", default="127.0.0.1")
-    s.add_argument("--port", type=int, default=8000)
-    s.add_argument("--scene", help="default scene: a name, a scene folder, or a folder of scenes (e.g. from `sg2loc import`)")
-    s.set_defaults(fn=cmd_serve)
+    # Commands of higher layers (the explorer's `serve`) register themselves through the
+    # "sg2loc.commands" entry point: the library never imports them.
+    from importlib.metadata import entry_points
+
+    for ep in entry_points(group="sg2loc.commands"):
+        try:
+            ep.load()(sub)
+        except Exception as e:  # a broken plugin must not take the CLI down
+            print(f"sg2loc: warning: command plugin {ep.name!r} not available ({e})", file=sys.stderr)
     return p
 
 

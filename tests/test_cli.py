@@ -94,3 +94,16 @@ def test_scene_may_be_a_folder(root, capsys):
     assert "against map tiny" in capsys.readouterr().out
     assert main(["localize", "--scene", str(root), "--length", "3", "--preset", "ci", "--set", "refine.enabled=false"]) == 0
     assert main(["localize", "--scene", str(root / "tiny" / "map")]) == 2
+
+
+def test_serve_is_a_plugin_of_the_library_cli(capsys):
+    """`sg2loc serve` comes from the app through the entry point; the library never imports app."""
+    import pathlib
+    import re
+
+    with pytest.raises(SystemExit):
+        main(["serve", "--help"])
+    assert "--port" in capsys.readouterr().out
+    lib = pathlib.Path(__file__).resolve().parents[1] / "sg2loc"
+    bad = [p for p in lib.rglob("*.py") if re.search(r"^\s*(import|from)\s+(viser|fastapi|app)\b", p.read_text(), re.M)]
+    assert not bad, bad
