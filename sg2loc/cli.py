@@ -124,13 +124,8 @@ def cmd_localize(args) -> int:
     _scene_folder(args)
     root = _root(args)
     pr = pairings(root, [args.scene])[0]
-    if args.map:
-        from .geometry import invert
-
-        if args.map == args.scene:
-            pr = type(pr)(args.scene, args.scene, np.eye(4))
-        else:
-            raise UserError("--map can only be the scene itself (or leave it out for the cross-temporal pairing)")
+    if args.own_map:
+        pr = type(pr)(args.scene, args.scene, np.eye(4))
     sequence = args.sequence or root.scenes[args.scene].sequences[0]
     seq = root.sequence(args.scene, sequence)
     length = args.length or min(10, len(seq) - args.start)
@@ -147,17 +142,17 @@ def cmd_localize(args) -> int:
         snaps.append(s)
         for k, v in s.timings.items():
             stage[k] = stage.get(k, 0.0) + v
-        if s.phase in ("update",) or s.phase in ("refine", "done"):
-            if cur != s.round and s.phase == "update":
-                if bar:
-                    bar.close()
-                cur = s.round
-                bar = tqdm(total=length, desc=f"round {s.round + 1}/{s.n_rounds} stride {s.stride}",
-                           unit="frame", file=sys.stderr, leave=True)
-            if bar and s.phase == "update":
-                err = "" if s.pos_error is None else f"{s.pos_error:.2f} m {s.rot_error:.1f}°"
-                bar.set_postfix_str(f"N={s.n_particles} ESS={s.ess:.0f} {err}")
-                bar.update(1)
+        if s.phase != "update":
+            continue
+        if cur != s.round:  # a new round: a new progress bar
+            if bar:
+                bar.close()
+            cur = s.round
+            bar = tqdm(total=length, desc=f"round {s.round + 1}/{s.n_rounds} stride {s.stride}",
+                       unit="frame", file=sys.stderr, leave=True)
+        err = "" if s.pos_error is None else f"{s.pos_error:.2f} m {s.rot_error:.1f}°"
+        bar.set_postfix_str(f"N={s.n_particles} ESS={s.ess:.0f} {err}")
+        bar.update(1)
     if bar:
         bar.close()
     total = time.perf_counter() - t0
@@ -217,14 +212,13 @@ def cmd_eval(args) -> int:
         print(msg, file=sys.stderr, flush=True)
 
     t0 = time.perf_counter()
-    res = run_benchmark(root, cfg, args.lengths, Path(args.out), scenes=args.scenes, ablation=args.ablation,
+    run_benchmark(root, cfg, args.lengths, Path(args.out), scenes=args.scenes, ablation=args.ablation,
                         preset_name=args.preset, encoder_cfg=SimulatedEncoderConfig(seed=cfg.seed),
                         max_sequences=args.max_sequences, progress=None if args.quiet else progress,
                         ablation_lengths=args.ablation_lengths, windows_per_sequence=args.windows_per_sequence)
     print((Path(args.out) / "table.md").read_text())
     print(f"wrote {args.out}/results.json, table.md, error_cdf.png and per-sequence CSVs "
           f"in {time.perf_counter() - t0:.0f} s")
-    del res
     return 0
 
 
@@ -262,7 +256,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--sequence")
     s.add_argument("--start", type=int, default=0)
     s.add_argument("--length", type=int)
-    s.add_argument("--map", help="localize against this scene's own map instead of the cross-temporal one")
+    s.add_argument("--own-map", action="store_true",
+                   help="localize against the scene's own map instead of the cross-temporal one")
     s.add_argument("--record", help="write the snapshots to this file")
     s.add_argument("--json", help="write the result as JSON")
     common(s)

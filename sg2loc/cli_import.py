@@ -5,6 +5,7 @@ Wired into ``sg2loc/cli.py`` with ``add_import_parser(sub)``.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import sys
 import time
@@ -54,13 +55,20 @@ def _report(args, summary: dict, t0: float) -> int:
     return 0
 
 
+@contextlib.contextmanager
+def _warnings_to_stderr():
+    """Importer warnings (skipped frames, invalid poses) as one "warning: ..." line each."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("always")
+        warnings.showwarning = lambda m, *a, **k: print(f"warning: {m}", file=sys.stderr)
+        yield
+
+
 def cmd_import_scannet(args) -> int:
     from .datasets.scannet import import_scannet
 
     t0 = time.perf_counter()
-    with warnings.catch_warnings():
-        warnings.simplefilter("always")
-        warnings.showwarning = lambda m, *a, **k: print(f"warning: {m}", file=sys.stderr)
+    with _warnings_to_stderr():
         summary = import_scannet(
             args.scan_dir, args.out, scan=args.scan, labels=args.labels, frames=args.frames,
             topology=args.topology, map_scan=args.map_scan, map_transform=args.map_transform,
@@ -75,9 +83,7 @@ def cmd_import_3rscan(args) -> int:
     from .datasets.scan3r import import_3rscan
 
     t0 = time.perf_counter()
-    with warnings.catch_warnings():
-        warnings.simplefilter("always")
-        warnings.showwarning = lambda m, *a, **k: print(f"warning: {m}", file=sys.stderr)
+    with _warnings_to_stderr():
         summary = import_3rscan(
             args.scan_dir, args.out, scans=args.scan, meta=args.meta, rescans=not args.no_rescans,
             mesh=args.mesh, features=args.features, object_embeddings=args.object_embeddings,

@@ -78,6 +78,7 @@ def run_benchmark(root: SampleRoot, cfg: LocalizerConfig, lengths: list[int], ou
     """Run every variant x length x window; write results.json, CSVs, a table and a CDF plot."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "progress.jsonl").unlink(missing_ok=True)  # this run's windows only
     # "semantic+depth+rgb" is the full run's filter pose before PnP: the refinement runs after
     # the filter and draws no random numbers from it, so the same run gives both rows.
     variants = {k: v for k, v in ABLATIONS.items() if k != "semantic+depth+rgb"} if ablation else {"full": {}}

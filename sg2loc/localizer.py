@@ -343,7 +343,6 @@ class Localizer:
         if mle is not None and gt is not None:
             pe, re = pose_errors(mle, gt)
         # Patch labels (instance ids) of the query prediction and ray-cast at the MLE and GT.
-        emb = self.embeddings(k)
         obs = self.observation(k, rround)
         ids = self.scene.instance_ids
         rows, cols = b.patch_rows, b.patch_cols
@@ -359,12 +358,11 @@ class Localizer:
                 rend_mle, j = lab[0], 1
             if gt is not None:
                 rend_gt = lab[j]
-        del emb
 
         def sel(a):
             return None if a is None else np.asarray(a)[order].astype(np.float32)
 
-        sc = scores if scores is not None else None
+        sc = scores
         return Snapshot(
             step=st.step_index, round=rround, n_rounds=self.n_rounds, frame=k, phase=phase,
             stride=b.stride, n_particles=0 if ps is None else len(ps),

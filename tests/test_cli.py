@@ -77,8 +77,9 @@ def test_eval_writes_schema(root, tmp_path, capsys):
     assert set(per["recall"]) == {"0.25m,2deg", "0.25m", "2deg", "0.1m,5deg", "0.25m,10deg"}
     for k in ("median_pos_m", "median_rot_deg", "sec_per_frame"):
         assert isinstance(per[k], float)
-    assert list(res["ablation"]) == ["semantic", "semantic+depth", "semantic+depth+rgb", "full"] or \
-        set(res["ablation"]) == {"semantic", "semantic+depth", "semantic+depth+rgb", "full"}
+    assert set(res["ablation"]) == {"semantic", "semantic+depth", "semantic+depth+rgb", "full"}
+    assert [json.loads(line)["variant"] for line in (out / "progress.jsonl").read_text().splitlines()] == \
+        ["semantic"] * 2 + ["semantic+depth"] * 2 + ["full"] * 2
     assert res["ablation"]["full"]["3"] == per
     table = (out / "table.md").read_text()
     assert "semantic+depth" in table and "R@0.25m" in table
@@ -107,3 +108,14 @@ def test_serve_is_a_plugin_of_the_library_cli(capsys):
     lib = pathlib.Path(__file__).resolve().parents[1] / "sg2loc"
     bad = [p for p in lib.rglob("*.py") if re.search(r"^\s*(import|from)\s+(viser|fastapi|app)\b", p.read_text(), re.M)]
     assert not bad, bad
+
+
+def test_unreadable_frame_is_one_line(root, tmp_path, capsys):
+    """A corrupt label PNG in a sequence gives one line naming the file, not a traceback."""
+    import shutil
+    bad = tmp_path / "bad"
+    shutil.copytree(root, bad)
+    (bad / "tiny" / "sequences" / "seq0" / "labels" / "000001.png").write_bytes(b"not a png")
+    rc = main(["--root", str(bad), "localize", "--scene", "tiny", "--length", "3", "--preset", "ci"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "000001.png: missing or unreadable labels image" in err and err.count("\n") == 1

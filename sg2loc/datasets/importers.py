@@ -40,7 +40,7 @@ import cv2
 import numpy as np
 
 from ..geometry import Intrinsics, invert, ray_bundle
-from ..scene import SceneGraph, SceneObject
+from ..scene import SceneFormatError, SceneGraph, SceneObject
 
 IMPORTER_VERSION = "1.0"
 EMBED_DIM = 400  #: SceneGraphLoc's object embedding size (as sg2loc.synth.embeddings)
@@ -48,7 +48,7 @@ RESCAN_COS = 0.97  #: cosine between an object's embedding in two scans (as the 
 JPEG_QUALITY = 92
 
 
-class DatasetError(ValueError):
+class DatasetError(SceneFormatError):
     """An input folder or file is missing or malformed (one-line message)."""
 
 

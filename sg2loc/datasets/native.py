@@ -38,6 +38,26 @@ class Frame:
     odom_from_cam: np.ndarray  #: (4, 4) float64 (its tilt is the gravity estimate)
 
 
+def read_rgb(path: Path) -> np.ndarray:
+    """(H, W, 3) uint8 RGB of an image file; a missing or unreadable file is a one-line error."""
+    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise SceneFormatError(f"{path}: missing or unreadable image")
+    return np.ascontiguousarray(bgr[:, :, ::-1])
+
+
+def read_uint16(path: Path, what: str = "depth") -> np.ndarray:
+    """A 16-bit PNG (depth in mm, or labels) as stored; anything else is a one-line error."""
+    a = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if a is None:
+        raise SceneFormatError(f"{path}: missing or unreadable {what} image")
+    if what == "depth" and a.dtype != np.uint16:
+        raise SceneFormatError(f"{path}: depth must be 16-bit (mm), got {a.dtype}")
+    if a.ndim != 2:
+        raise SceneFormatError(f"{path}: {what} image must have one channel, got shape {a.shape}")
+    return a
+
+
 def read_pose_file(path: Path) -> tuple[list[str], np.ndarray]:
     """Lines of "<id> 16 floats" -> (ids, (N, 4, 4) float64)."""
     ids, mats = [], []
@@ -99,23 +119,18 @@ class Sequence:
         if not 0 <= k < len(self):
             raise IndexError(f"{self.scene}/{self.name} has {len(self)} frames; frame {k} does not exist")
         fid = self.frame_ids[k]
-        bgr = cv2.imread(str(self.folder / "rgb" / f"{fid}.jpg"), cv2.IMREAD_COLOR)
-        if bgr is None:
-            raise SceneFormatError(f"{self.folder}/rgb/{fid}.jpg: missing or unreadable")
+        rgb = read_rgb(self.folder / "rgb" / f"{fid}.jpg")
         depth = None
         dpath = self.folder / "depth" / f"{fid}.png"
         if dpath.is_file():
-            raw = cv2.imread(str(dpath), cv2.IMREAD_UNCHANGED)
-            depth = raw.astype(np.float32) / self.depth_scale
+            depth = read_uint16(dpath, "depth").astype(np.float32) / self.depth_scale
         labels = None
         lpath = self.folder / "labels" / f"{fid}.png"
         if lpath.is_file():
-            labels = cv2.imread(str(lpath), cv2.IMREAD_UNCHANGED).astype(np.int32)
-        for a in (bgr, depth, labels):
+            labels = read_uint16(lpath, "labels").astype(np.int32)
+        for a in (rgb, depth, labels):
             if a is not None:
                 a.setflags(write=False)
-        rgb = np.ascontiguousarray(bgr[:, :, ::-1])
-        rgb.setflags(write=False)
         return Frame(frame_id=fid, rgb=rgb, depth=depth, labels=labels,
                      world_from_cam_gt=None if self.gt_poses is None else self.gt_poses[k],
                      odom_from_cam=self.odometry[k])

@@ -30,12 +30,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
-import cv2
 import numpy as np
 
 from ..geometry import Intrinsics
 from . import importers as I
 from .importers import DatasetError, ObjectPart
+from .native import read_rgb, read_uint16
 
 ANNOTATED = "labels.instances.annotated.v2.ply"
 REFINED = "mesh.refined.v2.obj"
@@ -271,22 +271,6 @@ def frame_ids(seq_dir: Path) -> list[str]:
     return sorted(p.name.split(".")[0].split("-")[-1] for p in seq_dir.glob("frame-*.color.jpg"))
 
 
-def _rgb(p: Path) -> np.ndarray:
-    bgr = cv2.imread(str(p), cv2.IMREAD_COLOR)
-    if bgr is None:
-        raise DatasetError(f"{p}: missing or unreadable")
-    return np.ascontiguousarray(bgr[:, :, ::-1])
-
-
-def _depth(p: Path) -> np.ndarray:
-    d = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
-    if d is None:
-        raise DatasetError(f"{p}: missing or unreadable")
-    if d.dtype != np.uint16:
-        raise DatasetError(f"{p}: depth must be 16-bit (mm), got {d.dtype}")
-    return d
-
-
 def load_frames(scan_dir: Path, step: int = 1, max_frames: int | None = None):
     """(records, colour K, depth K or None, skipped ids) of ``<scan>/sequence``."""
     seq = scan_dir / "sequence"
@@ -310,8 +294,8 @@ def load_frames(scan_dir: Path, step: int = 1, max_frames: int | None = None):
             continue
         dp = seq / f"frame-{i}.depth.pgm"
         recs.append(I.FrameRecord(source_id=i, world_from_cam=I.orthonormalize(P),
-                                  load_rgb=(lambda p=seq / f"frame-{i}.color.jpg": _rgb(p)),
-                                  load_depth=(lambda p=dp: _depth(p)) if (depth is not None and dp.is_file()) else None))
+                                  load_rgb=(lambda p=seq / f"frame-{i}.color.jpg": read_rgb(p)),
+                                  load_depth=(lambda p=dp: read_uint16(p)) if (depth is not None and dp.is_file()) else None))
     if skipped:
         warnings.warn(f"{scan_dir.name}: skipped {len(skipped)} frame(s) with an invalid (inf/nan) pose: "
                       + ", ".join(skipped[:10]) + (" ..." if len(skipped) > 10 else ""))

@@ -35,12 +35,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
-import cv2
 import numpy as np
 
 from ..geometry import Intrinsics, invert
 from . import importers as I
 from .importers import DatasetError, ObjectPart
+from .native import read_rgb, read_uint16
 
 SCAN_RE = re.compile(r"(scene\d{4}_\d{2})")
 NATIVE_COLOR = (1296, 968)
@@ -413,22 +413,6 @@ def _intr(K: np.ndarray, w: int, h: int) -> Intrinsics:
     return Intrinsics(float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), int(w), int(h))
 
 
-def _imread_rgb(path: Path) -> np.ndarray:
-    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if bgr is None:
-        raise DatasetError(f"{path}: missing or unreadable image")
-    return np.ascontiguousarray(bgr[:, :, ::-1])
-
-
-def _imread_depth(path: Path) -> np.ndarray:
-    d = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if d is None:
-        raise DatasetError(f"{path}: missing or unreadable depth image")
-    if d.dtype != np.uint16:
-        raise DatasetError(f"{path}: depth must be 16-bit (mm), got {d.dtype}")
-    return d
-
-
 @dataclass
 class FrameList:
     records: list  #: importers.FrameRecord (valid poses only)
@@ -460,7 +444,7 @@ def load_frames(files: ScanNetFiles, step: int | None = None, max_frames: int | 
         if not Kc_path.is_file():
             raise DatasetError(f"{Kc_path}: missing")
         Kc = _read_k(Kc_path)
-        first = _imread_rgb(d / "color" / f"{names[0]}.jpg") if names else None
+        first = read_rgb(d / "color" / f"{names[0]}.jpg") if names else None
         wc, hc = (first.shape[1], first.shape[0]) if first is not None else NATIVE_COLOR
         if Kc[0, 0] < 1000 and wc >= 1200:
             warnings.warn(f"{Kc_path}: fx {Kc[0, 0]:.1f} < 1000 looks like depth intrinsics; "
@@ -472,7 +456,7 @@ def load_frames(files: ScanNetFiles, step: int | None = None, max_frames: int | 
         dpaths = sorted((d / "depth").glob("*.png")) if (d / "depth").is_dir() else []
         depth = None
         if dpaths:
-            d0 = _imread_depth(dpaths[0])
+            d0 = read_uint16(dpaths[0])
             Kd_path = d / "intrinsic" / "intrinsic_depth.txt"
             depth = _intr(_read_k(Kd_path), d0.shape[1], d0.shape[0]) if Kd_path.is_file() \
                 else color.scaled(d0.shape[1], d0.shape[0])
@@ -491,11 +475,11 @@ def load_frames(files: ScanNetFiles, step: int | None = None, max_frames: int | 
         names = sorted(p.stem for p in d.glob("*.jpg"))
         step = 1 if step is None else step
         Kc = _read_k(d / "intrinsic.txt")
-        first = _imread_rgb(d / f"{names[0]}.jpg")
+        first = read_rgb(d / f"{names[0]}.jpg")
         color = _intr(Kc, first.shape[1], first.shape[0])
         depth = None
         if (d / f"{names[0]}.png").is_file():
-            d0 = _imread_depth(d / f"{names[0]}.png")
+            d0 = read_uint16(d / f"{names[0]}.png")
             depth = color.scaled(d0.shape[1], d0.shape[0])
             notes["depth_intrinsics"] = "colour K scaled to the depth size (posed images ship no depth K)"
         pose_of = lambda n: d / f"{n}.txt"
@@ -523,8 +507,8 @@ def load_frames(files: ScanNetFiles, step: int | None = None, max_frames: int | 
             skipped.append(n)
             continue
         records.append(I.FrameRecord(source_id=n, world_from_cam=I.orthonormalize(P),
-                                     load_rgb=(lambda p=rgb_of(n): _imread_rgb(p)),
-                                     load_depth=None if depth is None else (lambda p=depth_of(n): _imread_depth(p))))
+                                     load_rgb=(lambda p=rgb_of(n): read_rgb(p)),
+                                     load_depth=None if depth is None else (lambda p=depth_of(n): read_uint16(p))))
     if skipped:
         warnings.warn(f"{files.scan_id}: skipped {len(skipped)} frame(s) with an invalid (-inf/nan) pose: "
                       + ", ".join(skipped[:10]) + (" ..." if len(skipped) > 10 else ""))
