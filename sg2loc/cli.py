@@ -35,6 +35,19 @@ def _scene_folder(args) -> None:
     args.root, args.scene = str(p), scenes[0]
 
 
+_IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
+
+
+def _write_output(path: Path, data: bytes) -> None:
+    """Write an output file atomically (sg2loc.atomic); an unwritable path is a UserError."""
+    from .atomic import write_bytes
+
+    try:
+        write_bytes(path, data)
+    except OSError as e:
+        raise UserError(f"{path}: cannot write ({e.strerror or e})") from None
+
+
 def _root(args):
     from .datasets.native import SampleRoot, default_root
 
@@ -85,9 +98,11 @@ def cmd_render(args) -> int:
         T = f.world_from_cam_gt
     img = side_by_side(f, sg, T, seq.intrinsics)
     out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(out), img[:, :, ::-1]):
-        raise UserError(f"could not write {out}")
+    ok, png = cv2.imencode(out.suffix or ".png", img[:, :, ::-1]) if out.suffix.lower() in _IMAGE_SUFFIXES \
+        else (False, None)
+    if not ok:
+        raise UserError(f"{out}: cannot write an image with suffix {out.suffix!r} (use .png or .jpg)")
+    _write_output(out, png.tobytes())
     print(f"wrote {out} ({img.shape[1]}x{img.shape[0]}): map {sg.name} at the GT pose of "
           f"{args.scene}/{args.sequence} frame {args.frame}")
     return 0
@@ -189,17 +204,21 @@ def cmd_localize(args) -> int:
           f"{loc.caster.threads} threads): " + ", ".join(f"{k} {v:.2f}" for k, v in sorted(stage.items())))
     print(f"total {total:.2f} s, {total / length:.2f} s/frame")
     if args.json:
-        Path(args.json).write_text(json.dumps(res, indent=1) + "\n")
+        _write_output(Path(args.json), (json.dumps(res, indent=1) + "\n").encode())
         print(f"wrote {args.json}")
     if args.record:
         from .recording import write_recording
 
-        write_recording(args.record, snaps, {"result": res, "config": cfg.to_dict()})
+        try:
+            write_recording(args.record, snaps, {"result": res, "config": cfg.to_dict()})
+        except OSError as e:
+            raise UserError(f"{args.record}: cannot write the recording ({e.strerror or e})") from None
         print(f"recorded {len(snaps)} snapshots to {args.record}")
     return 0
 
 
 def cmd_eval(args) -> int:
+    from .config import with_overrides
     from .encoders import SimulatedEncoderConfig
     from .evaluate import run_benchmark
 
@@ -207,6 +226,21 @@ def cmd_eval(args) -> int:
     root = _root(args)
     for s in args.scenes or []:
         root._check(s)
+    grid_given = any(kv.split("=", 1)[0].strip() == "patch_grid" for kv in args.set or [])
+    encoder = None
+    if args.encoder == "precomputed":
+        from .datasets.sgloc import native_encoder
+
+        encoder = native_encoder(root.root, args.scenes)
+        if grid_given and tuple(cfg.patch_grid) != tuple(encoder.grid):
+            raise UserError(f"--set patch_grid={cfg.patch_grid[0]},{cfg.patch_grid[1]} does not match the stored "
+                            f"features' grid {encoder.grid[0]}x{encoder.grid[1]}")
+        cfg = with_overrides(cfg, {"patch_grid": f"{encoder.grid[0]},{encoder.grid[1]}"})
+    elif not grid_given and (hint := root.patch_grid_hint(args.scenes)) is not None:
+        # An imported dataset's native patch grid (e.g. ScanNet's 32x24 DINOv2 tokens).
+        cfg = with_overrides(cfg, {"patch_grid": f"{hint[0]},{hint[1]}"})
+        print(f"patch grid {hint[0]}x{hint[1]} (the dataset's import hint; override with --set patch_grid=C,R)",
+              file=sys.stderr)
 
     def progress(msg):
         print(msg, file=sys.stderr, flush=True)
@@ -215,10 +249,34 @@ def cmd_eval(args) -> int:
     run_benchmark(root, cfg, args.lengths, Path(args.out), scenes=args.scenes, ablation=args.ablation,
                         preset_name=args.preset, encoder_cfg=SimulatedEncoderConfig(seed=cfg.seed),
                         max_sequences=args.max_sequences, progress=None if args.quiet else progress,
-                        ablation_lengths=args.ablation_lengths, windows_per_sequence=args.windows_per_sequence)
+                        ablation_lengths=args.ablation_lengths, windows_per_sequence=args.windows_per_sequence,
+                        encoder=encoder)
     print((Path(args.out) / "table.md").read_text())
     print(f"wrote {args.out}/results.json, table.md, error_cdf.png and per-sequence CSVs "
           f"in {time.perf_counter() - t0:.0f} s")
+    return 0
+
+
+def cmd_bench(args) -> int:
+    from .bench import format_table, run_bench
+
+    root = _root(args)
+    root._check(args.scene)
+    if args.repeats is not None and args.repeats < 1:
+        raise UserError("--repeats must be >= 1")
+
+    def progress(msg):
+        print(f"bench: {msg}", file=sys.stderr, flush=True)
+
+    res = run_bench(root, args.scene, quick=args.quick, repeats=args.repeats, plot=args.plot,
+                    progress=None if args.quiet else progress)
+    print(format_table(res))
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(res, indent=1) + "\n")
+        print(f"wrote {args.json}")
+    if args.plot:
+        print(f"wrote {args.plot}")
     return 0
 
 
@@ -269,12 +327,23 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--lengths", type=int, nargs="+", default=[5, 10, 25])
     s.add_argument("--ablation", action="store_true", help="add the paper's Table 6 rows: semantic, +depth, +depth+RGB, +PnP")
     s.add_argument("--ablation-lengths", type=int, nargs="+", help="run the ablation rows only at these lengths")
+    s.add_argument("--encoder", choices=("simulated", "precomputed"), default="simulated",
+                   help="patch embeddings: simulated from GT labels, or the features.npz stored by `sg2loc import --features`")
     s.add_argument("--max-sequences", type=int, help="cap per length (quick checks)")
     s.add_argument("--windows-per-sequence", type=int, help="only the first K windows of every query sequence (a subset spread over all scenes)")
     s.add_argument("--out", required=True)
     s.add_argument("--quiet", action="store_true")
     common(s)
     s.set_defaults(fn=cmd_eval)
+
+    s = sub.add_parser("bench", help="performance harness: raw Embree cast vs full update, scaling (docs/performance.md)")
+    s.add_argument("--scene", default="studio", help="the map the configurations run on (default studio)")
+    s.add_argument("--json", help="write the results as JSON")
+    s.add_argument("--plot", help="write the scaling plot (PNG)")
+    s.add_argument("--quick", action="store_true", help="scaled-down particle counts (a smoke run, seconds)")
+    s.add_argument("--repeats", type=int, help="timed repeats per measurement (median; default 5, quick 2)")
+    s.add_argument("--quiet", action="store_true")
+    s.set_defaults(fn=cmd_bench)
 
     from .cli_import import add_import_parser
     add_import_parser(sub)

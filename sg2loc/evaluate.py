@@ -19,6 +19,7 @@ from typing import Callable
 
 import numpy as np
 
+from .atomic import atomic_open, atomic_path, write_text
 from .config import LocalizerConfig, with_overrides
 from .datasets.native import SampleRoot
 from .encoders import SimulatedEncoder, SimulatedEncoderConfig
@@ -74,19 +75,29 @@ def run_benchmark(root: SampleRoot, cfg: LocalizerConfig, lengths: list[int], ou
                   encoder_cfg: SimulatedEncoderConfig | None = None, max_sequences: int | None = None,
                   progress: Callable[[str], None] | None = None,
                   ablation_lengths: list[int] | None = None,
-                  windows_per_sequence: int | None = None) -> dict:
-    """Run every variant x length x window; write results.json, CSVs, a table and a CDF plot."""
+                  windows_per_sequence: int | None = None, encoder=None) -> dict:
+    """Run every variant x length x window; write results.json, CSVs, a table and a CDF plot.
+
+    ``encoder``: a fixed PatchEncoder for every window (e.g. stored SceneGraphLoc features,
+    :func:`sg2loc.datasets.sgloc.native_encoder`); default: a SimulatedEncoder per map with
+    ``encoder_cfg``.
+    """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "progress.jsonl").unlink(missing_ok=True)  # this run's windows only
     # "semantic+depth+rgb" is the full run's filter pose before PnP: the refinement runs after
     # the filter and draws no random numbers from it, so the same run gives both rows.
-    variants = {k: v for k, v in ABLATIONS.items() if k != "semantic+depth+rgb"} if ablation else {"full": {}}
+    # "full" runs first: an interrupted run still has the headline row in progress.jsonl.
+    variants = {"full": {}}
+    if ablation:
+        variants.update({k: v for k, v in ABLATIONS.items() if k not in ("semantic+depth+rgb", "full")})
     if ablation and ablation_lengths:
         lengths_for = {k: (lengths if k == "full" else [L for L in lengths if L in ablation_lengths]) for k in variants}
     else:
         lengths_for = {k: lengths for k in variants}
-    results: dict = {"preset": preset_name, "lengths": {}, "ablation": {}}
+    results: dict = {"preset": preset_name, "lengths": {}, "ablation": {},
+                     "encoder": "simulated" if encoder is None else type(encoder).__name__,
+                     "patch_grid": list(cfg.patch_grid)}
     per_seq_rows: dict[str, list] = {}
     cdf: dict[str, tuple] = {}
     for vname, ov in variants.items():
@@ -96,7 +107,7 @@ def run_benchmark(root: SampleRoot, cfg: LocalizerConfig, lengths: list[int], ou
             rows, pos, rot, cpos, crot, secs, frames = [], [], [], [], [], 0.0, 0
             for pr in pairings(root, scenes):
                 scene = root.scene_graph(pr.map_scene)
-                enc = SimulatedEncoder(scene, tuple(vcfg.patch_grid), encoder_cfg)
+                enc = encoder or SimulatedEncoder(scene, tuple(vcfg.patch_grid), encoder_cfg)
                 for seq in root.scenes[pr.query_scene].sequences:
                     n = len(root.sequence(pr.query_scene, seq))
                     starts = list(range(0, n - L + 1, L))[:windows_per_sequence]
@@ -148,17 +159,17 @@ def run_benchmark(root: SampleRoot, cfg: LocalizerConfig, lengths: list[int], ou
                 results["ablation"]["semantic+depth+rgb"] = {k: v for k, v in per_len_coarse.items()
                                                              if k in map(str, lengths_for["semantic"])}
             results["ablation"][vname] = per_len
-    (out_dir / "results.json").write_text(json.dumps(results, indent=2) + "\n")
+    write_text(out_dir / "results.json", json.dumps(results, indent=2) + "\n")
     for key, rows in per_seq_rows.items():
         if rows:
-            with open(out_dir / f"sequence_poses_and_errors_{key}.csv", "w", newline="") as f:
+            with atomic_open(out_dir / f"sequence_poses_and_errors_{key}.csv", "w", newline="") as f:
                 w = csv.DictWriter(f, fieldnames=list(rows[0]))
                 w.writeheader()
                 w.writerows(rows)
     table_rows = {f"SG2Loc ({preset_name})": results["lengths"]}
     if ablation:
         table_rows = {name: results["ablation"][name] for name in ABLATIONS if name in results["ablation"]}
-    (out_dir / "table.md").write_text(markdown_table(table_rows, lengths))
+    write_text(out_dir / "table.md", markdown_table(table_rows, lengths))
     plot_cdfs(cdf, out_dir / "error_cdf.png")
     return results
 
@@ -183,5 +194,6 @@ def plot_cdfs(cdf: dict[str, tuple], path: Path) -> None:
         a.grid(alpha=0.3)
     ax[1].legend(fontsize=7, loc="lower right")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110, format=Path(path).suffix.lstrip(".") or "png")
     plt.close(fig)

@@ -79,7 +79,7 @@ def test_eval_writes_schema(root, tmp_path, capsys):
         assert isinstance(per[k], float)
     assert set(res["ablation"]) == {"semantic", "semantic+depth", "semantic+depth+rgb", "full"}
     assert [json.loads(line)["variant"] for line in (out / "progress.jsonl").read_text().splitlines()] == \
-        ["semantic"] * 2 + ["semantic+depth"] * 2 + ["full"] * 2
+        ["full"] * 2 + ["semantic"] * 2 + ["semantic+depth"] * 2
     assert res["ablation"]["full"]["3"] == per
     table = (out / "table.md").read_text()
     assert "semantic+depth" in table and "R@0.25m" in table

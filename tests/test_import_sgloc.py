@@ -2,6 +2,7 @@
 3RScan rotated 16x9 token order, landscape patch annotations, ScanNet's natural 24x32 order,
 numpy-integer Features3D keys, and the native features.npz."""
 
+import json
 import pickle
 import warnings
 
@@ -147,10 +148,9 @@ def test_unreadable_pickle_is_one_line(tmp_path):
         G.load_patch_features(tmp_path, "s", "3rscan")
 
 
-def test_import_3rscan_with_features_end_to_end(tmp_path):
-    """Features made from the frames' GT objects (prototype + noise), stored in the rotated
-    order: after import, the precomputed encoder's top-1 object per patch is the patch's GT
-    object, i.e. features, annotations, map embeddings and keys line up."""
+def _import_with_features(tmp_path):
+    """A 3RScan fixture with SceneGraphLoc features made from the frames' GT objects
+    (prototype + noise, stored in the rotated order), imported with patch-mean embeddings."""
     root = make_3rscan(tmp_path / "src", n=5)
     sd = root / "scenes" / REF
     geom = R3.load_geometry(sd)
@@ -175,6 +175,13 @@ def test_import_3rscan_with_features_end_to_end(tmp_path):
         warnings.simplefilter("ignore")
         R3.import_3rscan(root, out, scans=[REF], rescans=False, features=root / "files",
                          object_embeddings="patch-mean", min_frames=3)
+    return out, Dm
+
+
+def test_import_3rscan_with_features_end_to_end(tmp_path):
+    """After import, the precomputed encoder's top-1 object per patch is the patch's GT
+    object, i.e. features, annotations, map embeddings and keys line up."""
+    out, Dm = _import_with_features(tmp_path)
     r = SampleRoot(out)
     sg = r.scene_graph(REF)
     assert sg.embeddings.shape[1] == Dm and "patch features" in sg.meta["embeddings"]
@@ -191,3 +198,25 @@ def test_import_3rscan_with_features_end_to_end(tmp_path):
         hits += int(np.sum(top[m] == ids[m]))
         total += int(m.sum())
     assert total > 100 and hits / total > 0.9
+
+
+def test_eval_with_precomputed_features_and_grid_hint(tmp_path, capsys):
+    """`eval --encoder precomputed` localizes with the stored features on their own grid;
+    the simulated run takes the importer's patch_grid_hint (16x9 on 3RScan) by default; a
+    --set grid that contradicts the stored features is a one-line error."""
+    from sg2loc.cli import main
+
+    out, _ = _import_with_features(tmp_path)
+    common = ["eval", "--dataset", str(out), "--lengths", "3", "--preset", "ci", "--quiet",
+              "--set", "refine.enabled=false"]
+    assert main(common + ["--encoder", "precomputed", "--out", str(tmp_path / "pre")]) == 0
+    res = json.loads((tmp_path / "pre" / "results.json").read_text())
+    assert res["encoder"] == "PrecomputedEncoder" and res["patch_grid"] == [16, 9]
+    assert res["lengths"]["3"]["sequences"] >= 1
+    assert main(common + ["--out", str(tmp_path / "sim")]) == 0
+    assert "import hint" in capsys.readouterr().err
+    res = json.loads((tmp_path / "sim" / "results.json").read_text())
+    assert res["encoder"] == "simulated" and res["patch_grid"] == [16, 9]
+    assert main(common + ["--encoder", "precomputed", "--set", "patch_grid=32,24", "--out", str(tmp_path / "bad")]) == 2
+    err = capsys.readouterr().err
+    assert "does not match the stored features' grid 16x9" in err and err.count("\n") == 1

@@ -161,6 +161,31 @@ class SampleRoot:
             out[d.name] = SceneInfo(d.name, meta.get("rescan_of"), seqs)
         return out
 
+    @cached_property
+    def import_info(self) -> dict[str, dict]:
+        """Per scene, what `sg2loc import` recorded in ``index.json`` ("importers"): source,
+        labels, odometry, ``patch_grid_hint`` (the dataset's native patch grid), ...; empty for
+        folders not made by an importer."""
+        index = self.root / "index.json"
+        if not index.is_file():
+            return {}
+        try:
+            data = json.loads(index.read_text())
+        except (OSError, ValueError) as e:
+            raise SceneFormatError(f"{index}: not readable JSON ({e})") from None
+        imp = data.get("importers", {}) if isinstance(data, dict) else {}
+        return {k: v for k, v in imp.items() if isinstance(v, dict)} if isinstance(imp, dict) else {}
+
+    def patch_grid_hint(self, scenes: list[str] | None = None) -> tuple[int, int] | None:
+        """The patch grid (cols, rows) the importer recommends for these scenes (all must
+        agree), or None when there is none."""
+        hints = {tuple(int(v) for v in self.import_info[s]["patch_grid_hint"])
+                 for s in (scenes or self.scenes) if "patch_grid_hint" in self.import_info.get(s, {})}
+        if len(hints) > 1:
+            raise SceneFormatError(f"{self.root}: scenes recommend different patch grids {sorted(hints)}; "
+                                   "pick one with --set patch_grid=C,R")
+        return hints.pop() if hints else None
+
     def _check(self, scene: str) -> SceneInfo:
         if scene not in self.scenes:
             known = ", ".join(self.scenes) or "none"
