@@ -7,24 +7,39 @@ Viewer sessions (one per browser client) are listed here too, under the id the v
 
 from __future__ import annotations
 
-from typing import Any, Literal, Union
+import asyncio
+import logging
+from typing import Annotated, Any, Literal, Union
 
 import cv2
 import numpy as np
 from fastapi import APIRouter, Path, Query, Request
 from fastapi.responses import Response
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, StringConstraints
 
-from sg2loc.config import field_docs
+from sg2loc.config import MAX_PARTICLES, field_docs
 from sg2loc.visualize import depth_image, label_image
+
+from sg2loc.scene import SceneFormatError
 
 from .session import SessionError, SessionSpec, flatten_config, snapshot_summary
 from .thumbnails import png_bytes
 
+log = logging.getLogger("sg2loc.app")
+
 IMAGE_KINDS = ("query", "depth", "predicted_labels", "rendered_labels_mle", "rendered_labels_gt")
 STEP_TIMEOUT_S = 600.0
 
-OverrideValue = Union[bool, int, float, str, list[Union[int, float]], None]
+# Limits on every field of every request: strings, lists and maps are bounded, numbers
+# finite; the config's own validation (sg2loc.config.validate, MAX_PARTICLES) then checks values.
+Name = Annotated[str, StringConstraints(min_length=1, max_length=200)]
+SessionId = Annotated[str, Path(min_length=1, max_length=64, description="a session id (GET /api/sessions)")]
+OverrideKey = Annotated[str, StringConstraints(min_length=1, max_length=100)]
+OverrideValue = Union[bool, int, Annotated[float, Field(allow_inf_nan=False)],
+                      Annotated[str, StringConstraints(max_length=200)],
+                      Annotated[list[Union[int, Annotated[float, Field(allow_inf_nan=False)]]], Field(max_length=16)],
+                      None]
+Overrides = Annotated[dict[OverrideKey, OverrideValue], Field(max_length=64)]
 
 
 # ---- models ------------------------------------------------------------------------------
@@ -70,12 +85,12 @@ class CreateSession(BaseModel):
     model_config = ConfigDict(extra="forbid", json_schema_extra={
         "examples": [{"scene": "studio_rescan", "sequence": None, "start": 0, "length": 8, "preset": "teaching",
                       "overrides": {"observation.sigma": 0.3}}]})
-    scene: str = Field(min_length=1, max_length=200)
-    sequence: str | None = Field(None, max_length=200)
+    scene: str = Field(min_length=1, max_length=200, description="a scene name (GET /api/scenes); never a path")
+    sequence: str | None = Field(None, min_length=1, max_length=200)
     start: int | None = Field(None, ge=0, le=1_000_000)
     length: int | None = Field(None, ge=1, le=100_000)
     preset: str | None = Field(None, max_length=40, description="paper | reference | teaching (default) | ci")
-    overrides: dict[str, OverrideValue] | None = Field(
+    overrides: Overrides | None = Field(
         None, description='dotted config keys, e.g. {"observation.sigma": 0.3, "rounds.strides": "20,8"}')
     seed: int | None = Field(None, ge=0, lt=2 ** 32)
     encoder: EncoderSettings | None = None
@@ -98,13 +113,13 @@ class ResetRequest(BaseModel):
 class PlayRequest(BaseModel):
     model_config = ConfigDict(extra="forbid")
     playing: bool = True
-    speed: float | None = Field(None, gt=0, le=60, description="steps per second")
+    speed: float | None = Field(None, gt=0, le=60, allow_inf_nan=False, description="steps per second")
 
 
 class ConfigureRequest(BaseModel):
     model_config = ConfigDict(extra="forbid")
     preset: str | None = Field(None, max_length=40, description="replaces all overrides with this preset")
-    overrides: dict[str, OverrideValue] | None = None
+    overrides: Overrides | None = None
     encoder: EncoderSettings | None = None
 
 
@@ -203,7 +218,13 @@ def build_router(explorer) -> APIRouter:
 
     @r.get("/scenes", response_model=list[SceneSummary], summary="The sample scenes")
     def list_scenes():
-        return [scene_summary(n) for n in explorer.root.scenes]
+        out = []
+        for n in explorer.root.scenes:
+            try:
+                out.append(scene_summary(n))
+            except SceneFormatError as e:  # a broken scene is left out of the list, not the whole list
+                log.warning("scene %s left out of /api/scenes: %s", n, e)
+        return out
 
     @r.get("/scenes/{name}", response_model=SceneDetail, summary="One scene with its map's objects")
     def get_scene(name: str = Path(max_length=200)):
@@ -237,47 +258,43 @@ def build_router(explorer) -> APIRouter:
 
     @r.post("/sessions/{sid}/step", response_model=SessionState,
             summary="Advance: one phase, to the next frame, to the end of the round, or to the end")
-    def step(sid: str, body: StepRequest | None = None):
+    async def step(sid: SessionId, body: StepRequest | None = None):
         s = explorer.sessions.get(sid)
-        fut = s.step((body or StepRequest()).unit)
-        try:
-            fut.result(timeout=STEP_TIMEOUT_S)
-        except TimeoutError:
-            raise SessionError(f"step did not finish in {STEP_TIMEOUT_S:.0f} s; it goes on in the background", 504)
+        await _wait(s.step((body or StepRequest()).unit), STEP_TIMEOUT_S, "step")
         return s.describe()
 
     @r.post("/sessions/{sid}/reset", response_model=SessionState,
             summary="Start over (same scene, window and parameters; optionally a new seed)")
-    def reset(sid: str, body: ResetRequest | None = None):
+    async def reset(sid: SessionId, body: ResetRequest | None = None):
         s = explorer.sessions.get(sid)
-        s.reset(seed=(body or ResetRequest()).seed).result(timeout=STEP_TIMEOUT_S)
+        await _wait(s.reset(seed=(body or ResetRequest()).seed), STEP_TIMEOUT_S, "reset")
         return s.describe()
 
     @r.post("/sessions/{sid}/play", response_model=SessionState, summary="Play (or pause) at a speed")
-    def play(sid: str, body: PlayRequest):
+    async def play(sid: SessionId, body: PlayRequest):
         s = explorer.sessions.get(sid)
-        (s.play(body.speed) if body.playing else s.pause()).result(timeout=60)
+        await _wait(s.play(body.speed) if body.playing else s.pause(), 60, "play")
         return s.describe()
 
     @r.get("/sessions/{sid}/state", response_model=SessionState, summary="Where the filter stands")
-    def state(sid: str):
+    def state(sid: SessionId):
         return explorer.sessions.get(sid).describe()
 
     @r.get("/sessions/{sid}/config", response_model=ConfigOut, summary="Current parameters and the change log")
-    def get_config(sid: str):
+    def get_config(sid: SessionId):
         return config_out(explorer.sessions.get(sid))
 
     @r.post("/sessions/{sid}/config", response_model=ConfigOut,
             summary="Change parameters; they apply from the next step and are logged")
-    def set_config(sid: str, body: ConfigureRequest):
+    async def set_config(sid: SessionId, body: ConfigureRequest):
         s = explorer.sessions.get(sid)
-        s.configure(preset=body.preset, overrides=dict(body.overrides or {}),
-                    encoder=body.encoder.given() if body.encoder else None, source="api").result(timeout=60)
+        await _wait(s.configure(preset=body.preset, overrides=dict(body.overrides or {}),
+                                encoder=body.encoder.given() if body.encoder else None, source="api"), 60, "config")
         return config_out(s)
 
     @r.get("/sessions/{sid}/snapshots/{k}", response_model=SnapshotOut, summary="Snapshot k (0 = init)")
-    def snapshot(sid: str, k: int = Path(ge=-1_000_000, le=1_000_000),
-                 particles: int = Query(100, ge=0, le=20000, description="particles to include, heaviest first")):
+    def snapshot(sid: SessionId, k: int = Path(ge=-1_000_000, le=1_000_000),
+                 particles: int = Query(100, ge=0, le=MAX_PARTICLES, description="particles to include, heaviest first")):
         s = explorer.sessions.get(sid)
         snap = s.snapshot(k)
         index = k if k >= 0 else s.n_snapshots + k
@@ -286,7 +303,8 @@ def build_router(explorer) -> APIRouter:
     @r.get("/sessions/{sid}/images/{kind}.png", response_class=Response,
            responses={200: {"content": {"image/png": {}}}},
            summary="query | depth | predicted_labels | rendered_labels_mle | rendered_labels_gt")
-    def image(sid: str, kind: str = Path(max_length=40), k: int | None = Query(None, description="snapshot (default latest)")):
+    def image(sid: SessionId, kind: str = Path(max_length=40),
+              k: int | None = Query(None, ge=-1_000_000, le=1_000_000, description="snapshot (default latest)")):
         s = explorer.sessions.get(sid)
         if kind not in IMAGE_KINDS:
             raise SessionError(f"unknown image {kind!r} (choose from {', '.join(IMAGE_KINDS)})", 404)
@@ -294,7 +312,7 @@ def build_router(explorer) -> APIRouter:
         return Response(png_bytes(session_image(s, snap, kind)), media_type="image/png")
 
     @r.delete("/sessions/{sid}", response_model=Deleted, summary="Close a session")
-    def delete(sid: str):
+    def delete(sid: SessionId):
         explorer.close_session(sid)
         return {"id": sid, "deleted": True}
 
@@ -303,10 +321,20 @@ def build_router(explorer) -> APIRouter:
         return field_docs()
 
     @r.get("/health", summary="Liveness")
-    def health(request: Request) -> dict:
+    async def health(request: Request) -> dict:
+        # async: answered on the event loop, so it never queues behind busy worker threads
         return {"ok": True, "sessions": len(explorer.sessions), "max_sessions": explorer.sessions.max_sessions}
 
     return r
+
+
+async def _wait(fut, timeout: float, what: str):
+    """Await a session command's future without holding a server thread (busy sessions cannot
+    exhaust the thread pool); on a time-out the command goes on in the background."""
+    try:
+        return await asyncio.wait_for(asyncio.shield(asyncio.wrap_future(fut)), timeout)
+    except asyncio.TimeoutError:
+        raise SessionError(f"{what} did not finish in {timeout:.0f} s; it goes on in the background", 504) from None
 
 
 def config_out(s) -> dict:

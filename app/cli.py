@@ -9,6 +9,14 @@ def add_parser(subparsers) -> None:
     s.add_argument("--host", default="127.0.0.1")
     s.add_argument("--port", type=int, default=8000)
     s.add_argument("--scene", help="default scene: a name, a scene folder, or a folder of scenes (e.g. from `sg2loc import`)")
+    s.add_argument("--token", default=None,
+                   help="shared secret every request must carry (?token=, a cookie, or 'Authorization: Bearer'); "
+                        "default $SG2LOC_TOKEN; set it whenever --host is not 127.0.0.1 (docs/deployment.md)")
+    s.add_argument("--max-sessions", type=int, default=4, help="sessions open at once, viewer and API (default 4)")
+    s.add_argument("--idle-timeout", type=float, default=900.0,
+                   help="close API sessions idle this many seconds (default 900; 0 = never)")
+    s.add_argument("--max-workers", type=int, default=None,
+                   help="filter steps running at once over all sessions (default min(4, CPUs))")
     s.set_defaults(fn=cmd_serve)
 
 
@@ -18,4 +26,32 @@ def cmd_serve(args) -> int:
     from .server import serve
 
     _scene_folder(args)
-    return serve(host=args.host, port=args.port, scene=args.scene, root=args.root)
+    import os
+
+    return serve(host=args.host, port=args.port, scene=args.scene, root=args.root,
+                 token=args.token or os.environ.get("SG2LOC_TOKEN") or None, max_sessions=args.max_sessions,
+                 idle_timeout_s=args.idle_timeout, max_workers=args.max_workers)
+
+
+def add_replay_parser(subparsers) -> None:
+    """`sg2loc replay FILE`: the explorer with a recording opened (nothing is re-run)."""
+    s = subparsers.add_parser("replay", help="open a recording in the web explorer (no re-run)")
+    s.add_argument("file", help="a recording (viewer 'Save recording', GET /api/sessions/{id}/recording, "
+                                "or `sg2loc localize --record`)")
+    s.add_argument("--host", default="127.0.0.1")
+    s.add_argument("--port", type=int, default=8000)
+    s.set_defaults(fn=cmd_replay)
+
+
+def cmd_replay(args) -> int:
+    import os
+    import sys
+    from pathlib import Path
+
+    from .server import serve
+
+    if not Path(args.file).is_file():
+        print(f"sg2loc: error: {args.file}: no such recording file", file=sys.stderr)
+        return 2
+    return serve(host=args.host, port=args.port, root=args.root, recording=args.file,
+                 token=os.environ.get("SG2LOC_TOKEN") or None)

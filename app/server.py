@@ -45,7 +45,7 @@ log = logging.getLogger("sg2loc.app")
 
 STATIC = Path(__file__).resolve().parents[1] / "static"
 DEFAULT_SCENES = ("studio_rescan", "studio")  #: first present is the default (cross-temporal pair)
-OPEN_KEYS = ("scene", "sequence", "start", "length", "preset", "seed")
+OPEN_KEYS = ("scene", "sequence", "start", "length", "preset", "seed", "recording")
 
 
 def encode_open(params: dict) -> str:
@@ -84,7 +84,8 @@ class Explorer:
     """Owns the scene root, the sessions, the viser server and the per-client viewers."""
 
     def __init__(self, root: str | Path | None = None, scene: str | None = None, max_sessions: int = 4,
-                 default_preset: str = DEFAULT_PRESET, render_profile: str = "lite"):
+                 default_preset: str = DEFAULT_PRESET, render_profile: str = "lite",
+                 idle_timeout_s: float | None = 900.0, max_workers: int | None = None):
         self.root = SampleRoot(root or os.environ.get("SG2LOC_SCENES") or default_root())
         if not self.root.scenes:
             raise SceneFormatError(f"{self.root.root}: no scenes found (build them with `sg2loc samples build`)")
@@ -94,7 +95,8 @@ class Explorer:
                                            next(iter(self.root.scenes)))
         self.default_preset = default_preset
         self.render_profile = render_profile
-        self.sessions = SessionManager(self.root, max_sessions)
+        self.sessions = SessionManager(self.root, max_sessions, idle_timeout_s=idle_timeout_s,
+                                       max_workers=max_workers)
         self.viser = None
         self.viewers: dict[int, object] = {}
         self._viewer_lock = threading.Lock()
@@ -102,6 +104,9 @@ class Explorer:
         self.relay_bytes = 0  #: bytes relayed from viser to browsers (all viewers; for benchmarks)
         self.relay_frames = 0
         self._maps: dict[str, str] = {}
+        from .replay import RecordingStore
+
+        self.recordings = RecordingStore()  #: files `sg2loc replay` and the landing page open
 
     # ---- scenes --------------------------------------------------------------------------
     def map_scene(self, name: str) -> str:
@@ -172,8 +177,14 @@ class Explorer:
         spec = SessionSpec(scene=params.get("scene", self.default_scene), sequence=params.get("sequence"),
                            start=params.get("start", 0), length=params.get("length"),
                            preset=params.get("preset", self.default_preset), seed=params.get("seed"))
+        extra = {}
+        if params.get("recording"):  # a recording: its scene and snapshots, nothing re-run
+            try:
+                extra["recording"], spec = self.recordings.open(params["recording"])
+            except SessionError as e:
+                err = e.message
         try:
-            session = self.sessions.create(spec, kind="viewer")
+            session = self.sessions.create(spec, kind="viewer", **extra)
         except SessionError as e:
             if e.status == 429:
                 self._show_full(client, e.message)
@@ -243,8 +254,149 @@ def _one_line_validation(exc: RequestValidationError) -> str:
     return "; ".join(parts) + (f" (+{more} more)" if more > 0 else "")
 
 
-def create_app(explorer: Explorer | None = None, **kwargs) -> FastAPI:
-    """The FastAPI app; ``explorer`` (or Explorer(**kwargs)) is started in the lifespan."""
+# ---- limits and access (pure ASGI middleware: they see HTTP and websocket alike) ----------
+MAX_BODY_BYTES = 1 << 20  #: request bodies above this are refused with 413 (the API needs < 10 KB)
+TOKEN_COOKIE = "sg2loc_token"
+OPEN_PATHS = ("/api/health", "/favicon.ico")  #: answered without the token (liveness checks)
+
+
+def host_warning(host: str) -> str | None:
+    """The warning ``serve`` prints when it listens beyond the loopback interface."""
+    if host in ("127.0.0.1", "localhost", "::1"):
+        return None
+    return (f"sg2loc: warning: listening on {host}: anyone who can reach this machine can use the explorer; "
+            "set --token and put it behind a reverse proxy (docs/deployment.md)")
+
+
+async def _send_json(send, status: int, detail: str, headers: list | None = None) -> None:
+    body = json.dumps({"detail": detail}).encode()
+    await send({"type": "http.response.start", "status": status,
+                "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]
+                + (headers or [])})
+    await send({"type": "http.response.body", "body": body})
+
+
+class BodyLimitMiddleware:
+    """413 for a request body over ``max_bytes``: by Content-Length up front, and by counting
+    the bytes of a streamed (chunked) body, so a client cannot make the server buffer more."""
+
+    def __init__(self, app, max_bytes: int = MAX_BODY_BYTES):
+        self.app, self.max_bytes = app, int(max_bytes)
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        if scope.get("path") == "/api/recordings":  # recording uploads are files, not API calls
+            from .replay import RECORDING_MAX_BYTES
+
+            limit = RECORDING_MAX_BYTES
+        else:
+            limit = self.max_bytes
+        msg = f"request body too large (limit {limit} bytes)"
+        for k, v in scope.get("headers", []):
+            if k == b"content-length":
+                try:
+                    too_big = int(v) > limit
+                except ValueError:
+                    return await _send_json(send, 400, "bad Content-Length header")
+                if too_big:
+                    return await _send_json(send, 413, msg)
+        seen = 0
+        started = False
+
+        async def counted_receive():
+            nonlocal seen
+            m = await receive()
+            if m["type"] == "http.request":
+                seen += len(m.get("body", b""))
+                if seen > limit:
+                    raise _BodyTooLarge(limit)
+            return m
+
+        async def tracked_send(m):
+            nonlocal started
+            if m["type"] == "http.response.start":
+                started = True
+            await send(m)
+
+        try:
+            await self.app(scope, counted_receive, tracked_send)
+        except _BodyTooLarge:
+            if not started:
+                await _send_json(send, 413, msg)
+
+
+class _BodyTooLarge(StarletteHTTPException):
+    """Raised while the body streams in; FastAPI passes HTTP exceptions through its body
+    parsing, so the app's handler answers 413 with a JSON detail."""
+
+    def __init__(self, limit: int):
+        super().__init__(413, f"request body too large (limit {limit} bytes)")
+
+
+class TokenMiddleware:
+    """With a shared secret set, every request but OPEN_PATHS must carry it: header
+    ``Authorization: Bearer <token>`` (or ``X-SG2Loc-Token``), cookie ``sg2loc_token``, or
+    ``?token=`` (which also sets the cookie, so the viewer's websocket, on the same origin,
+    carries it). Refused HTTP requests get 401 JSON; refused websockets are closed (403)."""
+
+    def __init__(self, app, token: str):
+        self.app, self.token = app, token.encode()
+
+    def _given(self, scope) -> tuple[list[bytes], bool]:
+        from http.cookies import SimpleCookie
+        from urllib.parse import parse_qs
+
+        found, from_query = [], False
+        for k, v in scope.get("headers", []):
+            if k == b"authorization" and v[:7].lower() == b"bearer ":
+                found.append(v[7:].strip())
+            elif k == b"x-sg2loc-token":
+                found.append(v.strip())
+            elif k == b"cookie":
+                try:
+                    c = SimpleCookie(v.decode("latin-1"))
+                except Exception:  # noqa: BLE001 - a malformed cookie header is no token
+                    continue
+                if TOKEN_COOKIE in c:
+                    found.append(c[TOKEN_COOKIE].value.encode())
+        q = parse_qs(scope.get("query_string", b"").decode("latin-1"))
+        for t in q.get("token", [])[:1]:
+            found.append(t.encode())
+            from_query = True
+        return found, from_query
+
+    async def __call__(self, scope, receive, send):
+        import hmac
+
+        if scope["type"] not in ("http", "websocket") or scope.get("path") in OPEN_PATHS:
+            return await self.app(scope, receive, send)
+        given, from_query = self._given(scope)
+        if not any(hmac.compare_digest(g, self.token) for g in given):
+            if scope["type"] == "websocket":
+                await receive()  # websocket.connect
+                return await send({"type": "websocket.close", "code": 1008})
+            return await _send_json(send, 401, "this explorer needs its access token: open it with ?token=..., "
+                                    "or send 'Authorization: Bearer <token>'",
+                                    [(b"www-authenticate", b"Bearer")])
+        if not from_query or scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        cookie = f"{TOKEN_COOKIE}={self.token.decode()}; Path=/; HttpOnly; SameSite=Strict".encode()
+
+        async def with_cookie(m):
+            if m["type"] == "http.response.start":
+                m = {**m, "headers": list(m.get("headers", [])) + [(b"set-cookie", cookie)]}
+            await send(m)
+
+        await self.app(scope, receive, with_cookie)
+
+
+def create_app(explorer: Explorer | None = None, token: str | None = None, max_body_bytes: int = MAX_BODY_BYTES,
+               **kwargs) -> FastAPI:
+    """The FastAPI app; ``explorer`` (or Explorer(**kwargs)) is started in the lifespan.
+
+    ``token``: a shared secret every request must carry (TokenMiddleware); ``max_body_bytes``:
+    the request body cap (413 beyond)."""
     import viser
 
     from .api import build_router
@@ -291,6 +443,12 @@ def create_app(explorer: Explorer | None = None, **kwargs) -> FastAPI:
                             status_code=500)
 
     app.include_router(build_router(explorer))
+    from .api_features import build_feature_router
+
+    app.include_router(build_feature_router(explorer))
+    app.add_middleware(BodyLimitMiddleware, max_bytes=max_body_bytes)
+    if token:
+        app.add_middleware(TokenMiddleware, token=token)  # added last = runs first
 
     @app.get("/", include_in_schema=False)
     def landing():
@@ -394,11 +552,12 @@ def _uvicorn_config(app, host: str, port: int):
 class BackgroundServer:
     """The app under uvicorn on a thread (tests, benchmarks): ``with BackgroundServer(...) as s: s.url``."""
 
-    def __init__(self, explorer: Explorer | None = None, host: str = "127.0.0.1", port: int = 0, **kwargs):
+    def __init__(self, explorer: Explorer | None = None, host: str = "127.0.0.1", port: int = 0,
+                 token: str | None = None, max_body_bytes: int = MAX_BODY_BYTES, **kwargs):
         import uvicorn
 
         self.explorer = explorer or Explorer(**kwargs)
-        self.app = create_app(self.explorer)
+        self.app = create_app(self.explorer, token=token, max_body_bytes=max_body_bytes)
         self.server = uvicorn.Server(_uvicorn_config(self.app, host, port))
         self.server.install_signal_handlers = lambda: None  # not the main thread
         self.thread = threading.Thread(target=self.server.run, name="uvicorn", daemon=True)
@@ -435,12 +594,21 @@ def _port_free(host: str, port: int) -> bool:
 
 
 def serve(host: str = "127.0.0.1", port: int = 8000, scene: str | None = None, root: str | None = None,
-          max_sessions: int = 4) -> int:
-    """Run the explorer until interrupted; the exit code (2 on a bad argument)."""
+          max_sessions: int = 4, token: str | None = None, idle_timeout_s: float | None = 900.0,
+          max_workers: int | None = None, max_body_bytes: int = MAX_BODY_BYTES, recording: str | None = None) -> int:
+    """Run the explorer until interrupted; the exit code (2 on a bad argument). ``recording``:
+    a recording file to open (`sg2loc replay FILE`); its viewer link is printed."""
     import uvicorn
 
+    if max_sessions < 1 or (max_workers is not None and max_workers < 1) or (idle_timeout_s or 0) < 0:
+        print("sg2loc: error: --max-sessions and --max-workers must be >= 1, --idle-timeout >= 0", file=sys.stderr)
+        return 2
+    if token is not None and len(token) < 8:
+        print("sg2loc: error: --token must be at least 8 characters", file=sys.stderr)
+        return 2
     try:
-        explorer = Explorer(root=root, scene=scene, max_sessions=max_sessions)
+        explorer = Explorer(root=root, scene=scene, max_sessions=max_sessions, idle_timeout_s=idle_timeout_s,
+                            max_workers=max_workers)
     except (SceneFormatError, SessionError, ValueError) as e:
         print(f"sg2loc: error: {e}", file=sys.stderr)
         return 2
@@ -451,13 +619,21 @@ def serve(host: str = "127.0.0.1", port: int = 8000, scene: str | None = None, r
         print(f"sg2loc: error: cannot listen on {host}:{port} (in use?); choose another with --port",
               file=sys.stderr)
         return 2
-    if host not in ("127.0.0.1", "localhost", "::1"):
-        print(f"sg2loc: warning: listening on {host}: anyone who can reach this machine can use the explorer",
-              file=sys.stderr)
+    warning = host_warning(host)
+    if warning:
+        print(warning, file=sys.stderr, flush=True)
     shown = "127.0.0.1" if host in ("0.0.0.0", "::") else host
-    print(f"SG2Loc explorer: http://{shown}:{port}/  (viewer /viewer/, API docs /docs; default scene "
-          f"{explorer.default_scene}; Ctrl+C to stop)", flush=True)
-    server = uvicorn.Server(_uvicorn_config(create_app(explorer), host, port))
+    if recording is not None:
+        try:
+            rid = explorer.recordings.add_path(recording)
+        except SessionError as e:
+            print(f"sg2loc: error: {e.message}", file=sys.stderr)
+            return 2
+        print(f"replay: http://{shown}:{port}/viewer/?recording={rid}{'&token=<token>' if token else ''}", flush=True)
+    print(f"SG2Loc explorer: http://{shown}:{port}/{'?token=<token>' if token else ''}  (viewer /viewer/, "
+          f"API docs /docs; default scene {explorer.default_scene}; Ctrl+C to stop)", flush=True)
+    server = uvicorn.Server(_uvicorn_config(create_app(explorer, token=token, max_body_bytes=max_body_bytes),
+                                            host, port))
     try:
         server.run()
     except KeyboardInterrupt:

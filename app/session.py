@@ -15,6 +15,7 @@ The library (``sg2loc``) knows nothing of this module.
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import logging
 import queue
@@ -31,7 +32,8 @@ from sg2loc.config import ConfigError, LocalizerConfig, preset as make_preset, w
 from sg2loc.datasets.native import SampleRoot
 from sg2loc.encoders import SimulatedEncoder, SimulatedEncoderConfig
 from sg2loc.evaluate import Pairing, make_window, pairings
-from sg2loc.localizer import Localizer, Snapshot
+from sg2loc.filter import init_box, init_uniform
+from sg2loc.localizer import Localizer, QueryWindow, Snapshot
 from sg2loc.scene import SceneFormatError
 
 log = logging.getLogger("sg2loc.app")
@@ -50,6 +52,29 @@ class SessionError(Exception):
         super().__init__(message)
         self.message = message
         self.status = status
+
+
+@dataclass
+class Branch:
+    """One line of snapshots. A branch made by "re-run from here" shares its parent's
+    snapshots up to ``fork_index`` (the same objects) and continues from that snapshot's
+    state under its own parameters; the parent stays as it was."""
+
+    id: int
+    name: str
+    parent: int | None  #: the branch it was forked from (None: the session's first branch)
+    fork_index: int | None  #: parent snapshot it continues from (None: from the very start)
+    snapshots: list = field(default_factory=list)
+    dropped: int = 0
+    created_step: int = 0
+    note: str = ""  #: what differs from the parent (for the branch picker)
+    saved: dict | None = None  #: config, encoder, localizer, window, state while not current
+
+    def label(self) -> str:
+        at = "start" if self.fork_index is None else f"snapshot {self.fork_index}"
+        if self.parent is None:
+            return f"{self.name} (main)"
+        return f"{self.name} (from {at} of branch {self.parent}{': ' + self.note if self.note else ''})"
 
 
 class Listener(Protocol):
@@ -98,8 +123,10 @@ def flatten_config(cfg: LocalizerConfig) -> dict[str, Any]:
 class Session:
     """A steppable localization with a worker thread. Thread-safe public methods."""
 
-    def __init__(self, root: SampleRoot, spec: SessionSpec, kind: str = "api", sid: str | None = None):
+    def __init__(self, root: SampleRoot, spec: SessionSpec, kind: str = "api", sid: str | None = None,
+                 recording: tuple[list, dict] | None = None, slots=None):
         self.id = sid or secrets.token_hex(4)
+        self.step_slots = slots if slots is not None else contextlib.nullcontext()  #: global worker limit
         self.kind = kind
         self.root = root
         self.created = time.time()
@@ -116,12 +143,18 @@ class Session:
         self._queue: queue.Queue = queue.Queue()
         self._goals: list[tuple[str, Future]] = []
         self._closed = threading.Event()
+        self._quiet = False  #: True while a compare branch steps (its snapshots are not emitted)
+        self.compare_id: int | None = None  #: the branch shown next to the current one (A/B)
         self._build(spec)  # raises SessionError on a bad spec, before any thread exists
         self._state = self.loc.initial_state(self.seed)
+        self._init_branches()
+        if recording is not None:
+            self._load_recording(*recording)
         self._worker = threading.Thread(target=self._run, name=f"session-{self.id}", daemon=True)
         self._worker.start()
         try:
-            self.submit(self._do_step_once).result()  # the init phase: particles exist from the start
+            if recording is None:
+                self.submit(self._do_step_once).result()  # the init phase: particles exist from the start
         except BaseException:
             self.close()
             raise
@@ -270,6 +303,8 @@ class Session:
                 log.exception("session %s: listener failed on snapshot %d", self.id, snap.step)
 
     def _emit(self, kind: str, **info) -> None:
+        if self._quiet:  # a compare branch is stepping: the viewer hears of it afterwards
+            return
         for li in list(self._listeners):
             try:
                 li.on_event(self, kind, info)
@@ -348,9 +383,10 @@ class Session:
             self.playing = False
             if seed is not None and seed != self.seed:
                 self._apply_config(replace(self.config, seed=int(seed)), None, source="reset")
+            dropped = self._other_branches()
             self._restart()
-            self._log("reset", seed=self.seed)
-            self._emit("reset", seed=self.seed)
+            self._log("reset", seed=self.seed, dropped_branches=dropped)
+            self._emit("reset", seed=self.seed, dropped_branches=dropped)
             return self._do_step_once()
 
         return self.submit(do)
@@ -398,12 +434,13 @@ class Session:
             self._stop_goals()
             self.playing = False
             old_map = self.pairing.map_scene
+            dropped = self._other_branches()
             for k in ("spec", "pairing", "window", "graph", "config", "encoder_config", "encoder", "loc"):
                 setattr(self, k, getattr(probe, k))
             self._restart()
             self._log("open", scene=self.spec.scene, sequence=self.spec.sequence, start=self.spec.start,
-                      length=self.spec.length)
-            self._emit("opened", map_changed=old_map != self.pairing.map_scene)
+                      length=self.spec.length, dropped_branches=dropped)
+            self._emit("opened", map_changed=old_map != self.pairing.map_scene, dropped_branches=dropped)
             return self._do_step_once()
 
         return self.submit(do)
@@ -441,6 +478,416 @@ class Session:
     def closed(self) -> bool:
         return self._closed.is_set()
 
+    # ---- branches, rewind, A/B compare, kidnap, recordings (any thread) ------------------
+    def _other_branches(self) -> list[str]:
+        """Names of the branches besides the current one (what a reset or re-open drops)."""
+        with self._lock:
+            return [b.name for b in getattr(self, "branches", {}).values() if b.id != self.branch_id]
+
+    def _init_branches(self) -> None:
+        """One branch ("A") holding the history; forget the others."""
+        self._next_branch = 1
+        self.branches: dict[int, Branch] = {0: Branch(0, "A", None, None, self.history)}
+        self.branch_id = 0
+        self.compare_id = None
+        self.segments = [(self.spec.sequence, int(self.spec.start), int(self.spec.length))]
+
+    @staticmethod
+    def _branch_name(bid: int) -> str:
+        return chr(ord("A") + bid) if bid < 26 else f"#{bid}"
+
+    @property
+    def branch(self) -> Branch:
+        return self.branches[self.branch_id]
+
+    def branch_list(self) -> list[dict]:
+        """JSON-ready branches (the branch picker and GET /branches)."""
+        with self._lock:
+            out = []
+            for b in self.branches.values():
+                out.append({"id": b.id, "name": b.name, "label": b.label(), "parent": b.parent,
+                            "fork_index": b.fork_index, "snapshots": len(b.snapshots) + b.dropped,
+                            "note": b.note, "current": b.id == self.branch_id,
+                            "compare": b.id == self.compare_id,
+                            "done": bool(b.snapshots and b.snapshots[-1].done)})
+            return out
+
+    def compare_snapshots(self) -> list[Snapshot]:
+        """The compare branch's snapshots (empty when no A/B compare runs)."""
+        with self._lock:
+            b = self.branches.get(self.compare_id) if self.compare_id is not None else None
+            return list(b.snapshots) if b is not None else []
+
+    def _ctx(self) -> dict:
+        return {"config": self.config, "encoder_config": self.encoder_config, "encoder": self.encoder,
+                "loc": self.loc, "window": self.window, "state": self._state, "preset": self.spec.preset,
+                "last_error": self.last_error, "segments": list(self.segments)}
+
+    def _swap_to(self, bid: int) -> None:
+        """Make branch ``bid`` current (worker thread): save this one's context, load that one's."""
+        if bid == self.branch_id:
+            return
+        cur, tgt = self.branches[self.branch_id], self.branches[bid]
+        with self._lock:
+            cur.saved = self._ctx()
+            cur.dropped = self._dropped
+            ctx, tgt.saved = tgt.saved, None
+            self.config, self.encoder_config, self.encoder = ctx["config"], ctx["encoder_config"], ctx["encoder"]
+            self.loc, self.window, self._state = ctx["loc"], ctx["window"], ctx["state"]
+            self.spec = replace(self.spec, preset=ctx["preset"])
+            self.last_error, self.segments = ctx["last_error"], list(ctx["segments"])
+            self.history, self._dropped = tgt.snapshots, tgt.dropped
+            self.branch_id = bid
+
+    def _resolve(self, preset: str | None, overrides: dict | None, encoder: dict | None):
+        """(config, encoder config, preset) for changed parameters, relative to the current ones."""
+        base_preset = preset or self.spec.preset
+        ov = {} if preset is not None else self.overrides()
+        ov.pop("seed", None)
+        ov.update(overrides or {})
+        if "seed" in (overrides or {}):
+            raise SessionError("a branch keeps the run's seed (change it with reset)")
+        cfg = self._make_config(base_preset, ov, self.seed)
+        enc = {k: getattr(self.encoder_config, k) for k in ENCODER_FIELDS}
+        enc.update(encoder or {})
+        return cfg, self._make_encoder_config(enc, cfg.seed), base_preset
+
+    def _new_branch(self, fork_index: int | None, note: str, name: str | None = None) -> Branch:
+        """A branch continuing from snapshot ``fork_index`` of the current one (None: the start);
+        it shares the snapshots up to there and starts with the current context."""
+        cur = self.branch
+        bid = self._next_branch
+        self._next_branch += 1
+        if fork_index is None:
+            snaps, dropped = [], 0
+            state = self.loc.initial_state(self.seed)
+        else:
+            snaps, dropped = list(self.history[: fork_index - self._dropped + 1]), self._dropped
+            state = self.history[fork_index - self._dropped].state
+        b = Branch(bid, name or self._branch_name(bid), cur.id, fork_index, snaps, dropped,
+                   created_step=self._state.step_index, note=note)
+        ctx = self._ctx()
+        ctx["state"] = state
+        ctx["last_error"] = None
+        b.saved = ctx
+        with self._lock:
+            self.branches[bid] = b
+        return b
+
+    def _check_index(self, index: int | None) -> int | None:
+        if index is None:
+            return None
+        n = self.n_snapshots
+        idx = int(index) if int(index) >= 0 else n + int(index)
+        if not self._dropped <= idx < n:
+            raise SessionError(f"no snapshot {index}: this branch has snapshots {self._dropped}..{n - 1}", 404)
+        return idx
+
+    @staticmethod
+    def _describe_changes(changes: dict, enc: dict) -> str:
+        ch = {**changes, **{f"encoder.{k}": v for k, v in enc.items()}}
+        return ", ".join(f"{k} {_short(a)}→{_short(b)}" for k, (a, b) in list(ch.items())[:3]) + (
+            f" (+{len(ch) - 3})" if len(ch) > 3 else "")
+
+    def fork(self, index: int | None, preset: str | None = None, overrides: dict | None = None,
+             encoder: dict | None = None, name: str | None = None, source: str = "api") -> Future:
+        """Re-run from snapshot ``index`` (None: from the very start, same seed) under changed
+        parameters, on a new branch that becomes current; the old branch stays unchanged.
+        The future gives the new branch's id."""
+        cfg, enc_cfg, base = self._resolve(preset, overrides, encoder)
+
+        def do():
+            self._stop_goals()
+            self.playing = False
+            idx = self._check_index(index)
+            b = self._new_branch(idx, "", name)
+            if self.compare_id == b.id:
+                self.compare_id = None
+            self._swap_to(b.id)
+            res = self._apply_config(cfg, enc_cfg, source=source, preset=base)
+            if idx is None:
+                self._state = self.loc.initial_state(self.seed)
+            b.note = self._describe_changes(res["changes"], res["encoder"]) or "same parameters"
+            self._log("fork", branch=b.name, at=idx, note=b.note)
+            self._emit("branch", branch=b.id)
+            if idx is None:
+                self._do_step_once()
+            return b.id
+
+        return self.submit(do)
+
+    def switch_branch(self, bid: int) -> Future:
+        """Make branch ``bid`` current (its parameters and state come back with it)."""
+        def do():
+            if bid not in self.branches:
+                raise SessionError(f"no branch {bid} (branches: {', '.join(map(str, self.branches))})", 404)
+            self._stop_goals()
+            self.playing = False
+            if self.compare_id == bid:
+                self.compare_id = self.branch_id  # swap the roles of A and B
+            self._swap_to(bid)
+            self._log("branch", branch=self.branch.name)
+            self._emit("branch", branch=bid)
+            return bid
+
+        return self.submit(do)
+
+    def compare(self, bid: int | None = None, preset: str | None = None, overrides: dict | None = None,
+                encoder: dict | None = None) -> Future:
+        """A/B: run another config (a new branch from the start, same seed) or an existing
+        branch ``bid`` in lockstep with the current one: every step of the current branch
+        steps it too, up to the same snapshot count. The future gives its branch id."""
+        if bid is None:
+            cfg, enc_cfg, base = self._resolve(preset, overrides, encoder)
+
+        def do():
+            self._stop_goals()
+            self.playing = False
+            if bid is not None:
+                if bid not in self.branches or bid == self.branch_id:
+                    raise SessionError(f"cannot compare with branch {bid} (pick another branch than the current one)",
+                                       404 if bid not in self.branches else 400)
+                cid = bid
+            else:
+                b = self._new_branch(None, "", None)
+                a_id = self.branch_id
+                self._quiet = True
+                try:
+                    self._swap_to(b.id)
+                    res = self._apply_config(cfg, enc_cfg, source="compare", preset=base)
+                    self._state = self.loc.initial_state(self.seed)
+                    b.note = self._describe_changes(res["changes"], res["encoder"]) or "same parameters"
+                finally:
+                    self._swap_to(a_id)
+                    self._quiet = False
+                cid = b.id
+            self.compare_id = cid
+            self._sync_compare()
+            self._log("compare", branch=self.branches[cid].name, note=self.branches[cid].note)
+            self._emit("compare", branch=cid)
+            return cid
+
+        return self.submit(do)
+
+    def stop_compare(self) -> Future:
+        def do():
+            if self.compare_id is not None:
+                self.compare_id = None
+                self._log("compare_off")
+                self._emit("compare", branch=None)
+            return True
+
+        return self.submit(do)
+
+    def _sync_compare(self) -> None:
+        """Step the compare branch (quietly) until it has as many snapshots as the current one."""
+        cid, aid = self.compare_id, self.branch_id
+        if cid is None or cid not in self.branches or cid == aid:
+            return
+        target = self.n_snapshots
+        self._quiet = True
+        err = None
+        try:
+            self._swap_to(cid)
+            while self.n_snapshots < target and not (self.history and self.history[-1].done):
+                self._do_step_once()
+        except SessionError as e:
+            err = e.message
+        finally:
+            self._swap_to(aid)
+            self._quiet = False
+        if err is not None:
+            self.compare_id = None
+            self._emit("error", message=f"compare branch {self.branches[cid].name}: {err}")
+
+    def _replace_particles(self, ps, event: str, box=None, **info) -> Snapshot:
+        try:
+            new, snap = self.loc.with_particles(self._state, ps, phase="reinit", box=box)
+        except ValueError as e:
+            raise SessionError(str(e), 409) from None
+        self._state = new
+        self._append(snap)
+        self._log(event, n=len(ps), **info)
+        self._emit("kidnap", what=event)
+        self._emit_snapshot(snap)
+        return snap
+
+    def _rng(self):
+        rng = np.random.default_rng()
+        rng.bit_generator.state = self._state.rng_state
+        return rng
+
+    def reinit_global(self) -> Future:
+        """Forget the estimate: particles uniform over the floor again, at the current frame."""
+        def do():
+            self._stop_goals()
+            rng = self._rng()
+            ps = init_uniform(self.graph, self.config.init, rng)
+            self._state = replace(self._state, rng_state=rng.bit_generator.state)
+            return self._replace_particles(ps, "reinit_global")
+
+        return self.submit(do)
+
+    def set_pose(self, xyz, yaw: float, edge: float = 0.6, yaw_sigma: float = 0.3) -> Future:
+        """A user's pose estimate (AMCL's "2D pose estimate"): particles in a cube of ``edge`` m
+        around ``xyz`` (3,) with yaw ~ N(yaw, yaw_sigma²), at the current frame."""
+        try:
+            c = np.asarray(xyz, float).reshape(3)
+            yaw = float(yaw)
+            edge, yaw_sigma = float(edge), float(yaw_sigma)
+        except (TypeError, ValueError):
+            raise SessionError("a pose estimate needs xyz (3 numbers) and a yaw") from None
+        if not (np.isfinite(c).all() and np.isfinite(yaw) and edge > 0 and yaw_sigma >= 0):
+            raise SessionError("a pose estimate needs finite xyz and yaw, edge > 0 and yaw_sigma >= 0")
+
+        def do():
+            self._stop_goals()
+            rng = self._rng()
+            rs = self.config.resample
+            n = len(self._state.particles) if self._state.particles is not None else rs.min_particles
+            n = int(np.clip(n, rs.min_particles, rs.max_particles))
+            g = self.graph
+            ps = init_box(c[None], np.array([yaw]), np.array([n]), edge, yaw_sigma, rng,
+                          lo=np.array([*g.bounds_min[:2], g.floor_z]), hi=np.asarray(g.bounds_max, float))
+            self._state = replace(self._state, rng_state=rng.bit_generator.state)
+            return self._replace_particles(ps, "pose_estimate", box=(c.copy(), edge),
+                                           xyz=[round(float(v), 3) for v in c], yaw=round(yaw, 3))
+
+        return self.submit(do)
+
+    def teleport(self, start: int, sequence: str | None = None) -> Future:
+        """Kidnap: the query jumps to frame ``start`` of ``sequence`` (default: this one) after
+        the current frame, and the filter is not told: the odometry across the jump says the
+        camera stood still. The window keeps its length."""
+        seq = sequence or self.spec.sequence
+        info = self.root.scenes[self.spec.scene]
+        if seq not in info.sequences:
+            raise SessionError(f"scene {self.spec.scene!r} has no sequence {seq!r} "
+                               f"(available: {', '.join(info.sequences)})", 404)
+        n = len(self.root.sequence(self.spec.scene, seq))
+        try:
+            start = int(start)
+        except (TypeError, ValueError):
+            raise SessionError(f"start must be an integer, got {start!r}") from None
+
+        def do():
+            self._stop_goals()
+            st = self._state
+            k = max(st.frame, 0)
+            rest = len(self.window) - k - 1
+            if rest < 1 or st.next_phase in ("reinit", "refine", "done"):
+                raise SessionError("no frames left in this round after the current one: teleport earlier in a round", 409)
+            if not 0 <= start <= n - rest:
+                raise SessionError(f"{self.spec.scene}/{seq} has {n} frames; cannot take {rest} from frame {start}")
+            self.window = teleported_window(self.window, k, make_window(self.root, self.pairing, seq, start, rest))
+            self.loc = Localizer(self.graph, self.window, self.encoder, self.config)
+            kept, segs = k + 1, []
+            for sq, s0, ln in self.segments:
+                if kept <= 0:
+                    break
+                segs.append((sq, s0, min(ln, kept)))
+                kept -= ln
+            self.segments = segs + [(seq, start, rest)]
+            self._log("teleport", at_frame=k, sequence=seq, start=start)
+            self._emit("teleport", frame=k)
+            return self.segments
+
+        return self.submit(do)
+
+    # ---- recordings ----------------------------------------------------------------------
+    def recording_meta(self) -> dict:
+        """Scene reference, parameters and the branch table of this session (worker thread)."""
+        branches = []
+        ctx_cur = self._ctx()
+        for b in self.branches.values():
+            ctx = ctx_cur if b.id == self.branch_id else b.saved
+            base = flatten_config(make_preset(ctx["preset"]))
+            cur = flatten_config(ctx["config"])
+            own_from = 0 if b.fork_index is None or b.parent is None else b.fork_index + 1 - b.dropped
+            branches.append({"id": b.id, "name": b.name, "parent": b.parent, "fork_index": b.fork_index,
+                             "note": b.note, "own": len(b.snapshots) - own_from, "preset": ctx["preset"],
+                             "overrides": {k: v for k, v in cur.items() if base.get(k) != v},
+                             "encoder": {k: float(getattr(ctx["encoder_config"], k)) for k in ENCODER_FIELDS},
+                             "segments": [list(x) for x in ctx["segments"]]})
+        return {"kind": "sg2loc-session", "scene": self.spec.scene, "map_scene": self.pairing.map_scene,
+                "sequence": self.spec.sequence, "start": self.spec.start, "length": self.spec.length,
+                "seed": self.seed, "current": self.branch_id, "compare": self.compare_id,
+                "branches": branches, "log": self.log[-200:]}
+
+    def save_recording(self, path) -> Future:
+        """Write every branch's snapshots (with their states), parameters and the scene
+        reference to ``path`` (sg2loc.recording format). The future gives the snapshot count."""
+        from sg2loc.recording import write_recording
+
+        def do():
+            meta = self.recording_meta()
+            snaps = []
+            for bm in meta["branches"]:
+                b = self.branches[bm["id"]]
+                snaps.extend(b.snapshots[len(b.snapshots) - bm["own"]:])
+            try:
+                write_recording(path, snaps, meta)
+            except OSError as e:
+                raise SessionError(f"{path}: cannot write the recording ({e.strerror or e})") from None
+            return len(snaps)
+
+        return self.submit(do)
+
+    def _load_recording(self, snaps: list, meta: dict) -> None:
+        """Rebuild the branches of a recording (constructor; no filter step is run)."""
+        if meta.get("kind") != "sg2loc-session":  # `sg2loc localize --record`: one branch
+            if snaps:
+                self.history.extend(snaps)
+                self._state = snaps[-1].state
+            return
+        pos = 0
+        by_id: dict[int, Branch] = {}
+        main_ctx = self._ctx()
+        for bm in meta["branches"]:
+            bid = int(bm["id"])
+            own = snaps[pos: pos + int(bm["own"])]
+            pos += int(bm["own"])
+            parent = bm.get("parent")
+            fi = bm.get("fork_index")
+            prefix = [] if parent is None or fi is None else by_id[int(parent)].snapshots[: int(fi) + 1]
+            b = Branch(bid, bm["name"], parent, fi, prefix + list(own), note=bm.get("note", ""))
+            cfg = self._make_config(bm.get("preset", DEFAULT_PRESET), bm.get("overrides") or {}, self.seed)
+            enc_cfg = self._make_encoder_config(bm.get("encoder") or {}, cfg.seed)
+            segs = [tuple(x) for x in bm.get("segments") or [(self.spec.sequence, self.spec.start, self.spec.length)]]
+            window = self._segments_window(segs)
+            encoder = SimulatedEncoder(self.graph, tuple(cfg.patch_grid), enc_cfg)
+            loc = Localizer(self.graph, window, encoder, cfg)
+            state = b.snapshots[-1].state if b.snapshots else loc.initial_state(self.seed)
+            b.saved = {**main_ctx, "config": cfg, "encoder_config": enc_cfg, "encoder": encoder, "loc": loc,
+                       "window": window, "state": state, "preset": bm.get("preset", DEFAULT_PRESET),
+                       "last_error": None, "segments": segs}
+            by_id[bid] = b
+        if 0 not in by_id:
+            raise SessionError("the recording has no main branch")
+        self.branches = by_id
+        self._next_branch = max(by_id) + 1
+        # Make branch 0 current from its saved context, then the recorded current one.
+        b0 = by_id[0]
+        ctx, b0.saved = b0.saved, None
+        self.config, self.encoder_config, self.encoder = ctx["config"], ctx["encoder_config"], ctx["encoder"]
+        self.loc, self.window, self._state = ctx["loc"], ctx["window"], ctx["state"]
+        self.spec = replace(self.spec, preset=ctx["preset"])
+        self.segments = list(ctx["segments"])
+        self.history, self._dropped, self.branch_id = b0.snapshots, 0, 0
+        cur = int(meta.get("current", 0))
+        if cur in by_id:
+            self._swap_to(cur)
+        cmp_ = meta.get("compare")
+        self.compare_id = int(cmp_) if cmp_ is not None and int(cmp_) in by_id and int(cmp_) != self.branch_id else None
+        self.log = list(meta.get("log") or [])
+
+    def _segments_window(self, segs) -> QueryWindow:
+        win = None
+        for seq, s0, ln in segs:
+            part = make_window(self.root, self.pairing, seq, int(s0), int(ln))
+            win = part if win is None else teleported_window(win, len(win) - 1, part)
+        return win
+
     # ---- worker --------------------------------------------------------------------------
     def _apply_config(self, cfg: LocalizerConfig, enc_cfg: SimulatedEncoderConfig | None, *,
                       source: str, preset: str | None = None, origin: str | None = None) -> dict:
@@ -477,6 +924,7 @@ class Session:
             self._dropped = 0
             self.last_error = None
         self._state = self.loc.initial_state(self.seed)
+        self._init_branches()
 
     def _stop_goals(self) -> None:
         snap = self.latest()
@@ -491,7 +939,8 @@ class Session:
             return self.history[-1]
         self.busy = True
         try:
-            new, snap = self.loc.step(st)
+            with self.step_slots:  # at most SessionManager.max_workers filter steps run at once
+                new, snap = self.loc.step(st)
         except Exception as e:  # the filter failed on this input: stop and say why
             self.busy = False
             msg = f"step {st.step_index} ({st.next_phase}) failed: {type(e).__name__}: {e}".split("\n")[0]
@@ -502,14 +951,20 @@ class Session:
             raise SessionError(msg, 409) from None
         self.busy = False
         self._state = new
+        self._append(snap)
+        if self.compare_id is not None and not self._quiet:
+            self._sync_compare()
+        if not self._quiet:
+            self._emit_snapshot(snap)
+        return snap
+
+    def _append(self, snap: Snapshot) -> None:
         with self._lock:
             self.history.append(snap)
             if len(self.history) > MAX_HISTORY:
                 drop = len(self.history) - MAX_HISTORY
                 del self.history[:drop]
                 self._dropped += drop
-        self._emit_snapshot(snap)
-        return snap
 
     @staticmethod
     def goal_reached(unit: str, snap: Snapshot) -> bool:
@@ -595,32 +1050,90 @@ def snapshot_summary(s: Snapshot) -> dict:
     }
 
 
+def _short(v) -> str:
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    if isinstance(v, list):
+        return ",".join(_short(x) for x in v)
+    return str(v)
+
+
+def _yaw_of(T: np.ndarray) -> float:
+    f = np.asarray(T, float)[:3, 2]
+    return float(np.arctan2(f[1], f[0]))
+
+
+def teleported_window(win: QueryWindow, k: int, other: QueryWindow) -> QueryWindow:
+    """Frames 0..k of ``win`` followed by ``other``'s frames, whose odometry is moved (a yaw
+    about gravity plus a shift) so the motion from frame k to the first new frame is zero:
+    the filter is not told about the jump. GT poses stay true."""
+    import dataclasses
+
+    last, first = win.frames[k].odom_from_cam, other.frames[0].odom_from_cam
+    d = _yaw_of(last) - _yaw_of(first)
+    R = np.array([[np.cos(d), -np.sin(d), 0.0], [np.sin(d), np.cos(d), 0.0], [0.0, 0.0, 1.0]])
+    base = np.eye(4)
+    base[:3, :3] = R
+    base[:3, 3] = np.asarray(last, float)[:3, 3] - R @ np.asarray(first, float)[:3, 3]
+    moved = tuple(dataclasses.replace(f, odom_from_cam=base @ np.asarray(f.odom_from_cam, float)) for f in other.frames)
+    return QueryWindow(frames=tuple(win.frames[: k + 1]) + moved, keys=tuple(win.keys[: k + 1]) + tuple(other.keys),
+                       intrinsics=win.intrinsics, depth_intrinsics=win.depth_intrinsics,
+                       map_from_query=win.map_from_query)
+
+
 class SessionLimitError(SessionError):
     pass
 
 
 class SessionManager:
-    """All sessions of the server (viewer and API), with a cap."""
+    """All sessions of the server (viewer and API): a cap, idle eviction and a worker limit.
 
-    def __init__(self, root: SampleRoot, max_sessions: int = 4):
+    - ``max_sessions``: sessions open at once, viewer and API together (429 beyond).
+    - ``idle_timeout_s``: an API session nobody has touched (no request naming it) for this
+      long, and that is neither playing nor busy, is closed by a reaper thread, and before a
+      new session is refused for the cap. Viewer sessions live as long as their browser tab.
+      None or 0 disables eviction.
+    - ``max_workers``: filter steps running at once over all sessions (a shared semaphore
+      around ``Localizer.step``); the other sessions' steps wait their turn, so N busy sessions
+      cannot take every CPU while the server still answers (health, state, images).
+    """
+
+    def __init__(self, root: SampleRoot, max_sessions: int = 4, idle_timeout_s: float | None = 900.0,
+                 max_workers: int | None = None, on_evict: Callable[[Session], None] | None = None):
+        import os
+
         self.root = root
         self.max_sessions = int(max_sessions)
+        self.idle_timeout_s = float(idle_timeout_s) if idle_timeout_s else None
+        self.max_workers = int(max_workers or max(1, min(4, os.cpu_count() or 1)))
+        self._slots = threading.BoundedSemaphore(self.max_workers)
+        self.on_evict = on_evict  #: called with each evicted session after it is closed
+        self.evicted = 0  #: sessions closed for idleness so far
         self._sessions: dict[str, Session] = {}
         self._lock = threading.Lock()
         self._reserved = 0
         self._counter = itertools.count(1)
+        self._stop = threading.Event()
+        self._reaper: threading.Thread | None = None
+        if self.idle_timeout_s:
+            self._reaper = threading.Thread(target=self._reap, name="session-reaper", daemon=True)
+            self._reaper.start()
 
     def full_message(self) -> str:
         return (f"the explorer is full: {self.max_sessions} of {self.max_sessions} sessions are in use; "
                 "close another explorer tab or delete a session (DELETE /api/sessions/{id}) and try again")
 
-    def create(self, spec: SessionSpec, kind: str = "api") -> Session:
+    def create(self, spec: SessionSpec, kind: str = "api", **kwargs) -> Session:
+        with self._lock:
+            full = len(self._sessions) + self._reserved >= self.max_sessions
+        if full:
+            self.evict_idle()
         with self._lock:
             if len(self._sessions) + self._reserved >= self.max_sessions:
                 raise SessionLimitError(self.full_message(), 429)
             self._reserved += 1
         try:
-            s = Session(self.root, spec, kind=kind)
+            s = Session(self.root, spec, kind=kind, slots=self._slots, **kwargs)
         finally:
             with self._lock:
                 self._reserved -= 1
@@ -635,7 +1148,40 @@ class SessionManager:
             s = self._sessions.get(sid)
         if s is None:
             raise SessionError(f"no session {sid!r} (it may have been closed; list them at /api/sessions)", 404)
+        s.last_active = time.time()  # any request naming a session keeps it alive
         return s
+
+    def idle_seconds(self, s: Session) -> float:
+        return max(0.0, time.time() - float(getattr(s, "last_active", s.created)))
+
+    def evict_idle(self) -> list[str]:
+        """Close the API sessions idle past ``idle_timeout_s`` (not playing, not busy)."""
+        if not self.idle_timeout_s:
+            return []
+        with self._lock:
+            idle = [s for s in self._sessions.values()
+                    if s.kind == "api" and not s.playing and not s.busy
+                    and self.idle_seconds(s) >= self.idle_timeout_s]
+            for s in idle:
+                del self._sessions[s.id]
+        for s in idle:
+            log.info("session %s closed after %.0f s idle", s.id, self.idle_seconds(s))
+            s.close()
+            self.evicted += 1
+            if self.on_evict is not None:
+                try:
+                    self.on_evict(s)
+                except Exception:  # noqa: BLE001 - eviction must go on
+                    log.exception("on_evict failed for session %s", s.id)
+        return [s.id for s in idle]
+
+    def _reap(self) -> None:
+        period = max(0.05, min(30.0, self.idle_timeout_s / 4))
+        while not self._stop.wait(period):
+            try:
+                self.evict_idle()
+            except Exception:  # noqa: BLE001 - the reaper never dies
+                log.exception("session reaper failed")
 
     def delete(self, sid: str) -> None:
         with self._lock:
@@ -659,5 +1205,6 @@ class SessionManager:
             return len(self._sessions)
 
     def close_all(self) -> None:
+        self._stop.set()
         for s in self.list():
             self.discard(s)

@@ -82,6 +82,7 @@ def cmd_render(args) -> int:
 
     from .visualize import side_by_side
 
+    _scene_folder(args)
     root = _root(args)
     sg = root.scene_graph(args.scene)
     seq = root.sequence(args.scene, args.sequence)
@@ -112,8 +113,61 @@ def cmd_samples_build(args) -> int:
     from .synth.build import build_samples
 
     t0 = time.perf_counter()
-    build_samples(Path(args.out), seed=args.seed)
-    print(f"built sample scenes into {args.out} in {time.perf_counter() - t0:.1f} s")
+    if args.rooms is not None:
+        from .datasets.native import default_root
+        from .synth.variants import build_variants
+
+        if args.out is None or Path(args.out).resolve() == default_root().resolve():
+            raise UserError("generated rooms go to their own folder: sg2loc samples build --rooms N --out DIR "
+                            "(never into sample_scenes/)")
+        build_variants(Path(args.out), args.rooms, seed=args.seed)
+        print(f"built {args.rooms} generated rooms (map + rescan with queries each) into {args.out} "
+              f"in {time.perf_counter() - t0:.1f} s")
+        return 0
+    out = args.out or str(Path(__file__).resolve().parents[1] / "sample_scenes")
+    build_samples(Path(out), seed=args.seed)
+    print(f"built sample scenes into {out} in {time.perf_counter() - t0:.1f} s")
+    return 0
+
+
+def cmd_retrieve(args) -> int:
+    from .retrieval import database_from_roots, evaluate_retrieval, open_roots, retrieval_table
+
+    db, queries = database_from_roots(open_roots(args.db))
+    print(f"database: {len(db)} scenes, {len(queries)} query sequences, "
+          f"{db.storage_bytes / 1e6:.2f} MB of object embeddings", file=sys.stderr)
+    res = evaluate_retrieval(db, queries, args.lengths, args.candidates, seed=args.seed,
+                             view_noise=args.view_noise, view_correlation=args.view_correlation,
+                             progress=None if args.quiet else (lambda m: print(m, file=sys.stderr, flush=True)))
+    print(retrieval_table(res, args.lengths), end="")
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(res, indent=1) + "\n")
+        print(f"wrote {args.json}")
+    return 0
+
+
+def cmd_merged(args) -> int:
+    from .merge import evaluate_merged, merged_table
+
+    cfg = _config(args)
+    root = _root(args)
+    for s in args.scenes:
+        root._check(s)
+    if len(args.scenes) < 2:
+        raise UserError("--scenes: merging needs at least two scenes")
+    res = evaluate_merged(root, cfg, args.scenes, args.length, windows_per_sequence=args.windows_per_sequence,
+                          gap=args.gap, view_noise=args.view_noise,
+                          progress=None if args.quiet else (lambda m: print(m, file=sys.stderr, flush=True)))
+    res["preset"] = args.preset
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "merged.json").write_text(json.dumps(res, indent=1) + "\n")
+    table = merged_table(res)
+    (out / "table.md").write_text(table)
+    print(table, end="")
+    print(f"wrote {out}/merged.json and table.md ({res['windows']} windows of {args.length} frames, "
+          f"rooms {', '.join(res['rooms'])}, preset {args.preset})")
     return 0
 
 
@@ -141,9 +195,11 @@ def cmd_localize(args) -> int:
     pr = pairings(root, [args.scene])[0]
     if args.own_map:
         pr = type(pr)(args.scene, args.scene, np.eye(4))
+    if not args.sequence and not root.scenes[args.scene].sequences:
+        raise UserError(f"scene {args.scene!r} has no query sequences ({root.root / args.scene / 'sequences'} is empty)")
     sequence = args.sequence or root.scenes[args.scene].sequences[0]
     seq = root.sequence(args.scene, sequence)
-    length = args.length or min(10, len(seq) - args.start)
+    length = args.length if args.length is not None else max(1, min(10, len(seq) - args.start))
     win = make_window(root, pr, sequence, args.start, length)
     sg = root.scene_graph(pr.map_scene)
     enc = SimulatedEncoder(sg, tuple(cfg.patch_grid), SimulatedEncoderConfig(seed=cfg.seed))
@@ -245,12 +301,15 @@ def cmd_eval(args) -> int:
     def progress(msg):
         print(msg, file=sys.stderr, flush=True)
 
+    from .engine import make_engine
+
     t0 = time.perf_counter()
-    run_benchmark(root, cfg, args.lengths, Path(args.out), scenes=args.scenes, ablation=args.ablation,
-                        preset_name=args.preset, encoder_cfg=SimulatedEncoderConfig(seed=cfg.seed),
-                        max_sequences=args.max_sequences, progress=None if args.quiet else progress,
-                        ablation_lengths=args.ablation_lengths, windows_per_sequence=args.windows_per_sequence,
-                        encoder=encoder)
+    with make_engine(args.engine, args.workers, args.address) as engine:
+        run_benchmark(root, cfg, args.lengths, Path(args.out), scenes=args.scenes, ablation=args.ablation,
+                      preset_name=args.preset, encoder_cfg=SimulatedEncoderConfig(seed=cfg.seed),
+                      max_sequences=args.max_sequences, progress=None if args.quiet else progress,
+                      ablation_lengths=args.ablation_lengths, windows_per_sequence=args.windows_per_sequence,
+                      encoder=encoder, engine=engine, resume=args.resume)
     print((Path(args.out) / "table.md").read_text())
     print(f"wrote {args.out}/results.json, table.md, error_cdf.png and per-sequence CSVs "
           f"in {time.perf_counter() - t0:.0f} s")
@@ -300,9 +359,25 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("samples", help="sample scenes")
     ss = s.add_subparsers(dest="samples_cmd", required=True)
     b = ss.add_parser("build", help="regenerate the sample scenes (deterministic)")
-    b.add_argument("--out", default=str(Path(__file__).resolve().parents[1] / "sample_scenes"))
+    b.add_argument("--out", help="output folder (default: the shipped sample_scenes/; required with --rooms)")
     b.add_argument("--seed", type=int, default=0)
+    b.add_argument("--rooms", type=int, help="instead: N procedurally generated rooms for scene retrieval "
+                                             "(docs/scale.md), into --out")
     b.set_defaults(fn=cmd_samples_build)
+
+    s = sub.add_parser("retrieve", help="sequential scene retrieval over a database of scenes (paper Table 4)")
+    s.add_argument("--db", nargs="+", required=True, metavar="DIR",
+                   help="native dataset folders; their reference scenes form the database")
+    s.add_argument("--lengths", type=int, nargs="+", default=[1, 5, 10, 25])
+    s.add_argument("--candidates", type=int, nargs="+", default=[10, 50])
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--view-noise", type=float, default=5.0,
+                   help="simulated encoder's per-view object noise (docs/scale.md); 0 = the plain simulated encoder")
+    s.add_argument("--view-correlation", type=float, default=0.5,
+                   help="share of the view noise that persists over a sequence")
+    s.add_argument("--json", help="write the results as JSON")
+    s.add_argument("--quiet", action="store_true")
+    s.set_defaults(fn=cmd_retrieve)
 
     def common(sp):
         sp.add_argument("--preset", default="paper")
@@ -329,12 +404,30 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--ablation-lengths", type=int, nargs="+", help="run the ablation rows only at these lengths")
     s.add_argument("--encoder", choices=("simulated", "precomputed"), default="simulated",
                    help="patch embeddings: simulated from GT labels, or the features.npz stored by `sg2loc import --features`")
+    s.add_argument("--resume", action="store_true",
+                   help="reuse the windows an interrupted run with the same settings left in OUT/progress.jsonl")
     s.add_argument("--max-sequences", type=int, help="cap per length (quick checks)")
     s.add_argument("--windows-per-sequence", type=int, help="only the first K windows of every query sequence (a subset spread over all scenes)")
     s.add_argument("--out", required=True)
     s.add_argument("--quiet", action="store_true")
+    s.add_argument("--engine", choices=("local", "ray"), default="local",
+                   help="run the windows here (local, --workers processes) or as Ray tasks (docs/scale.md)")
+    s.add_argument("--workers", type=int, default=1, help="local worker processes (ray: CPUs of the local Ray)")
+    s.add_argument("--address", help="Ray cluster to join (e.g. auto); default: start a local Ray")
     common(s)
     s.set_defaults(fn=cmd_eval)
+
+    s = sub.add_parser("merged", help="localize in several rooms merged into one map vs retrieval + SG2Loc (docs/scale.md)")
+    s.add_argument("--scenes", nargs="+", default=["studio_rescan", "office", "symmetric"],
+                   help="query scenes; their maps (cross-temporal pairing) are merged side by side")
+    s.add_argument("--length", type=int, default=10)
+    s.add_argument("--windows-per-sequence", type=int, default=1)
+    s.add_argument("--gap", type=float, default=1.0, help="metres between neighbouring rooms")
+    s.add_argument("--view-noise", type=float, default=5.0, help="retrieval encoder's view noise (see `retrieve`)")
+    s.add_argument("--out", required=True)
+    s.add_argument("--quiet", action="store_true")
+    common(s)
+    s.set_defaults(fn=cmd_merged)
 
     s = sub.add_parser("bench", help="performance harness: raw Embree cast vs full update, scaling (docs/performance.md)")
     s.add_argument("--scene", default="studio", help="the map the configurations run on (default studio)")

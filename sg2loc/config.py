@@ -105,6 +105,14 @@ class ResampleConfig:
     reference: 2000 every 5th frame."""
     inject_every: int = 5
     """Injection period in frames (frame index % inject_every == 0, index > 0)."""
+    alpha_slow: float = 0.0
+    """Augmented MCL (Thrun et al., Probabilistic Robotics, Table 8.3; ROS AMCL's
+    ``recovery_alpha_slow``): decay rate of the slow running average of the mean measurement
+    likelihood. 0 (with ``alpha_fast`` 0) turns recovery off, as in the paper. Typical: 0.001."""
+    alpha_fast: float = 0.0
+    """Augmented MCL: decay rate of the fast running average (typical: 0.1, > ``alpha_slow``).
+    Each resample then replaces max(0, 1 - w_fast / w_slow) of the particles by global random
+    ones (then both averages restart, as in AMCL). Not in the paper; a teaching option."""
 
 
 @dataclass(frozen=True)
@@ -127,6 +135,16 @@ class RoundConfig:
     """Mode clustering radius (m) for ``reinit_modes`` > 1. Reference: 0.75."""
     mode_yaw_separation: float = 0.785
     """Mode clustering yaw radius (rad). Reference: 45 degrees."""
+    cascade_stride: int | None = None
+    """Cascade (a speed option, not in the paper; None = off, as in every preset): in a round
+    whose stride is finer than this, every particle is first scored with the rays of this
+    coarser stride, and only the best ``cascade_keep`` fraction (by prior log-weight + coarse
+    log-likelihood) is cast and scored again at the round's stride; the rest keep their coarse
+    scores (all terms are means over rays, so the scales agree). E.g. 20 cuts the 800-particle
+    stride-4 update to ~1/3 (docs/performance.md)."""
+    cascade_keep: float = 0.25
+    """Fraction of the particles (at least 64, at most all) the cascade re-scores at the fine
+    stride."""
 
 
 @dataclass(frozen=True)
@@ -226,6 +244,18 @@ class ConfigError(ValueError):
     """A preset name or an override is invalid."""
 
 
+MAX_PARTICLES = 200_000
+"""Hard cap on any particle count a config may ask for (KLD bounds, fixed count, injections,
+re-initialisations, the initial grid, display copies): about 10x the paper's largest sets, and
+the bound that keeps one session's memory finite (a step holds particles x rays per chunk)."""
+MIN_CELL_SIZE = 0.02
+"""Smallest ``init.cell_size`` (m): finer grids only multiply particles without new poses."""
+MAX_ROUNDS = 8
+"""Most coarse-to-fine rounds (``rounds.strides`` entries)."""
+MAX_STRIDE = 4096
+"""Largest ray stride (pixels); a stride must also fit the query image (checked per window)."""
+
+
 def preset(name: str) -> LocalizerConfig:
     if name not in PRESETS:
         raise ConfigError(f"unknown preset {name!r} (choose from {', '.join(PRESETS)})")
@@ -313,19 +343,66 @@ def validate(cfg: LocalizerConfig) -> None:
         (len(r.yaw_sigmas) >= len(r.strides) - 1, "rounds.yaw_sigmas needs one value per round after the first"),
         (all(b > 0 for b in r.box_sizes), "rounds.box_sizes must be > 0"),
         (r.reinit_modes >= 1, "rounds.reinit_modes must be >= 1"),
+        (r.cascade_stride is None or r.cascade_stride >= 1, "rounds.cascade_stride must be None or >= 1"),
+        (0 < r.cascade_keep <= 1, "rounds.cascade_keep must be in (0, 1]"),
         (1 <= rs.min_particles <= rs.max_particles, "resample: need 1 <= min_particles <= max_particles"),
         (0 < rs.epsilon < 1, "resample.epsilon must be in (0, 1)"),
         (rs.bin_xyz > 0 and rs.bin_yaw > 0, "resample bin sizes must be > 0"),
         (rs.fixed_particles >= 1, "resample.fixed_particles must be >= 1"),
+        (0 <= rs.alpha_slow < 1 and 0 <= rs.alpha_fast < 1, "resample.alpha_slow/alpha_fast must be in [0, 1)"),
+        (rs.alpha_fast == 0 or rs.alpha_fast > rs.alpha_slow, "resample.alpha_fast must be > alpha_slow (augmented MCL)"),
         (i.cell_size > 0 and i.samples_per_cell >= 1 and len(i.heights) >= 1, "init: bad grid"),
         (cfg.motion.sigma_trans >= 0 and cfg.motion.sigma_rot >= 0, "motion noise must be >= 0"),
         (len(cfg.patch_grid) == 2 and min(cfg.patch_grid) >= 1, "patch_grid must be (cols, rows) >= 1"),
         (cfg.refine.n_views >= 1, "refine.n_views must be >= 1"),
         (cfg.refine.frames in ("all", "last"), "refine.frames must be 'all' or 'last'"),
     ]
+    P = MAX_PARTICLES
+    checks += [
+        (rs.max_particles <= P, f"resample.max_particles must be <= {P} (MAX_PARTICLES)"),
+        (rs.fixed_particles <= P, f"resample.fixed_particles must be <= {P} (MAX_PARTICLES)"),
+        (0 <= rs.inject_count <= P, f"resample.inject_count must be in 0..{P}"),
+        (rs.inject_every >= 1, "resample.inject_every must be >= 1"),
+        (r.reinit_count is None or 1 <= r.reinit_count <= P, f"rounds.reinit_count must be None or in 1..{P}"),
+        (1 <= cfg.display_cap <= P, f"display_cap must be in 1..{P}"),
+        (i.cell_size >= MIN_CELL_SIZE, f"init.cell_size must be >= {MIN_CELL_SIZE} m"),
+        (i.samples_per_cell <= 1000 and len(i.heights) <= 64, "init: at most 1000 samples per cell and 64 heights"),
+        (i.clearance >= 0, "init.clearance must be >= 0"),
+        (len(r.strides) <= MAX_ROUNDS, f"rounds.strides: at most {MAX_ROUNDS} rounds"),
+        (all(s <= MAX_STRIDE for s in r.strides), f"rounds.strides must be <= {MAX_STRIDE} pixels"),
+        (all(y >= 0 for y in r.yaw_sigmas), "rounds.yaw_sigmas must be >= 0"),
+        (r.reinit_modes <= 64, "rounds.reinit_modes must be <= 64"),
+        (max(cfg.patch_grid) <= 512, "patch_grid must be at most 512 x 512"),
+        (o.ssim_window <= 63, "observation.ssim_window must be <= 63"),
+        (o.depth_cap > 0 and o.rgb_scale >= 0, "observation.depth_cap must be > 0 and rgb_scale >= 0"),
+        (cfg.refine.n_views <= 64 and 1 <= cfg.refine.max_features <= 100_000,
+         "refine: n_views must be <= 64 and max_features in 1..100000"),
+        (cfg.refine.render_scale > 0 and cfg.refine.render_scale <= 4, "refine.render_scale must be in (0, 4]"),
+        (0 <= cfg.seed < 2 ** 32, "seed must be in [0, 2^32)"),
+    ]
+    bad = _non_finite(cfg)
+    if bad:
+        raise ConfigError(f"{bad} must be a finite number")
     for ok, msg in checks:
         if not ok:
             raise ConfigError(msg)
+
+
+def _non_finite(cfg: Any, prefix: str = "") -> str | None:
+    """The dotted name of the first NaN or infinite float in a config, else None."""
+    import math
+
+    for f in fields(cfg):
+        v = getattr(cfg, f.name)
+        if is_dataclass(v):
+            bad = _non_finite(v, f"{prefix}{f.name}.")
+            if bad:
+                return bad
+            continue
+        for x in (v if isinstance(v, tuple) else (v,)):
+            if isinstance(x, float) and not math.isfinite(x):
+                return f"{prefix}{f.name}"
+    return None
 
 
 def parse_set_args(items: list[str] | None) -> dict[str, str]:

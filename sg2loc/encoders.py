@@ -114,6 +114,8 @@ class SimulatedEncoder:
                 same = np.array([], np.int64)
                 others = np.arange(O)
             pool = same if (len(same) and u_same[p] < c.same_class_share) else others
+            if len(pool) == 0:  # a one-object map: nothing to confuse it with, the patch stays empty
+                continue
             target[p] = pool[min(int(u_pick[p] * len(pool)), len(pool) - 1)]
         emb = np.zeros((P, D), np.float32)
         v = target >= 0

@@ -13,7 +13,7 @@ from __future__ import annotations
 import csv
 import json
 import time
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Callable
 
@@ -70,21 +70,70 @@ def make_window(root: SampleRoot, pairing: Pairing, seq: str, start: int, length
                        depth_intrinsics=s.depth_intrinsics, map_from_query=pairing.map_from_query)
 
 
+@dataclass(frozen=True)
+class WindowTask:
+    """One evaluation unit: a window of a query sequence against its map (picklable)."""
+
+    pairing: Pairing
+    seq: str
+    start: int
+    length: int
+
+
+def run_window(root: SampleRoot, task: WindowTask, cfg: LocalizerConfig, encoder=None,
+               encoder_cfg: SimulatedEncoderConfig | None = None, scene=None) -> dict:
+    """Localize one window -> its per-sequence CSV row (a pure function of its inputs and the
+    seed, so every engine gives the same numbers). ``scene``: the map, if already loaded."""
+    pr, seq, start, L = task.pairing, task.seq, task.start, task.length
+    scene = scene if scene is not None else root.scene_graph(pr.map_scene)
+    enc = encoder or SimulatedEncoder(scene, tuple(cfg.patch_grid), encoder_cfg)
+    win = make_window(root, pr, seq, start, L)
+    t0 = time.perf_counter()
+    loc = Localizer(scene, win, enc, cfg)
+    done = loc.localize(seed=cfg.seed)
+    dt = time.perf_counter() - t0
+    gt = win.gt(L - 1)
+    pe, re = pose_errors(done.mle_pose, gt)
+    st = done.state
+    coarse = st.round_mles[-1]
+    cpe, cre = pose_errors(coarse, gt)
+    return {
+        "ScanID": f"{pr.query_scene}/{seq}", "MapID": pr.map_scene,
+        "FrameID": win.frames[-1].frame_id, "Start": start, "Length": L,
+        "RotationError": re, "PositionError": pe,
+        "CoarseRotationError": cre, "CoarsePositionError": cpe,
+        "Refined": bool(st.refine.accepted) if st.refine else False,
+        "Seconds": dt, "MeanParticles": float(np.mean(st.round_particles)),
+        **{f"MLEPose_{i}": float(v) for i, v in enumerate(np.asarray(done.mle_pose).ravel())},
+    }
+
+
 def run_benchmark(root: SampleRoot, cfg: LocalizerConfig, lengths: list[int], out_dir: Path,
                   scenes: list[str] | None = None, ablation: bool = False, preset_name: str = "paper",
                   encoder_cfg: SimulatedEncoderConfig | None = None, max_sequences: int | None = None,
                   progress: Callable[[str], None] | None = None,
                   ablation_lengths: list[int] | None = None,
-                  windows_per_sequence: int | None = None, encoder=None) -> dict:
+                  windows_per_sequence: int | None = None, encoder=None, engine=None,
+                  resume: bool = False) -> dict:
     """Run every variant x length x window; write results.json, CSVs, a table and a CDF plot.
 
     ``encoder``: a fixed PatchEncoder for every window (e.g. stored SceneGraphLoc features,
     :func:`sg2loc.datasets.sgloc.native_encoder`); default: a SimulatedEncoder per map with
-    ``encoder_cfg``.
+    ``encoder_cfg``. ``engine``: where the windows run (sg2loc/engine.py: LocalEngine with a
+    process pool, RayEngine); default: one after another in this process. ``resume``: reuse
+    the windows an interrupted run with the same configuration already wrote to
+    ``out_dir/progress.jsonl`` (checked against ``out_dir/run.json``) instead of recomputing them.
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    (out_dir / "progress.jsonl").unlink(missing_ok=True)  # this run's windows only
+    run_info = {"config": cfg.to_dict(), "preset": preset_name,
+                "encoder": "simulated" if encoder is None else type(encoder).__name__,
+                "encoder_config": None if encoder_cfg is None else asdict(encoder_cfg)}
+    run_info = json.loads(json.dumps(run_info, default=list))  # as it reads back from disk
+    reused = _previous_windows(out_dir, run_info) if resume else {}
+    if not resume:
+        (out_dir / "progress.jsonl").unlink(missing_ok=True)  # this run's windows only
+    write_text(out_dir / "run.json", json.dumps(run_info, indent=2) + "\n")
     # "semantic+depth+rgb" is the full run's filter pose before PnP: the refinement runs after
     # the filter and draws no random numbers from it, so the same run gives both rows.
     # "full" runs first: an interrupted run still has the headline row in progress.jsonl.
@@ -105,45 +154,35 @@ def run_benchmark(root: SampleRoot, cfg: LocalizerConfig, lengths: list[int], ou
         per_len, per_len_coarse = {}, {}
         for L in lengths_for[vname]:
             rows, pos, rot, cpos, crot, secs, frames = [], [], [], [], [], 0.0, 0
+            tasks = []
             for pr in pairings(root, scenes):
-                scene = root.scene_graph(pr.map_scene)
-                enc = encoder or SimulatedEncoder(scene, tuple(vcfg.patch_grid), encoder_cfg)
                 for seq in root.scenes[pr.query_scene].sequences:
                     n = len(root.sequence(pr.query_scene, seq))
                     starts = list(range(0, n - L + 1, L))[:windows_per_sequence]
-                    for start in starts:
-                        if max_sequences is not None and len(rows) >= max_sequences:
-                            break
-                        win = make_window(root, pr, seq, start, L)
-                        t0 = time.perf_counter()
-                        loc = Localizer(scene, win, enc, vcfg)
-                        done = loc.localize(seed=vcfg.seed)
-                        dt = time.perf_counter() - t0
-                        gt = win.gt(L - 1)
-                        pe, re = pose_errors(done.mle_pose, gt)
-                        st = done.state
-                        coarse = st.round_mles[-1]
-                        cpe, cre = pose_errors(coarse, gt)
-                        rows.append({
-                            "ScanID": f"{pr.query_scene}/{seq}", "MapID": pr.map_scene,
-                            "FrameID": win.frames[-1].frame_id, "Start": start, "Length": L,
-                            "RotationError": re, "PositionError": pe,
-                            "CoarseRotationError": cre, "CoarsePositionError": cpe,
-                            "Refined": bool(st.refine.accepted) if st.refine else False,
-                            "Seconds": dt, "MeanParticles": float(np.mean(st.round_particles)),
-                            **{f"MLEPose_{i}": float(v) for i, v in enumerate(np.asarray(done.mle_pose).ravel())},
-                        })
-                        with open(out_dir / "progress.jsonl", "a") as fh:  # survives an interrupted run
-                            fh.write(json.dumps({"variant": vname, **{k: v for k, v in rows[-1].items()
-                                                                      if not k.startswith("MLEPose")}}) + "\n")
-                        pos.append(pe)
-                        rot.append(re)
-                        cpos.append(cpe)
-                        crot.append(cre)
-                        secs += dt
-                        frames += L
-                        if progress:
-                            progress(f"{vname} L={L} {pr.query_scene}/{seq}@{start}: {pe:.2f} m {re:.1f}° ({dt:.1f} s)")
+                    tasks += [WindowTask(pr, seq, start, L) for start in starts]
+            tasks = tasks[:max_sequences]
+            # engine (sg2loc/engine.py): in this process, a process pool or Ray; rows in task order
+            todo = [t for t in tasks if _window_key(vname, t) not in reused]
+            computed = iter(engine.map_windows(root, vcfg, todo, encoder, encoder_cfg) if engine else
+                            (run_window(root, t, vcfg, encoder, encoder_cfg) for t in todo))
+            for task in tasks:
+                pr, seq, start = task.pairing, task.seq, task.start
+                row = reused.get(_window_key(vname, task))
+                if row is None:
+                    row = next(computed)
+                    with open(out_dir / "progress.jsonl", "a") as fh:  # survives an interrupted run
+                        fh.write(json.dumps({"variant": vname, **row}) + "\n")
+                rows.append(row)
+                pe, re, dt = row["PositionError"], row["RotationError"], row["Seconds"]
+                cpe, cre = row["CoarsePositionError"], row["CoarseRotationError"]
+                pos.append(pe)
+                rot.append(re)
+                cpos.append(cpe)
+                crot.append(cre)
+                secs += dt
+                frames += L
+                if progress:
+                    progress(f"{vname} L={L} {pr.query_scene}/{seq}@{start}: {pe:.2f} m {re:.1f}° ({dt:.1f} s)")
             summary = summarize(pos, rot, secs / max(frames, 1))
             summary["mean_particles"] = float(np.mean([r["MeanParticles"] for r in rows])) if rows else float("nan")
             summary["refined_fraction"] = float(np.mean([r["Refined"] for r in rows])) if rows else float("nan")
@@ -163,7 +202,8 @@ def run_benchmark(root: SampleRoot, cfg: LocalizerConfig, lengths: list[int], ou
     for key, rows in per_seq_rows.items():
         if rows:
             with atomic_open(out_dir / f"sequence_poses_and_errors_{key}.csv", "w", newline="") as f:
-                w = csv.DictWriter(f, fieldnames=list(rows[0]))
+                # rows resumed from an older progress file may lack the MLE pose columns
+                w = csv.DictWriter(f, fieldnames=list(dict.fromkeys(k for r in rows for k in r)), restval="")
                 w.writeheader()
                 w.writerows(rows)
     table_rows = {f"SG2Loc ({preset_name})": results["lengths"]}
@@ -172,6 +212,40 @@ def run_benchmark(root: SampleRoot, cfg: LocalizerConfig, lengths: list[int], ou
     write_text(out_dir / "table.md", markdown_table(table_rows, lengths))
     plot_cdfs(cdf, out_dir / "error_cdf.png")
     return results
+
+
+def _window_key(variant: str, task: WindowTask) -> tuple:
+    return (variant, task.pairing.map_scene, f"{task.pairing.query_scene}/{task.seq}", task.start, task.length)
+
+
+def _previous_windows(out_dir: Path, run_info: dict) -> dict[tuple, dict]:
+    """Rows an interrupted run wrote to progress.jsonl, keyed like :func:`_window_key`."""
+    prev = out_dir / "run.json"
+    if prev.is_file():
+        try:
+            old = json.loads(prev.read_text())
+        except ValueError:
+            raise ValueError(f"{prev}: unreadable; cannot resume (run without --resume)") from None
+        changed = sorted(k for k in set(old) | set(run_info) if old.get(k) != run_info.get(k))
+        if changed:
+            raise ValueError(f"{out_dir}: the previous run used a different {', '.join(changed)}; "
+                             "cannot resume (use another --out or run without --resume)")
+    out: dict[tuple, dict] = {}
+    path = out_dir / "progress.jsonl"
+    if not path.is_file():
+        return out
+    text = path.read_text()
+    if text and not text.endswith("\n"):  # the interrupted write: start the next row on its own line
+        with open(path, "a") as fh:
+            fh.write("\n")
+    for line in text.splitlines():
+        try:
+            r = json.loads(line)
+            key = (r.pop("variant"), r["MapID"], r["ScanID"], int(r["Start"]), int(r["Length"]))
+        except (ValueError, KeyError, TypeError):
+            continue  # a line cut short by the interruption
+        out[key] = r
+    return out
 
 
 def plot_cdfs(cdf: dict[str, tuple], path: Path) -> None:

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.special import logsumexp
 
-from .config import InitConfig, MotionConfig, ResampleConfig
+from .config import MAX_PARTICLES, InitConfig, MotionConfig, ResampleConfig
 from .geometry import oplus, wrap_angle
 from .scene import STRUCTURE_LABELS, SceneGraph
 
@@ -95,6 +95,9 @@ def init_uniform(scene: SceneGraph, cfg: InitConfig, rng: np.random.Generator) -
     lo, hi = scene.bounds_min, scene.bounds_max
     nx = max(1, int(np.ceil((hi[0] - lo[0]) / cfg.cell_size - 1e-9)))
     ny = max(1, int(np.ceil((hi[1] - lo[1]) / cfg.cell_size - 1e-9)))
+    if nx * ny * len(cfg.heights) * cfg.samples_per_cell > MAX_PARTICLES:  # refuse before allocating
+        raise ValueError(f"the initial grid would hold {nx * ny * len(cfg.heights) * cfg.samples_per_cell} "
+                         f"particles (more than {MAX_PARTICLES}); raise init.cell_size or lower init.samples_per_cell")
     cx, cy = np.meshgrid(np.arange(nx), np.arange(ny), indexing="ij")
     cells = np.stack([cx.ravel(), cy.ravel()], 1).astype(float)
     H, S = len(cfg.heights), cfg.samples_per_cell

@@ -32,6 +32,16 @@ class Intrinsics:
     width: int
     height: int
 
+    def __post_init__(self) -> None:
+        # Bad calibration is caught here, once, with the field named (readers add the file).
+        for k in ("fx", "fy", "cx", "cy"):
+            if not math.isfinite(getattr(self, k)):
+                raise ValueError(f"intrinsics: {k} must be finite, got {getattr(self, k)!r}")
+        if self.fx <= 0 or self.fy <= 0:
+            raise ValueError(f"intrinsics: focal lengths must be > 0, got fx={self.fx:g} fy={self.fy:g}")
+        if not (self.width >= 1 and self.height >= 1):
+            raise ValueError(f"intrinsics: image size must be >= 1 x 1, got {self.width} x {self.height}")
+
     @property
     def K(self) -> np.ndarray:
         """(3, 3) float64 calibration matrix."""
@@ -55,8 +65,20 @@ class Intrinsics:
 
     @classmethod
     def from_dict(cls, d: dict) -> "Intrinsics":
-        return cls(float(d["fx"]), float(d["fy"]), float(d["cx"]), float(d["cy"]),
-                   int(d["width"]), int(d["height"]))
+        """From {"fx", "fy", "cx", "cy", "width", "height"}; a missing or non-numeric field, or
+        an invalid value, raises ValueError naming the field."""
+        if not isinstance(d, dict):
+            raise ValueError(f"intrinsics: expected an object with fx, fy, cx, cy, width, height, got {type(d).__name__}")
+        vals = {}
+        for k, typ in (("fx", float), ("fy", float), ("cx", float), ("cy", float), ("width", int), ("height", int)):
+            if k not in d:
+                raise ValueError(f"intrinsics: {k} is missing")
+            v = d[k]
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or (
+                    typ is int and not (isinstance(v, int) or v.is_integer())):
+                raise ValueError(f"intrinsics: {k} must be {'an integer' if typ is int else 'a number'}, got {v!r}")
+            vals[k] = typ(v)
+        return cls(**vals)
 
 
 # --------------------------------------------------------------------------------------------
@@ -232,6 +254,19 @@ class RayBundle:
     @property
     def n_rays(self) -> int:
         return self.rows * self.cols
+
+    @functools.cached_property
+    def patch_order(self) -> np.ndarray:
+        """(R,) int64 ray indices grouped by patch (stable): ``patch_index[patch_order]`` is sorted."""
+        o = np.argsort(self.patch_index, kind="stable").astype(np.int64)
+        o.setflags(write=False)
+        return o
+
+    @functools.cached_property
+    def rays_per_patch(self) -> int:
+        """Rays in every patch when all patches have the same count, else 0."""
+        c = self.patch_counts
+        return int(c[0]) if len(c) and np.all(c == c[0]) else 0
 
     @property
     def n_patches(self) -> int:

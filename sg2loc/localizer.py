@@ -27,7 +27,7 @@ from .filter import (ParticleSet, ResampleInfo, init_box, init_uniform, inject, 
                      predict, top_modes, update)
 from .geometry import (Intrinsics, RayBundle, gravity_in_camera, oplus, pose_errors,
                        pose_from_state, ray_bundle, relative_motion, tilt_from_gravity)
-from .observation import FrameObservation, Scores, prepare_frame, score_poses
+from .observation import FrameObservation, Scores, prepare_frame, score_poses, score_poses_cascade
 from .raycast import patch_labels
 from .scene import SceneGraph
 
@@ -96,6 +96,9 @@ class FilterState:
     refine: RefineSummary | None = None
     final_pose: np.ndarray | None = None
     round_particles: tuple = ()  #: particle count per update (all rounds)
+    w_slow: float = 0.0  #: augmented MCL: slow average of the mean measurement likelihood
+    w_fast: float = 0.0  #: augmented MCL: fast average
+    injected: int = 0  #: random particles injected by the last resample (augmented MCL or inject_count)
 
     @property
     def done(self) -> bool:
@@ -180,7 +183,13 @@ class Localizer:
         return self._emb[k]
 
     def observation(self, k: int, round_: int) -> FrameObservation:
-        b = self.bundle(round_)
+        return self._observation(k, self.bundle(round_))
+
+    def observation_at(self, k: int, stride: int) -> FrameObservation:
+        """Frame k's observation at a given stride (the cascade's coarse pass)."""
+        return self._observation(k, ray_bundle(self.window.intrinsics, int(stride), tuple(self.config.patch_grid)))
+
+    def _observation(self, k: int, b: RayBundle) -> FrameObservation:
         key = (k, b.stride)
         if key not in self._obs:
             f = self.window.frames[k]
@@ -231,7 +240,7 @@ class Localizer:
             else:
                 ps, box = self._reinit(state, rng)
             new = replace(state, frame=0, particles=ps, next_phase="update", last_scores=None,
-                          last_resample=None)
+                          last_resample=None, w_slow=0.0, w_fast=0.0, injected=0)
             snap_phase = phase
         elif phase == "predict":
             k = state.frame + 1
@@ -243,7 +252,13 @@ class Localizer:
             obs = self.observation(k, r)
             timings["prepare"] = time.perf_counter() - t0
             T = self._poses(state.particles, k)
-            scores, _ = score_poses(self.caster, T, obs, cfg.observation, self.n_objects, timings=timings)
+            rc = cfg.rounds
+            if rc.cascade_stride is not None and obs.bundle.stride < rc.cascade_stride:  # speed option
+                scores = score_poses_cascade(self.caster, T, obs, self.observation_at(k, rc.cascade_stride),
+                                             cfg.observation, self.n_objects, rc.cascade_keep,
+                                             state.particles.log_w, timings=timings)
+            else:
+                scores, _ = score_poses(self.caster, T, obs, cfg.observation, self.n_objects, timings=timings)
             ps = update(state.particles, scores.log_likelihood)
             mle = self._poses_of(ps, [ps.mle_index], k)[0]
             last = k == L - 1
@@ -252,6 +267,8 @@ class Localizer:
             new = replace(state, particles=ps, next_phase=nxt, last_scores=scores,
                           frame_mles=state.frame_mles + ((r, k, mle),),
                           round_particles=state.round_particles + (len(ps),))
+            if cfg.resample.alpha_slow > 0 or cfg.resample.alpha_fast > 0:
+                new = replace(new, **self._recovery_averages(state, scores.log_likelihood))
             if last:
                 new = replace(new, round_mles=state.round_mles + (mle,))
                 if nxt == "reinit":
@@ -262,9 +279,20 @@ class Localizer:
         elif phase == "resample":
             ps, info = kld_resample(state.particles, cfg.resample, rng)
             rs = cfg.resample
+            injected = 0
             if rs.inject_count > 0 and rs.inject_every > 0 and k > 0 and k % rs.inject_every == 0:
                 ps = inject(ps, self.scene, rs.inject_count, cfg.init.heights, rng)
-            new = replace(state, particles=ps, next_phase="predict", last_resample=info, last_scores=None)
+                injected += rs.inject_count
+            w_slow, w_fast = state.w_slow, state.w_fast
+            if (rs.alpha_slow > 0 or rs.alpha_fast > 0) and w_slow > 0:
+                n_rand = int(round(max(0.0, 1.0 - w_fast / w_slow) * len(ps)))
+                n_rand = min(n_rand, max(rs.max_particles - len(ps), 0))
+                if n_rand > 0:
+                    ps = inject(ps, self.scene, n_rand, cfg.init.heights, rng)
+                    injected += n_rand
+                    w_slow = w_fast = 0.0  # as ROS AMCL: restart the averages after a recovery
+            new = replace(state, particles=ps, next_phase="predict", last_resample=info, last_scores=None,
+                          w_slow=w_slow, w_fast=w_fast, injected=injected)
             snap_phase = phase
         elif phase == "refine":
             summary = self._refine(state)
@@ -278,7 +306,33 @@ class Localizer:
             new = replace(new, next_phase="done")
         return new, self._snapshot(new, snap_phase, scores, box, timings)
 
+    def with_particles(self, state: FilterState, particles: ParticleSet, phase: str = "reinit",
+                       box=None) -> tuple[FilterState, Snapshot]:
+        """(state', snapshot) with the particle set replaced at the current frame (kidnap,
+        global re-initialisation, a user's pose estimate); the next phase scores them there.
+        Pure: ``state`` is not modified. Only during a round (not once it has ended)."""
+        if state.next_phase in ("reinit", "refine", "done") or state.particles is None:
+            raise ValueError(f"cannot replace the particles before a {state.next_phase!r} phase "
+                             "(only during a round)")
+        new = replace(state, frame=max(state.frame, 0), particles=particles, next_phase="update",
+                      last_scores=None, last_resample=None, w_slow=0.0, w_fast=0.0, injected=0,
+                      step_index=state.step_index + 1)
+        return new, self._snapshot(new, phase, None, box, {"total": 0.0})
+
     # ---- helpers ------------------------------------------------------------------------
+    def _recovery_averages(self, state: FilterState, log_likelihood: np.ndarray) -> dict:
+        """Augmented MCL: w_avg = Σ w_i L_i (the weighted mean measurement likelihood, the
+        prior weights w_i), then w_slow += α_slow (w_avg - w_slow), w_fast likewise (the first
+        update after a restart starts both at w_avg, as ROS AMCL)."""
+        from scipy.special import logsumexp
+
+        rs = self.config.resample
+        w_avg = float(np.exp(logsumexp(state.particles.log_w + np.asarray(log_likelihood, float))))
+        if state.w_slow <= 0.0:
+            return {"w_slow": w_avg, "w_fast": w_avg}
+        return {"w_slow": state.w_slow + rs.alpha_slow * (w_avg - state.w_slow),
+                "w_fast": state.w_fast + rs.alpha_fast * (w_avg - state.w_fast)}
+
     def _poses_of(self, ps: ParticleSet, idx, k: int) -> np.ndarray:
         idx = np.asarray(idx)
         return pose_from_state(ps.xyz[idx], ps.yaw[idx], self.window.tilt(k))

@@ -14,6 +14,7 @@ Scores (paper Sec. 3.3-3.4):
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import cv2
@@ -43,6 +44,15 @@ class FrameObservation:
     ssim_window: int = 7
     rgb_mean: np.ndarray | None = None  #: (rows-2h, cols-2h, C) box mean of the query (valid region)
     rgb_var: np.ndarray | None = None  #: same shape: corrected box variance of the query
+
+    @functools.cached_property
+    def depth_support(self) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """(ray indices (S,) int64, query Z-depth (S,), z-factor (S,)) of the rays with valid
+        query depth, once per frame and stride; None without query depth."""
+        if self.depth is None:
+            return None
+        idx = np.flatnonzero(np.isfinite(self.depth))
+        return idx, self.depth[idx], self.bundle.z_factor[idx]
 
 
 @dataclass(frozen=True, eq=False)
@@ -154,6 +164,18 @@ def _box(a: np.ndarray, window: int) -> np.ndarray:
     return b.reshape(N, rows, cols, -1)[:, h:rows - h, h:cols - h]
 
 
+def _full_windows(hit: np.ndarray, window: int) -> np.ndarray:
+    """(N, rows, cols) bool -> (N, rows-2h, cols-2h) bool: the window x window box holds no miss.
+
+    A 7x7 erosion of the stacked uint8 mask (the same as "box mean of the hit mask == 1", at a
+    fraction of a float box filter's cost); rows next to a seam are cropped as in _box."""
+    N, rows, cols = hit.shape
+    h = window // 2
+    m = np.ascontiguousarray(hit, dtype=bool).view(np.uint8).reshape(N * rows, cols)
+    e = cv2.erode(m, np.ones((window, window), np.uint8), borderType=cv2.BORDER_REFLECT)
+    return e.reshape(N, rows, cols)[:, h:rows - h, h:cols - h].astype(bool)
+
+
 # ------------------------------------------------------------------------------------------
 # Terms
 
@@ -171,13 +193,13 @@ def semantic_score(labels: np.ndarray, obs: FrameObservation, top1: bool = True)
 
 def depth_score(ranges: np.ndarray, obs: FrameObservation, cfg: ObservationConfig) -> np.ndarray:
     """ranges (N, R) ray ranges (inf = miss) -> (N,) depth score (see module docstring)."""
-    qd = obs.depth
-    sup = np.isfinite(qd)
-    if not sup.any():
+    idx, qd, zf = obs.depth_support
+    if len(idx) == 0:
         return np.zeros(len(ranges), np.float32)
-    z = ranges[:, sup] * obs.bundle.z_factor[sup][None, :]  # range -> Z-depth
-    err = np.abs(z - qd[sup][None, :])
-    err = np.where(np.isfinite(err), err, cfg.depth_cap)  # a miss counts as the cap
+    z = (ranges if len(idx) == ranges.shape[1] else np.take(ranges, idx, axis=1)) * zf[None, :]  # range -> Z
+    z -= qd[None, :]
+    err = np.abs(z, out=z)
+    np.copyto(err, np.float32(cfg.depth_cap), where=~np.isfinite(err))  # a miss counts as the cap
     if cfg.depth_mode == "reference":
         e = np.minimum(err, cfg.depth_cap).mean(1)
         return (2.0 * (1.0 - np.minimum(e, cfg.depth_cap) / cfg.depth_cap)).astype(np.float32)
@@ -190,6 +212,8 @@ def ssim_score(render: np.ndarray, hit: np.ndarray, obs: FrameObservation, windo
     Box window, valid region (windows touching a miss or the border are left out), sample
     variance correction w²/(w²-1), C1 = 0.01², C2 = 0.03²; channel mean. Images are stacked
     vertically so one cv2.blur call filters the whole chunk; rows next to a seam are cropped.
+    Intermediates are updated in place on contiguous crops (same arithmetic and values as
+    the plain formula).
     """
     N, rows, cols, C = render.shape
     if rows < window or cols < window:
@@ -200,14 +224,36 @@ def ssim_score(render: np.ndarray, hit: np.ndarray, obs: FrameObservation, windo
     else:
         my = _box(y[None], window)
         syy = (_box((y * y)[None], window) - my * my) * (window * window / (window * window - 1.0))
-    x = render.astype(np.float32)
-    corr = window * window / (window * window - 1.0)
-    mx = _box(x, window)
-    sxx = (_box(x * x, window) - mx * mx) * corr
-    sxy = (_box(x * y[None], window) - mx * my) * corr
-    ssim = ((2 * mx * my + SSIM_C1) * (2 * sxy + SSIM_C2)) / ((mx * mx + my * my + SSIM_C1) * (sxx + syy + SSIM_C2))
-    ssim = ssim.mean(-1)
-    full = _box(hit.astype(np.float32)[..., None], window)[..., 0] > 1.0 - 1e-4
+    corr = np.float32(window * window / (window * window - 1.0))
+    x = np.asarray(render, np.float32)
+    # Contiguous crops: the in-place updates below then run on dense arrays (3-4x faster
+    # than on strided views); same operations in the same order as the plain formula.
+    mx = np.ascontiguousarray(_box(x, window))
+    full = _full_windows(hit, window)
+    mxmx = mx * mx
+    mxmy = mx * my
+    sxx = np.ascontiguousarray(_box(x * x, window))
+    sxx -= mxmx
+    sxx *= corr
+    sxy = np.ascontiguousarray(_box(x * y[None], window))
+    sxy -= mxmy
+    sxy *= corr
+    # num = (2 mx my + C1)(2 sxy + C2) into mxmy; den = (mx² + my² + C1)(sxx + syy + C2) into mxmx
+    mxmy *= 2
+    mxmy += SSIM_C1
+    sxy *= 2
+    sxy += SSIM_C2
+    mxmy *= sxy
+    mxmx += my * my
+    mxmx += SSIM_C1
+    sxx += syy
+    sxx += SSIM_C2
+    mxmx *= sxx
+    ssim = np.divide(mxmy, mxmx, out=mxmy)
+    if C == 3:  # the channel mean, as np.mean sums 3 values: (s0 + s1) + s2, then / 3
+        ssim = (ssim[..., 0] + ssim[..., 1] + ssim[..., 2]) / np.float32(3)
+    else:
+        ssim = ssim.mean(-1)
     n = full.sum((1, 2))
     return np.where(n > 0, (ssim * full).sum((1, 2)) / np.maximum(n, 1), 0.0).astype(np.float32)
 
@@ -240,9 +286,14 @@ def combine(sem: np.ndarray, dep: np.ndarray | None, rgb: np.ndarray | None,
 
 
 def score_poses(caster: RayCaster, world_from_cam: np.ndarray, obs: FrameObservation,
-                cfg: ObservationConfig, n_objects: int, chunk: int = 96,
+                cfg: ObservationConfig, n_objects: int, chunk: int | None = None,
                 keep_labels: bool = False, timings: dict | None = None) -> tuple[Scores, np.ndarray | None]:
     """Ray-cast every pose (N, 4, 4) and score it. -> (Scores, patch labels (N, P) or None).
+
+    Poses are cast and scored in chunks (``chunk`` particles, default
+    ``caster.update_chunk(rays)``: about 55k rays, so the working set stays in cache at any
+    stride) on the caster's threads. On a flat-coloured map (``caster.flat_colors``) the
+    render is a lookup of the hit object's colour (or luminance) table.
 
     ``timings`` (if given) receives the thread-seconds spent per stage ("raycast", "semantic",
     "depth", "ssim", summed over the worker threads) and the wall time ("score_wall").
@@ -262,6 +313,12 @@ def score_poses(caster: RayCaster, world_from_cam: np.ndarray, obs: FrameObserva
     dep = np.zeros(N, np.float32) if use_depth else None
     col = np.zeros(N, np.float32) if use_rgb else None
     labels_out = np.zeros((N, b.n_patches), np.int32) if keep_labels else None
+    table = caster.flat_colors
+    if table is not None and obs.ssim_gray:
+        table = to_gray(table)  # per object: the same values as to_gray of the gathered render
+    cast_rgb = use_rgb and table is None
+    if chunk is None:
+        chunk = caster.update_chunk(b.n_rays)
 
     def work(a: int, e: int) -> None:
         t = [time.perf_counter()]
@@ -272,7 +329,7 @@ def score_poses(caster: RayCaster, world_from_cam: np.ndarray, obs: FrameObserva
                 stage[name] += now - t[0]
             t[0] = now
 
-        hits = caster.cast_chunk(T[a:e], b, rgb=use_rgb)
+        hits = caster.cast_chunk(T[a:e], b, rgb=cast_rgb)
         lap("raycast")
         lab = patch_labels(hits.mesh_index, b, n_objects, cfg.patch_min_fraction)
         sem[a:e] = semantic_score(lab, obs, cfg.semantic_top1)
@@ -283,9 +340,12 @@ def score_poses(caster: RayCaster, world_from_cam: np.ndarray, obs: FrameObserva
             dep[a:e] = depth_score(hits.range, obs, cfg)
             lap("depth")
         if col is not None:
-            img = hits.rgb.reshape(e - a, b.rows, b.cols, 3)
-            if obs.ssim_gray:
-                img = to_gray(img)
+            if table is not None:
+                img = np.take(table, hits.mesh_index, axis=0, mode="wrap").reshape(e - a, b.rows, b.cols, -1)
+            else:
+                img = hits.rgb.reshape(e - a, b.rows, b.cols, 3)
+                if obs.ssim_gray:
+                    img = to_gray(img)
             hit = (hits.mesh_index >= 0).reshape(e - a, b.rows, b.cols)
             col[a:e] = cfg.rgb_scale * ssim_score(img, hit, obs, cfg.ssim_window)
             lap("ssim")
@@ -297,3 +357,45 @@ def score_poses(caster: RayCaster, world_from_cam: np.ndarray, obs: FrameObserva
     combined, loglik, smax = combine(sem, dep, col, cfg)
     return Scores(semantic=sem, depth=dep, rgb=col, combined=combined, log_likelihood=loglik,
                   s_max=smax), labels_out
+
+
+CASCADE_MIN_KEEP = 64  #: the cascade re-scores at least this many particles at the fine stride
+
+
+def score_poses_cascade(caster: RayCaster, world_from_cam: np.ndarray, obs: FrameObservation,
+                        coarse: FrameObservation, cfg: ObservationConfig, n_objects: int, keep: float,
+                        log_w: np.ndarray | None = None, timings: dict | None = None) -> Scores:
+    """Coarse-to-fine scoring of one update (``rounds.cascade_stride``, off in the paper preset).
+
+    Every pose (N, 4, 4) is scored with the ``coarse`` observation's rays; the best
+    ``keep`` fraction (at least CASCADE_MIN_KEEP) by prior log-weight ``log_w`` (N,) + coarse
+    log-likelihood is cast and scored again with ``obs``'s (finer) rays, and the others keep
+    their coarse terms. -> Scores over all N, combined as in :func:`score_poses`.
+    ``timings`` gets the stage thread-seconds of both passes, summed.
+    """
+    T = np.asarray(world_from_cam, np.float32)
+    N = len(T)
+    tc: dict = {}
+    sc, _ = score_poses(caster, T, coarse, cfg, n_objects, timings=tc)
+    k = int(min(N, max(CASCADE_MIN_KEEP, int(np.ceil(keep * N)))))
+    tf: dict = {}
+    if k < N:
+        prio = sc.log_likelihood + (0.0 if log_w is None else np.asarray(log_w, float))
+        sel = np.sort(np.argpartition(-prio, k - 1)[:k])
+        fine, _ = score_poses(caster, T[sel], obs, cfg, n_objects, timings=tf)
+        terms = []
+        for a, b in ((sc.semantic, fine.semantic), (sc.depth, fine.depth), (sc.rgb, fine.rgb)):
+            if a is not None:
+                a = a.copy()
+                a[sel] = b
+            terms.append(a)
+        sem, dep, col = terms
+    else:
+        fine, _ = score_poses(caster, T, obs, cfg, n_objects, timings=tf)
+        sem, dep, col = fine.semantic, fine.depth, fine.rgb
+    if timings is not None:
+        for d in (tc, tf):
+            for name, v in d.items():
+                timings[name] = timings.get(name, 0.0) + v
+    combined, loglik, smax = combine(sem, dep, col, cfg)
+    return Scores(semantic=sem, depth=dep, rgb=col, combined=combined, log_likelihood=loglik, s_max=smax)

@@ -81,6 +81,13 @@ class RayCaster:
         self.n_meshes = len(meshes)
         self.face_offset = np.asarray(offsets, dtype=np.int64)
         self.face_colors = np.concatenate(colors, axis=0).astype(np.float32)  # (F_total, 3, 3)
+        # Flat-coloured maps (the coarse scene graph: one colour per object) need no (prim, u, v)
+        # gather: the colour is a lookup by geomID. (M + 1, 3) float32, last row 0 for a miss
+        # (geomID -1); None when some mesh has more than one colour. Bit-identical to the blend.
+        self.flat_colors = None
+        if all(np.all(c[:, 1:] == 0) and np.all(c[:, 0] == c[:1, 0]) for c in colors if len(c)):
+            first = [c[0, 0] if len(c) else np.zeros(3, np.float32) for c in colors]
+            self.flat_colors = np.vstack(first + [np.zeros(3, np.float32)]).astype(np.float32)
         self.n_triangles = int(self.face_offset[-1])
         self.n_vertices = int(sum(len(v) for v, _ in self._keep))
         # Embree commits (builds the BVH) lazily on the first run: do it now to time it.
@@ -104,8 +111,12 @@ class RayCaster:
         nrm = np.empty((N, R, 3), np.float32) if normals else None
 
         def work(a: int, b: int) -> None:
-            self._cast_chunk(T[a:b], bundle, mesh[a:b], rng[a:b],
-                             None if col is None else col[a:b], None if nrm is None else nrm[a:b])
+            h = self._cast_chunk(T[a:b], bundle, rgb, normals)
+            mesh[a:b], rng[a:b] = h.mesh_index, h.range
+            if col is not None:
+                col[a:b] = h.rgb
+            if nrm is not None:
+                nrm[a:b] = h.normal
 
         # Big bundles (stride-1 renders) get smaller particle chunks to bound memory.
         self.map_chunks(work, N, max(1, min(self.chunk, (1 << 18) // max(R, 1))))
@@ -115,12 +126,7 @@ class RayCaster:
                    normals: bool = False) -> Hits:
         """Like :meth:`cast`, on the calling thread (for work already spread by map_chunks)."""
         T = np.asarray(world_from_cam, dtype=np.float32).reshape(-1, 4, 4)
-        N, R = len(T), bundle.n_rays
-        out = Hits(mesh_index=np.empty((N, R), np.int32), range=np.empty((N, R), np.float32),
-                   rgb=np.empty((N, R, 3), np.float32) if rgb else None,
-                   normal=np.empty((N, R, 3), np.float32) if normals else None)
-        self._cast_chunk(T, bundle, out.mesh_index, out.range, out.rgb, out.normal)
-        return out
+        return self._cast_chunk(T, bundle, rgb, normals)
 
     def any_hit(self, origins: np.ndarray, directions: np.ndarray) -> np.ndarray:
         """(N,) bool: does the ray from each origin (N, 3) along each direction (N, 3) hit?"""
@@ -138,31 +144,56 @@ class RayCaster:
             for a, b in spans:
                 fn(a, b)
 
-    def _cast_chunk(self, T, bundle, out_mesh, out_range, out_rgb, out_normal):
-        n = len(T)
+    @property
+    def embree_scene(self):
+        """The embreex scene (for benchmarks that time Embree alone)."""
+        return self._scene
+
+    #: Rays per chunk of a filter update (``update_chunk``): 57 particles at stride 20 on a
+    #: 640 x 360 image, 2 at stride 4. Chunks of ~33k rays keep the per-ray arrays (~100 B
+    #: a ray) in cache at every stride; fixed chunks of 96 particles made a stride-4 chunk
+    #: 1.4 M rays (update 1.5-1.65x the raw cast in CPU time, against ~1.5x at 16-55k rays).
+    chunk_rays_target = 32768
+
+    def update_chunk(self, n_rays: int) -> int:
+        """Particles per chunk that :func:`observation.score_poses` uses for ``n_rays`` rays."""
+        return int(max(1, min(self.chunk, round(self.chunk_rays_target / max(n_rays, 1)))))
+
+    def chunk_rays(self, T: np.ndarray, bundle: RayBundle) -> tuple[np.ndarray, np.ndarray]:
+        """World ray origins and directions (n R, 3) float32 of poses T (n, 4, 4)."""
         # (R, 3) @ (n, 3, 3)^T as one batched float32 matmul (einsum here was 15x slower).
         dirs = np.matmul(bundle.dirs_cam[None], np.swapaxes(T[:, :3, :3], 1, 2)).reshape(-1, 3)
         orig = np.ascontiguousarray(np.repeat(T[:, :3, 3], bundle.n_rays, axis=0), dtype=np.float32)
-        res = self._scene.run(orig, dirs, output=1)
+        return orig, dirs
+
+    def _cast_chunk(self, T, bundle, rgb: bool, normals: bool) -> Hits:
+        n = len(T)
+        orig, dirs = self.chunk_rays(T, bundle)
+        # tfar starts at inf, so a miss keeps range = inf; embreex reports geomID -1 on a miss.
+        res = self._scene.run(orig, dirs, dists=np.inf, output=1)
         geom = res["geomID"].reshape(n, -1)
-        hit = geom >= 0
-        out_mesh[:] = np.where(hit, geom, MISS)
-        out_range[:] = np.where(hit, res["tfar"].reshape(n, -1), np.inf)
-        if out_rgb is not None:
+        rng = res["tfar"].reshape(n, -1)
+        col = nrm = None
+        if rgb and self.flat_colors is not None:
+            col = self.flat_colors[geom]  # (n, R, 3); the last row (0) for geomID -1
+        elif rgb:
+            hit = geom >= 0
             prim = res["primID"].reshape(n, -1)
             gface = np.where(hit, self.face_offset[np.maximum(geom, 0)] + prim, 0)
             u = res["u"].reshape(n, -1, 1).astype(np.float32)
             v = res["v"].reshape(n, -1, 1).astype(np.float32)
             fc = self.face_colors[gface]  # (n, R, 3, 3) rows: c0, c1 - c0, c2 - c0
             c = fc[:, :, 0] + u * fc[:, :, 1] + v * fc[:, :, 2]
-            out_rgb[:] = np.where(hit[..., None], c, 0.0)
-        if out_normal is not None:
+            col = np.where(hit[..., None], c, np.float32(0.0))
+        if normals:
+            hit = geom >= 0
             ng = res["Ng"].reshape(n, -1, 3).astype(np.float32)
             ng /= np.maximum(np.linalg.norm(ng, axis=-1, keepdims=True), 1e-12)
             d = dirs.reshape(n, -1, 3)
             flip = np.sum(ng * d, axis=-1, keepdims=True) > 0
             ng = np.where(flip, -ng, ng)
-            out_normal[:] = np.where(hit[..., None], ng, 0.0)
+            nrm = np.where(hit[..., None], ng, np.float32(0.0))
+        return Hits(mesh_index=geom, range=rng, rgb=col, normal=nrm)
 
     def close(self) -> None:
         if self._pool is not None:
@@ -170,23 +201,52 @@ class RayCaster:
             self._pool = None
 
 
+#: Patches of at most this many rays (all patches equal) vote by pairwise comparison instead
+#: of a (pose, patch, label) histogram: at stride 20 (4 rays a patch) the histogram of
+#: N x P x (labels + 1) bins costs more than the votes themselves.
+PAIRWISE_MAX_RAYS = 9
+
+
 def patch_labels(mesh_index: np.ndarray, bundle: RayBundle, n_labels: int,
                  min_fraction: float = 0.5) -> np.ndarray:
     """Per (pose, patch) majority label with the "mixed" rule.
 
     mesh_index (N, R) int (MISS = -1) -> (N, P) int32: the most frequent label among the rays
-    of each patch, or MISS when no label covers at least ``min_fraction`` of the patch's rays
-    (mixed) or the patch is mostly empty. A vectorised bincount over (pose, patch, label) keys.
+    of each patch (ties: the smallest label), or MISS when no label covers at least
+    ``min_fraction`` of the patch's rays (mixed) or the patch is mostly empty.
+    Small equal patches: pairwise votes over the patch-ordered rays; otherwise a vectorised
+    bincount over (pose, patch, label) keys. Both give the same labels.
     """
     N, R = mesh_index.shape
     P = bundle.n_patches
+    r = bundle.rays_per_patch
+    if 0 < r <= PAIRWISE_MAX_RAYS:
+        lab = np.take(mesh_index, bundle.patch_order, axis=1).reshape(N, P, r)
+        if r == 1:
+            return lab[:, :, 0].astype(np.int32)  # one ray: its label (MISS stays MISS)
+        # Votes for each ray's label within its patch (misses get none).
+        cnt = (lab == lab[:, :, :1]).astype(np.int32)
+        for j in range(1, r):
+            cnt += lab == lab[:, :, j:j + 1]
+        cnt *= lab >= 0
+        # The most votes, then the smallest label: as the histogram's argmax.
+        # key = votes (L + 2) + (L - label), L - label in [1, L + 1]: its maximum encodes both.
+        base = np.int32(n_labels + 2)
+        cnt *= base
+        cnt += np.int32(n_labels)
+        cnt -= lab
+        kmax = cnt.max(axis=2)
+        count = kmax // base
+        best = np.int32(n_labels) - (kmax - count * base)
+        out = np.where((count >= min_fraction * r) & (count > 0), best, MISS)
+        return out.astype(np.int32)
     K = n_labels + 1  # last bin = miss
     lab = np.where(mesh_index < 0, n_labels, mesh_index).astype(np.int64)
     keys = (np.arange(N, dtype=np.int64)[:, None] * P + bundle.patch_index[None, :]) * K + lab
     hist = np.bincount(keys.ravel(), minlength=N * P * K).reshape(N, P, K)
     hist[:, :, n_labels] = 0  # misses never win
     best = hist.argmax(axis=2)
-    count = np.take_along_axis(hist, best[..., None], axis=2)[..., 0]
+    count = hist.max(axis=2)
     need = min_fraction * bundle.patch_counts[None, :]
     out = np.where((count >= need) & (count > 0), best, MISS)
     return out.astype(np.int32)

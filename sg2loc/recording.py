@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from . import filter as _filter
+from .atomic import atomic_path
 from . import localizer as _loc
 from . import observation as _obs
 
@@ -67,7 +68,9 @@ def write_recording(path: str | Path, snapshots: list, meta: dict) -> None:
     arrays: dict[str, np.ndarray] = {}
     body = {"format": "sg2loc-recording", "version": 1, "meta": meta,
             "snapshots": [_encode(s, arrays, "s") for s in snapshots]}
-    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+    # Written to a temporary file and renamed: a crash or a kill mid-write leaves the previous
+    # recording (or none), never a truncated zip.
+    with atomic_path(path) as tmp, zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED) as zf:
         zf.writestr("meta.json", json.dumps(body))
         for k, a in arrays.items():
             buf = io.BytesIO()
@@ -84,6 +87,15 @@ def read_recording(path: str | Path) -> tuple[list, dict]:
                 raise ValueError("not an sg2loc recording")
             arrays = {n[:-4]: np.load(io.BytesIO(zf.read(n)), allow_pickle=False)
                       for n in zf.namelist() if n.endswith(".npy")}
-    except (OSError, KeyError, zipfile.BadZipFile, json.JSONDecodeError) as e:
-        raise ValueError(f"{path}: unreadable recording ({e})") from None
-    return [_decode(s, arrays) for s in body["snapshots"]], body["meta"]
+    except (OSError, KeyError, zipfile.BadZipFile, json.JSONDecodeError, UnicodeDecodeError, EOFError) as e:
+        raise ValueError(f"{path}: unreadable recording ({_one_line(e)})") from None
+    except ValueError as e:  # a bad .npy header, or the format check above
+        raise ValueError(f"{path}: unreadable recording ({_one_line(e)})") from None
+    try:
+        return [_decode(s, arrays) for s in body["snapshots"]], body["meta"]
+    except (KeyError, TypeError, AttributeError) as e:
+        raise ValueError(f"{path}: malformed recording ({type(e).__name__}: {_one_line(e)})") from None
+
+
+def _one_line(e: BaseException) -> str:
+    return (str(e).splitlines() or [type(e).__name__])[0]

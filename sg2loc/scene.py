@@ -135,40 +135,165 @@ class SceneGraph:
 
     @classmethod
     def load(cls, folder: str | Path) -> "SceneGraph":
+        """Read a scene folder; anything missing, truncated or inconsistent raises a one-line
+        SceneFormatError that names the file and the field."""
         folder = Path(folder)
         for f in FILES:
             if not (folder / f).is_file():
                 raise SceneFormatError(f"{folder}: not a scene folder ({f} is missing)")
+        gpath = folder / "graph.json"
         try:
-            g = json.loads((folder / "graph.json").read_text())
-            with np.load(folder / "meshes.npz") as m:
-                V, F, C = m["vertices"], m["faces"], m["colors"]
-                voff, foff = m["vertex_offsets"], m["face_offsets"]
-            with np.load(folder / "embeddings.npz") as e:
-                emb = dict(zip(e["instance_ids"].tolist(), e["embeddings"]))
-        except (OSError, ValueError, KeyError) as exc:
-            raise SceneFormatError(f"{folder}: unreadable scene ({exc})") from None
-        if g.get("format") != "sg2loc-scene":
-            raise SceneFormatError(f"{folder}/graph.json: not an sg2loc scene graph")
+            g = json.loads(gpath.read_text())
+        except (OSError, UnicodeDecodeError, ValueError) as exc:
+            raise SceneFormatError(f"{gpath}: not readable JSON ({_first_line(exc)})") from None
+        m = _read_npz(folder / "meshes.npz", ("vertices", "faces", "colors", "vertex_offsets", "face_offsets"))
+        e = _read_npz(folder / "embeddings.npz", ("instance_ids", "embeddings"))
+        if not isinstance(g, dict) or g.get("format") != "sg2loc-scene":
+            raise SceneFormatError(f"{gpath}: not an sg2loc scene graph")
+        objs_json, edges_json = _field(g, gpath, "objects", list), _field(g, gpath, "edges", list)
+        V, F, C, voff, foff = (m[k] for k in ("vertices", "faces", "colors", "vertex_offsets", "face_offsets"))
+        _check_mesh_arrays(folder / "meshes.npz", V, F, C, voff, foff, len(objs_json))
+        ids_e, E = e["instance_ids"], e["embeddings"]
+        epath = folder / "embeddings.npz"
+        if ids_e.ndim != 1 or E.ndim != 2 or len(ids_e) != len(E) or E.shape[1] < 1:
+            raise SceneFormatError(f"{epath}: expected instance_ids (O,) and embeddings (O, D), got "
+                                   f"{ids_e.shape} and {E.shape}")
+        if not np.issubdtype(ids_e.dtype, np.integer) or not np.all(np.isfinite(E)):
+            raise SceneFormatError(f"{epath}: instance_ids must be integers and embeddings finite")
+        emb = dict(zip(ids_e.tolist(), E))
         objects = []
-        for k, o in enumerate(g["objects"]):
-            iid = int(o["instance_id"])
+        seen: set[int] = set()
+        for k, o in enumerate(objs_json):
+            where = f"{gpath}: objects[{k}]"
+            if not isinstance(o, dict):
+                raise SceneFormatError(f"{where} is not an object")
+            iid = _int(o, "instance_id", where)
+            if iid < 1:
+                raise SceneFormatError(f"{where}.instance_id must be >= 1, got {iid}")
+            if iid in seen:
+                raise SceneFormatError(f"{where}.instance_id {iid} is a duplicate id")
+            seen.add(iid)
+            label = o.get("label")
+            if not isinstance(label, str) or not label:
+                raise SceneFormatError(f"{where}.label must be a non-empty string")
             if iid not in emb:
                 raise SceneFormatError(f"{folder}: no embedding for object {iid}")
+            nf = int(foff[k + 1] - foff[k])
+            nv = int(voff[k + 1] - voff[k])
+            if nf == 0 or nv < 3:
+                raise SceneFormatError(f"{folder / 'meshes.npz'}: object {iid} ({label}) has no faces")
+            faces = F[foff[k]:foff[k + 1]]
+            if faces.min() < 0 or faces.max() >= nv:
+                raise SceneFormatError(f"{folder / 'meshes.npz'}: object {iid} ({label}) has face indices "
+                                       f"outside its {nv} vertices")
             objects.append(SceneObject(
-                instance_id=iid, label=o["label"], semantic_class=int(o["semantic_class"]),
+                instance_id=iid, label=label, semantic_class=_int(o, "semantic_class", where),
                 embedding=np.asarray(emb[iid], np.float32),
-                vertices=V[voff[k]:voff[k + 1]], faces=F[foff[k]:foff[k + 1]],
-                colors=C[voff[k]:voff[k + 1]], attributes=o.get("attributes", {})))
-        edges = [Edge(int(e["source"]), int(e["target"]), e["relation"]) for e in g["edges"]]
-        return cls(name=g["name"], objects=objects, edges=edges, floor_z=float(g["floor_z"]),
-                   bounds_min=np.asarray(g["bounds_min"], float),
-                   bounds_max=np.asarray(g["bounds_max"], float), meta=g.get("meta", {}))
+                vertices=V[voff[k]:voff[k + 1]], faces=faces,
+                colors=C[voff[k]:voff[k + 1]], attributes=o.get("attributes", {}) or {}))
+        edges = []
+        for k, ed in enumerate(edges_json):
+            where = f"{gpath}: edges[{k}]"
+            if not isinstance(ed, dict) or not isinstance(ed.get("relation"), str):
+                raise SceneFormatError(f"{where} must be {{source, target, relation}}")
+            src, dst = _int(ed, "source", where), _int(ed, "target", where)
+            for end_, v in (("source", src), ("target", dst)):
+                if v not in seen:
+                    raise SceneFormatError(f"{where}.{end_} names unknown object {v}")
+            edges.append(Edge(src, dst, ed["relation"]))
+        name = g.get("name")
+        if not isinstance(name, str) or not name:
+            raise SceneFormatError(f"{gpath}: name must be a non-empty string")
+        floor_z = _finite(g, "floor_z", gpath)
+        lo, hi = _vec3(g, "bounds_min", gpath), _vec3(g, "bounds_max", gpath)
+        if not np.all(hi > lo):
+            raise SceneFormatError(f"{gpath}: bounds_max must exceed bounds_min on every axis "
+                                   f"(got {lo.tolist()} .. {hi.tolist()})")
+        if float(np.max(hi - lo)) > MAX_EXTENT_M:
+            raise SceneFormatError(f"{gpath}: bounds span {float(np.max(hi - lo)):g} m; a scene may span at "
+                                   f"most {MAX_EXTENT_M:g} m")
+        meta = g.get("meta", {})
+        if not isinstance(meta, dict):
+            raise SceneFormatError(f"{gpath}: meta must be an object")
+        return cls(name=name, objects=objects, edges=edges, floor_z=floor_z, bounds_min=lo, bounds_max=hi,
+                   meta=meta)
 
     @staticmethod
     def storage_bytes(folder: str | Path) -> int:
         """Bytes on disk the localizer needs for this map (graph, meshes, embeddings)."""
         return int(sum((Path(folder) / f).stat().st_size for f in FILES))
+
+
+MAX_EXTENT_M = 1000.0  #: the largest scene extent (m) a map may declare (bounds_max - bounds_min)
+
+
+def _first_line(exc: BaseException) -> str:
+    return (str(exc).splitlines() or [type(exc).__name__])[0] or type(exc).__name__
+
+
+def _read_npz(path: Path, keys: tuple[str, ...]) -> dict[str, np.ndarray]:
+    """The named arrays of an .npz, read now; empty, truncated or corrupt files and missing
+    keys are one-line SceneFormatErrors."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            if not hasattr(z, "files"):
+                raise SceneFormatError(f"{path}: not an .npz archive")
+            missing = [k for k in keys if k not in z.files]
+            if missing:
+                raise SceneFormatError(f"{path}: array {missing[0]!r} is missing")
+            return {k: np.asarray(z[k]) for k in keys}
+    except SceneFormatError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - EOFError, BadZipFile, zlib.error, ValueError, ...
+        raise SceneFormatError(f"{path}: unreadable scene file ({type(exc).__name__}: {_first_line(exc)})") from None
+
+
+def _check_mesh_arrays(path: Path, V, F, C, voff, foff, n_objects: int) -> None:
+    if V.ndim != 2 or V.shape[1] != 3 or F.ndim != 2 or F.shape[1] != 3:
+        raise SceneFormatError(f"{path}: vertices and faces must be (V, 3) and (F, 3), got {V.shape} and {F.shape}")
+    if C.shape != V.shape:
+        raise SceneFormatError(f"{path}: colors must be (V, 3) like vertices, got {C.shape} for {V.shape}")
+    if not np.issubdtype(V.dtype, np.floating) or not np.all(np.isfinite(V)):
+        raise SceneFormatError(f"{path}: vertices must be finite floats")
+    if not np.issubdtype(F.dtype, np.integer):
+        raise SceneFormatError(f"{path}: faces must be integers, got {F.dtype}")
+    for name, off, total in (("vertex_offsets", voff, len(V)), ("face_offsets", foff, len(F))):
+        if off.shape != (n_objects + 1,):
+            raise SceneFormatError(f"{path}: {name} must have one entry per object plus one "
+                                   f"({n_objects + 1}), got shape {off.shape}")
+        if off[0] != 0 or off[-1] != total or np.any(np.diff(off) < 0):
+            raise SceneFormatError(f"{path}: {name} must rise from 0 to {total}")
+
+
+def _field(d: dict, path: Path, key: str, typ: type):
+    if not isinstance(d.get(key), typ):
+        raise SceneFormatError(f"{path}: {key} must be a {typ.__name__}")
+    return d[key]
+
+
+def _int(d: dict, key: str, where: str) -> int:
+    v = d.get(key)
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not float(v).is_integer():
+        raise SceneFormatError(f"{where}.{key} must be an integer, got {v!r}")
+    return int(v)
+
+
+def _finite(d: dict, key: str, where: Path) -> float:
+    v = d.get(key)
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v):
+        raise SceneFormatError(f"{where}: {key} must be a finite number, got {v!r}")
+    return float(v)
+
+
+def _vec3(d: dict, key: str, where: Path) -> np.ndarray:
+    v = d.get(key)
+    try:
+        a = np.asarray(v, dtype=float)
+    except (TypeError, ValueError):
+        a = np.zeros(0)
+    if a.shape != (3,) or not np.all(np.isfinite(a)):
+        raise SceneFormatError(f"{where}: {key} must be three finite numbers, got {v!r}")
+    return a
 
 
 def _savez_deterministic(path: Path, **arrays) -> None:

@@ -51,4 +51,37 @@ async function main() {
   }
 }
 
+async function listRecordings() {
+  const ul = document.getElementById("recording-list");
+  try {
+    const r = await fetch("/api/recordings");
+    if (!r.ok) return;
+    ul.replaceChildren();
+    for (const rec of await r.json()) {
+      ul.append(el("li", {}, el("span", { text: rec.name + " " }),
+        el("a", { class: "button small", href: rec.viewer, "data-recording": rec.id, text: "Open" })));
+    }
+  } catch (err) { /* the list is a convenience */ }
+}
+
+async function openRecording() {
+  const input = document.getElementById("recording-file");
+  const status = document.getElementById("recording-status");
+  const f = input.files && input.files[0];
+  if (!f) { status.textContent = "Choose a recording file first."; return; }
+  status.textContent = "Uploading " + f.name + "…";
+  try {
+    const r = await fetch("/api/recordings", { method: "POST", body: f,
+                                                headers: { "content-type": "application/octet-stream" } });
+    const body = await r.json();
+    if (!r.ok) throw new Error(body.detail || r.statusText);
+    window.location.href = body.viewer;
+  } catch (err) {
+    status.textContent = "Could not open the recording: " + err.message;
+    status.className = "error";
+  }
+}
+
+document.getElementById("recording-open").addEventListener("click", openRecording);
+listRecordings();
 main();

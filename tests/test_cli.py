@@ -119,3 +119,28 @@ def test_unreadable_frame_is_one_line(root, tmp_path, capsys):
     rc = main(["--root", str(bad), "localize", "--scene", "tiny", "--length", "3", "--preset", "ci"])
     err = capsys.readouterr().err
     assert rc == 2 and "000001.png: missing or unreadable labels image" in err and err.count("\n") == 1
+
+
+def test_eval_resume_reuses_finished_windows(root, tmp_path, capsys):
+    """An interrupted eval resumed with --resume keeps the windows it already finished (their
+    rows, timings included) and computes only the rest; a changed setting refuses to resume."""
+    out = tmp_path / "ev"
+    args = ["--root", str(root), "eval", "--lengths", "3", "--preset", "ci", "--quiet",
+            "--set", "refine.enabled=false", "--out", str(out)]
+    assert main(args) == 0
+    first = json.loads((out / "results.json").read_text())
+    lines = (out / "progress.jsonl").read_text().splitlines()
+    assert len(lines) == 2
+    kept = json.loads(lines[0])
+    kept["Seconds"] = 1234.5  # a marker: a recomputed window could not have this time
+    (out / "progress.jsonl").write_text(json.dumps(kept) + "\n" + lines[1][:40])  # 2nd row cut short
+    assert main(args + ["--resume"]) == 0
+    rows = [json.loads(x) for x in (out / "progress.jsonl").read_text().splitlines() if x.endswith("}")]
+    assert [r["Seconds"] for r in rows][0] == 1234.5 and len(rows) == 2
+    again = json.loads((out / "results.json").read_text())
+    assert again["lengths"]["3"]["recall"] == first["lengths"]["3"]["recall"]
+    assert again["lengths"]["3"]["median_pos_m"] == first["lengths"]["3"]["median_pos_m"]
+    capsys.readouterr()
+    assert main(args[:-2] + ["--set", "observation.sigma=0.3", "--out", str(out), "--resume"]) == 2
+    err = capsys.readouterr().err
+    assert "cannot resume" in err and err.count("\n") == 1

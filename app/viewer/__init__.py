@@ -15,11 +15,16 @@ import viser
 
 from ..session import Session
 from .cameras import CamerasView
+from .compare import CompareView
 from .controls import Controls
+from .features import KidnapView, RecordingsView, TeachingView
 from .images import ImagesView
+from .inspector import InspectorView, pick_particle
 from .particles import SCALES, ParticlesView
 from .plots import PlotsView
+from .retrieval import RetrievalView
 from .scene import COLOR_MODES, WALL_MODES, MapView
+from .timeline import TimelineView
 
 log = logging.getLogger("sg2loc.app")
 
@@ -42,17 +47,22 @@ def format_timings(t: dict) -> str:
     return f"{total * 1e3:.0f} ms" + (f" ({', '.join(parts)})" if parts else "")
 
 
-def status_text(session: Session, snap, draw_ms: float | None = None) -> str:
-    """One status line (markdown): round, frame, phase, counts, errors, timings."""
+def status_text(session: Session, snap, draw_ms: float | None = None, live: bool = True) -> str:
+    """One status line (markdown): round, frame, phase, counts, errors, timings.
+
+    ``live``: ``snap`` is the newest snapshot, and "next" is the phase the session runs next;
+    otherwise (the timeline is rewound) every field, "next" included, is the stored snapshot's."""
     if snap is None:
         return "no step yet"
     L = len(session.window)
     err = "" if snap.pos_error is None else f" · error **{snap.pos_error:.2f} m / {snap.rot_error:.1f}°**"
-    nxt = session.state.next_phase
+    st = session.state if live else getattr(snap, "state", None)
+    nxt = getattr(st, "next_phase", None)
+    nxt = "" if nxt is None else (f" (next: {nxt})" if live else f" (then: {nxt})")
     t = format_timings(snap.timings)
     draw = "" if draw_ms is None else f" · draw {draw_ms:.0f} ms"
     return (f"round **{snap.round + 1}/{snap.n_rounds}** · frame **{snap.frame + 1}/{L}** · "
-            f"phase **{snap.phase}** (next: {nxt}) · stride {snap.stride}  \n"
+            f"phase **{snap.phase}**{nxt} · stride {snap.stride}  \n"
             f"N **{snap.n_particles}** · ESS {snap.ess:.1f} · entropy {snap.entropy:.2f}{err}  \n"
             f"<small>step {snap.step}: filter {t}{draw}</small>  \n"
             f"<small>{PHASE_TEXT.get(snap.phase, '')}</small>")
@@ -71,9 +81,10 @@ def history_text(entries: list[dict], n: int = 8) -> str:
                 desc = f"preset {e.get('preset')}"
             lines.append(f"- step {e['step']}: {desc} <small>({e.get('source', '')})</small>")
         elif ev == "open":
-            lines.append(f"- opened {e['scene']}/{e['sequence']} frames {e['start']}+{e['length']}")
+            lines.append(f"- opened {e['scene']}/{e['sequence']} frames {e['start']}+{e['length']}"
+                         + _dropped(e))
         elif ev == "reset":
-            lines.append(f"- reset (seed {e.get('seed')})")
+            lines.append(f"- reset (seed {e.get('seed')})" + _dropped(e))
         elif ev == "error":
             lines.append(f"- step {e['step']}: **error** {e.get('message', '')}")
         elif ev in ("play", "pause"):
@@ -81,6 +92,11 @@ def history_text(entries: list[dict], n: int = 8) -> str:
         else:
             lines.append(f"- step {e['step']}: {ev}")
     return "\n".join(lines) if lines else "<small>parameter changes apply from the next step and are listed here</small>"
+
+
+def _dropped(e: dict) -> str:
+    d = e.get("dropped_branches")
+    return f"; **dropped branches {', '.join(d)}**" if d else ""
 
 
 def _short(v) -> str:
@@ -104,6 +120,9 @@ class Viewer:
         self.last_draw_ms: float | None = None
         self.renders = 0
         self.pov: str | None = None  #: "mle" / "gt" while looking through that camera
+        self.cursor: int | None = None  #: the timeline's snapshot index; None = live (the newest)
+        self._shown = None  #: (index, snapshot) drawn last
+        self.last_pick: int | None = None  #: particle index of the last 3D click (None: missed)
         g = target.gui
         scenes = scenes or list(session.root.scenes)
 
@@ -113,13 +132,20 @@ class Viewer:
 
         self.header = g.add_markdown(self._header())
         self.status = g.add_markdown("starting…")
+        self.explain_md = g.add_markdown("")
         self.particles = ParticlesView(target)
         self.controls = Controls(self, scenes)
         self.controls.build_run()
+        self.timeline = TimelineView(self)
         with g.add_folder("Plots", expand_by_default=True):
             self.plots = PlotsView(target)
         self.controls.build_query()
         self.controls.build_params()
+        self.compare = CompareView(self)
+        self.teaching = TeachingView(self)
+        self.kidnap = KidnapView(self)
+        self.recordings = RecordingsView(self)
+        self.retrieval = RetrievalView(self)
         with g.add_folder("View", expand_by_default=False):
             self.color_mode = g.add_dropdown("map colours", options=COLOR_MODES, initial_value="instance")
             self.show_graph = g.add_checkbox("scene graph", initial_value=True,
@@ -149,7 +175,10 @@ class Viewer:
         self.image_panel = g.add_panel()
         with self.image_panel.add_tab("Query and patch labels", viser.Icon.PHOTO):
             self.images = ImagesView(target, self._names())
+        with self.image_panel.add_tab("Inspector", viser.Icon.ZOOM_IN):
+            self.inspector = InspectorView(self)
         self.image_panel.dock_left()
+        target.scene.on_click()(self._scene_click)
         self.image_panel.set_width(320)
 
         if set_camera:
@@ -225,12 +254,60 @@ class Viewer:
         if snap is not None:
             self.render(snap)
 
+    # ---- timeline ------------------------------------------------------------------------
+    def displayed(self):
+        """The snapshot on screen (the timeline's, or the newest)."""
+        if self._shown is not None:
+            return self._shown[1]
+        return self.session.latest()
+
+    def compare_snapshot_for(self, snap):
+        """Run B's snapshot shown with ``snap`` (A/B), or None."""
+        if self.session.compare_id is None or self._shown is None:
+            return None
+        b = self.session.compare_snapshots()
+        return b[min(self._shown[0] - self.session._dropped, len(b) - 1)] if b else None
+
+    def show_index(self, index: int | None) -> None:
+        """Draw stored snapshot ``index`` (None: live, the newest) without recomputing."""
+        s = self.session
+        if index is None or index >= s.n_snapshots - 1:
+            self.cursor = None
+            snap = s.latest()
+        else:
+            try:
+                snap = s.snapshot(max(int(index), 0))
+            except Exception:  # noqa: BLE001 - dropped from the front
+                return
+            self.cursor = max(int(index), s.n_snapshots - len(s.snapshots()))
+        if snap is not None:
+            self.render(snap, self.cursor)
+
+    def redraw(self) -> None:
+        self.show_index(self.cursor)
+
+    def _scene_click(self, ev) -> None:
+        """A click in the 3D view: inspect the particle under the cursor (if any)."""
+        if self.pov is not None or not self.particles.cloud.visible:
+            return  # looking through a camera: the particles are hidden
+        snap = self.displayed()
+        i = pick_particle(snap, ev.ray_origin, ev.ray_direction,
+                          point_size=float(self.particles.cloud.point_size))
+        self.last_pick = i
+        if i is None:
+            return
+        self.notify("Inspector", f"scoring the particle of weight rank {i + 1} (see the Inspector tab)")
+        self.inspector.request("particle", i + 1)
+
     # ---- session listener (worker thread) ------------------------------------------------
-    def render(self, snap) -> None:
+    def render(self, snap, index: int | None = None) -> None:
+        """Draw ``snap`` (snapshot ``index`` of the current branch; None: the newest)."""
         if self.closed:
             return
         t0 = time.perf_counter()
         s = self.session
+        n = s.n_snapshots
+        idx = n - 1 if index is None else int(index)
         try:
             tilt = s.window.tilt(int(snap.frame))
         except Exception:
@@ -238,25 +315,54 @@ class Viewer:
         pp = self.particles.prepare(snap, tilt)
         cp = self.cameras.prepare(s, snap)
         ip = self.images.prepare(s, snap)
-        plp = self.plots.prepare(s.snapshots())
-        status = status_text(s, snap, self.last_draw_ms)
+        snaps = s.snapshots()
+        cmp_snaps = s.compare_snapshots() if s.compare_id is not None else None
+        plp = self.plots.prepare(snaps, cursor=None if index is None else idx - (n - len(snaps)),
+                                 compare=cmp_snaps)
+        bp = self.compare.prepare(idx)
+        rp = self.retrieval.prepare(snap)
+        status = status_text(s, snap, self.last_draw_ms, live=index is None)
+        if index is not None:
+            status = f"**viewing snapshot {idx} of {n - 1}** (timeline; **Live** returns to {n - 1})  \n" + status
+        prev = None
+        if idx > 0 and self.teaching.on.value:
+            try:
+                prev = s.snapshot(idx - 1)
+            except Exception:  # noqa: BLE001
+                prev = None
+        explanation = self.teaching.text(prev, snap)
         with self.target.atomic():
             self.particles.apply(pp)
             self.cameras.apply(cp)
             self.images.apply(ip)
             self.plots.apply(plp)
+            self.compare.apply(bp)
+            self.retrieval.apply(rp)
             self.status.content = status
+            self.explain_md.content = explanation
             self._hide_for_pov()
+        self._shown = (idx, snap)
+        self.timeline.sync(idx, n, index is None)
         self.last_draw_ms = (time.perf_counter() - t0) * 1e3
         self.renders += 1
 
     def on_snapshot(self, session: Session, snap) -> None:
-        self.render(snap)
+        if self.cursor is None:
+            self.render(snap)
+        else:  # rewound: stay on the shown snapshot, let the timeline grow
+            self.timeline.sync(self.cursor, session.n_snapshots, False)
 
     def on_event(self, session: Session, kind: str, info: dict) -> None:
         if self.closed:
             return
+        dropped = info.get("dropped_branches") if kind in ("opened", "reset") else None
+        if dropped:
+            what = "Reset" if kind == "reset" else "Opening another window"
+            self.notify("Branches dropped",
+                        f"{what} removed the other branches ({', '.join(dropped)}): a run starts with one "
+                        f"branch. Save a recording first to keep them.")
         if kind == "opened":
+            self.cursor = None
             if info.get("map_changed"):
                 self.map.load(session.graph)
                 self.map.refresh()
@@ -267,6 +373,7 @@ class Viewer:
             self.header.content = self._header()
             self.controls.sync_from_session()
         elif kind == "reset":
+            self.cursor = None
             self.cameras.reset()
             self.images.reset()
             self.controls.sync_from_session()
@@ -274,6 +381,15 @@ class Viewer:
             self.controls.sync_from_session(skip=info.get("origin") if info.get("source") == "viewer" else None)
             if info.get("source") != "viewer":
                 self.notify("Parameters changed", "applied from the next step (see History)")
+        elif kind in ("branch", "compare", "teleport"):
+            self.cursor = None
+            if kind != "teleport":
+                self.controls.sync_from_session()
+            self.images.reset()
+            self.cameras.reset()
+            self.redraw()
+            if kind == "compare" and info.get("branch") is None:
+                self.compare.hide()
         elif kind == "error":
             self.notify("Filter error", info.get("message", ""), error=True)
         elif kind == "playing":

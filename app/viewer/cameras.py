@@ -12,6 +12,7 @@ from sg2loc.visualize import render_map
 
 from .common import BOX_COLOR, GT_COLOR, MLE_COLOR, pose_to_viser, resize_width
 
+INSPECT_COLOR = (170, 60, 200)  #: the inspector's pose: purple
 IMAGE_WIDTH = 200  #: px of the images drawn on the frustums
 RENDER_WIDTH = 160  #: px of the MLE render (a full ray cast per step; kept small)
 
@@ -45,7 +46,7 @@ class CamerasView:
 
     def set_intrinsics(self, intr, scale: float = 0.5) -> None:
         """(Re)create the frustums for a camera model (on open / scene change)."""
-        for name in ("gt_frustum", "mle_frustum", "gt_path", "est_path", "box"):
+        for name in ("gt_frustum", "mle_frustum", "gt_path", "est_path", "box", "inspected"):
             h = getattr(self, name, None)
             if h is not None:
                 h.remove()
@@ -68,6 +69,7 @@ class CamerasView:
         self._render_intr = intr.scaled(RENDER_WIDTH, max(1, int(round(RENDER_WIDTH * intr.height / intr.width))))
         self._frame_key = None
         self._box = None
+        self.inspected = None
 
     def prepare(self, session, snap) -> CameraPayload:
         win = session.window
@@ -121,6 +123,19 @@ class CamerasView:
     def reset(self) -> None:
         self._frame_key = None
         self._box = None
+
+    def show_inspected(self, T) -> None:
+        """A purple frustum at the pose the inspector scored (None hides it)."""
+        if getattr(self, "inspected", None) is None:
+            fov = float(2 * np.arctan2(self.intr.height / 2, self.intr.fy))
+            self.inspected = self.target.scene.add_camera_frustum(
+                "/cams/inspected", fov=fov, aspect=self.intr.width / self.intr.height, scale=0.35,
+                color=INSPECT_COLOR, thickness=0.025, cast_shadow=False, receive_shadow=False, visible=False)
+        if T is None:
+            self.inspected.visible = False
+            return
+        self.inspected.position, self.inspected.wxyz = pose_to_viser(T)
+        self.inspected.visible = True
 
     def view_from(self, client, which: str) -> bool:
         """Move ``client``'s camera to the MLE or GT pose (False if there is none yet)."""

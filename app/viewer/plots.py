@@ -51,6 +51,45 @@ def series_from_history(snaps) -> dict[str, np.ndarray]:
             "shade": f(shade)}
 
 
+CURSOR = "rgba(230, 120, 0, 0.9)"
+B_COLOR = "rgb(240, 140, 20)"  #: A/B compare: run B (orange; A is blue)
+
+
+def add_cursor(cols: list, cursor: float | None) -> list:
+    """Append a "cursor" column (on the fixed 0..1 shade scale): -1 (off the plot) everywhere
+    but a vertical line at x = ``cursor``, drawn by two extra samples at that x (the other
+    columns repeat their value there, so their lines are unchanged)."""
+    x = np.asarray(cols[0], float)
+    cur = np.full(len(x), -1.0)
+    if cursor is None or len(x) == 0:
+        return [*cols, cur]
+    j0 = int(np.argmin(np.abs(x - cursor)))  # the sample at the cursor (snapped to the nearest)
+    j = j0 + 1
+    out = [np.insert(np.asarray(a, float), j, [a[j0], a[j0]]) for a in cols]
+    cur = np.insert(cur, j, [1.5, -1.0])
+    return [*out, cur]
+
+
+def compare_errors(xs: np.ndarray, snaps_b) -> np.ndarray:
+    """Run B's position error at A's sample positions (NaN where B has no value yet)."""
+    vals = np.full(len(xs), np.nan)
+    last = np.nan
+    per = []
+    for s in snaps_b:
+        last = s.pos_error if s.pos_error is not None else last
+        per.append(np.nan if last is None else float(last))
+    if not per:
+        return vals
+    idx = np.clip(np.floor(np.asarray(xs) + 0.5).astype(int), 0, None)
+    ok = idx < len(per)
+    vals[ok] = np.asarray(per)[idx[ok]]
+    return vals
+
+
+def _cursor_series() -> up.Series:
+    return up.Series(label="timeline", scale="shade", stroke=CURSOR, width=2, points=up.Series_Points(show=False))
+
+
 def _shade_series() -> up.Series:
     return up.Series(label="rounds 2, 4… (shaded)", scale="shade", stroke="rgba(0,0,0,0)", fill=SHADE, width=0,
                      points=up.Series_Points(show=False))
@@ -63,13 +102,16 @@ class PlotsView:
         shade_scale = up.Scale(auto=False, range=(0.0, 1.0))
         x_axis = up.Axis(label="step", size=30, labelSize=14)
         self.errors = g.add_uplot(
-            data=(z, z, z, z),
+            data=(z, z, z, z, z, z),
             series=(up.Series(label="step"),
                     up.Series(label="position error (m)", scale="m", stroke=_css(MLE_COLOR), width=2,
                               points=up.Series_Points(show=False)),
                     up.Series(label="rotation error (°)", scale="deg", stroke="rgb(220, 60, 60)", width=1.5,
                               points=up.Series_Points(show=False)),
-                    _shade_series()),
+                    _shade_series(),
+                    up.Series(label="B position error (m)", scale="m", stroke=B_COLOR, width=2, dash=(6, 3),
+                              points=up.Series_Points(show=False)),
+                    _cursor_series()),
             scales={"x": up.Scale(time=False, auto=True), "m": up.Scale(auto=True),
                     "deg": up.Scale(auto=True), "shade": shade_scale},
             axes=(x_axis, up.Axis(scale="m", label="m", size=40, labelSize=14),
@@ -77,36 +119,40 @@ class PlotsView:
                   up.Axis(scale="shade", show=False)),
             title="pose error", aspect=2.2)
         self.particles = g.add_uplot(
-            data=(z, z, z, z),
+            data=(z, z, z, z, z),
             series=(up.Series(label="step"),
                     up.Series(label="particles", scale="n", stroke="rgb(90, 90, 90)", width=2,
                               points=up.Series_Points(show=False)),
                     up.Series(label="ESS", scale="n", stroke=_css(GT_COLOR), width=2,
                               points=up.Series_Points(show=False)),
-                    _shade_series()),
+                    _shade_series(), _cursor_series()),
             scales={"x": up.Scale(time=False, auto=True), "n": up.Scale(auto=True),
                     "shade": shade_scale},
             axes=(x_axis, up.Axis(scale="n", size=46), up.Axis(scale="shade", show=False)),
             title="particle count and effective sample size", aspect=2.2)
         self.entropy = g.add_uplot(
-            data=(z, z, z),
+            data=(z, z, z, z),
             series=(up.Series(label="step"),
                     up.Series(label="weight entropy (nats)", scale="h", stroke="rgb(160, 60, 200)", width=2,
                               points=up.Series_Points(show=False)),
-                    _shade_series()),
+                    _shade_series(), _cursor_series()),
             scales={"x": up.Scale(time=False, auto=True), "h": up.Scale(auto=True),
                     "shade": shade_scale},
             axes=(x_axis, up.Axis(scale="h", size=40), up.Axis(scale="shade", show=False)),
             title="weight entropy", aspect=3.0)
 
-    def prepare(self, snaps) -> PlotPayload:
+    def prepare(self, snaps, cursor: int | None = None, compare=None) -> PlotPayload:
+        """``cursor``: the timeline's snapshot index (a vertical line); ``compare``: run B's
+        snapshots (its position error drawn dashed next to A's)."""
         d = series_from_history(snaps)
         if len(d["x"]) == 0:
             z = np.zeros(1)
-            return PlotPayload((z, z, z, z), (z, z, z, z), (z, z, z))
-        return PlotPayload((d["x"], d["pos"], d["rot"], d["shade"]),
-                           (d["x"], d["n"], d["ess"], d["shade"]),
-                           (d["x"], d["entropy"], d["shade"]))
+            return PlotPayload((z, z, z, z, z, z), (z, z, z, z, z), (z, z, z, z))
+        b = compare_errors(d["x"], compare or [])
+        c = None if cursor is None else float(cursor)
+        return PlotPayload(tuple(add_cursor([d["x"], d["pos"], d["rot"], d["shade"], b], c)),
+                           tuple(add_cursor([d["x"], d["n"], d["ess"], d["shade"]], c)),
+                           tuple(add_cursor([d["x"], d["entropy"], d["shade"]], c)))
 
     def apply(self, p: PlotPayload) -> None:
         self.errors.data = p.errors

@@ -40,7 +40,7 @@ class Frame:
 
 def read_rgb(path: Path) -> np.ndarray:
     """(H, W, 3) uint8 RGB of an image file; a missing or unreadable file is a one-line error."""
-    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR) if Path(path).is_file() else None  # no OpenCV warning line
     if bgr is None:
         raise SceneFormatError(f"{path}: missing or unreadable image")
     return np.ascontiguousarray(bgr[:, :, ::-1])
@@ -48,7 +48,7 @@ def read_rgb(path: Path) -> np.ndarray:
 
 def read_uint16(path: Path, what: str = "depth") -> np.ndarray:
     """A 16-bit PNG (depth in mm, or labels) as stored; anything else is a one-line error."""
-    a = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    a = cv2.imread(str(path), cv2.IMREAD_UNCHANGED) if Path(path).is_file() else None
     if a is None:
         raise SceneFormatError(f"{path}: missing or unreadable {what} image")
     if what == "depth" and a.dtype != np.uint16:
@@ -58,19 +58,47 @@ def read_uint16(path: Path, what: str = "depth") -> np.ndarray:
     return a
 
 
+POSE_TOLERANCE = 1e-3  #: max |R^T R - I| of a stored rotation (files keep 6 decimals)
+
+
+def check_pose(T: np.ndarray, where: str) -> None:
+    """A rigid 4x4 transform or a one-line SceneFormatError: finite, rotation orthonormal with
+    det +1 (within POSE_TOLERANCE), last row (0, 0, 0, 1)."""
+    if not np.all(np.isfinite(T)):
+        raise SceneFormatError(f"{where}: pose has NaN or infinite entries")
+    if np.abs(T[3] - (0.0, 0.0, 0.0, 1.0)).max() > 1e-6:
+        raise SceneFormatError(f"{where}: pose's last row must be 0 0 0 1, got {' '.join(f'{x:g}' for x in T[3])}")
+    R = T[:3, :3]
+    err = float(np.abs(R.T @ R - np.eye(3)).max())
+    if err > POSE_TOLERANCE or np.linalg.det(R) < 0:
+        raise SceneFormatError(f"{where}: pose rotation is not orthonormal with det +1 "
+                               f"(|R^T R - I| = {err:.3g}, det = {np.linalg.det(R):.3g})")
+
+
 def read_pose_file(path: Path) -> tuple[list[str], np.ndarray]:
-    """Lines of "<id> 16 floats" -> (ids, (N, 4, 4) float64)."""
+    """Lines of "<id> 16 floats" -> (ids, (N, 4, 4) float64); every pose rigid (check_pose),
+    ids unique. A missing, unreadable or malformed file is a one-line SceneFormatError."""
     ids, mats = [], []
-    for n, line in enumerate(path.read_text().splitlines(), 1):
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as e:
+        raise SceneFormatError(f"{path}: missing or unreadable pose file ({type(e).__name__})") from None
+    seen: set[str] = set()
+    for n, line in enumerate(text.splitlines(), 1):
         parts = line.split()
         if not parts or parts[0].startswith("#"):
             continue
         if len(parts) != 17:
             raise SceneFormatError(f"{path}:{n}: expected an id and 16 numbers, got {len(parts)} fields")
         try:
-            mats.append(np.array([float(x) for x in parts[1:]]).reshape(4, 4))
+            T = np.array([float(x) for x in parts[1:]]).reshape(4, 4)
         except ValueError:
             raise SceneFormatError(f"{path}:{n}: not a number in pose line") from None
+        check_pose(T, f"{path}:{n}")
+        if parts[0] in seen:
+            raise SceneFormatError(f"{path}:{n}: frame id {parts[0]!r} appears twice")
+        seen.add(parts[0])
+        mats.append(T)
         ids.append(parts[0])
     return ids, np.asarray(mats).reshape(-1, 4, 4)
 
@@ -91,11 +119,24 @@ class Sequence:
         intr_path = self.folder / "intrinsics.json"
         if not intr_path.is_file():
             raise SceneFormatError(f"{self.folder}: not a sequence folder (intrinsics.json missing)")
-        d = json.loads(intr_path.read_text())
-        self.intrinsics = Intrinsics.from_dict(d["rgb"])
-        self.depth_intrinsics = Intrinsics.from_dict(d["depth"]) if d.get("depth") else None
-        self.depth_scale = float(d.get("depth_scale", 1000.0))
+        try:
+            d = json.loads(intr_path.read_text())
+        except (OSError, UnicodeDecodeError, ValueError) as e:
+            raise SceneFormatError(f"{intr_path}: not readable JSON ({str(e).splitlines()[0] if str(e) else type(e).__name__})") from None
+        if not isinstance(d, dict) or "rgb" not in d:
+            raise SceneFormatError(f"{intr_path}: expected {{\"rgb\": intrinsics, \"depth\"?: ..., \"depth_scale\"?: ...}}")
+        try:
+            self.intrinsics = Intrinsics.from_dict(d["rgb"])
+            self.depth_intrinsics = Intrinsics.from_dict(d["depth"]) if d.get("depth") else None
+        except ValueError as e:
+            raise SceneFormatError(f"{intr_path}: {e}") from None
+        scale = d.get("depth_scale", 1000.0)
+        if isinstance(scale, bool) or not isinstance(scale, (int, float)) or not np.isfinite(scale) or scale <= 0:
+            raise SceneFormatError(f"{intr_path}: depth_scale must be a number > 0, got {scale!r}")
+        self.depth_scale = float(scale)
         self.frame_ids, self.odometry = read_pose_file(self.folder / "odometry.txt")
+        if not self.frame_ids:
+            raise SceneFormatError(f"{self.folder / 'odometry.txt'}: the sequence has no frames")
         gt = self.folder / "poses_gt.txt"
         self.gt_poses = None
         if gt.is_file():
@@ -119,15 +160,27 @@ class Sequence:
         if not 0 <= k < len(self):
             raise IndexError(f"{self.scene}/{self.name} has {len(self)} frames; frame {k} does not exist")
         fid = self.frame_ids[k]
-        rgb = read_rgb(self.folder / "rgb" / f"{fid}.jpg")
+        rpath = self.folder / "rgb" / f"{fid}.jpg"
+        rgb = read_rgb(rpath)
+        K = self.intrinsics
+        if rgb.shape[:2] != (K.height, K.width):
+            raise SceneFormatError(f"{rpath}: image is {rgb.shape[1]}x{rgb.shape[0]}, intrinsics.json says "
+                                   f"{K.width}x{K.height}")
         depth = None
         dpath = self.folder / "depth" / f"{fid}.png"
         if dpath.is_file():
             depth = read_uint16(dpath, "depth").astype(np.float32) / self.depth_scale
+            DK = self.depth_intrinsics or K
+            if depth.shape != (DK.height, DK.width):
+                raise SceneFormatError(f"{dpath}: depth is {depth.shape[1]}x{depth.shape[0]}, its intrinsics say "
+                                       f"{DK.width}x{DK.height}")
         labels = None
         lpath = self.folder / "labels" / f"{fid}.png"
         if lpath.is_file():
             labels = read_uint16(lpath, "labels").astype(np.int32)
+            if labels.shape != rgb.shape[:2]:
+                raise SceneFormatError(f"{lpath}: labels are {labels.shape[1]}x{labels.shape[0]}, the RGB image is "
+                                       f"{rgb.shape[1]}x{rgb.shape[0]}")
         for a in (rgb, depth, labels):
             if a is not None:
                 a.setflags(write=False)
@@ -157,8 +210,15 @@ class SampleRoot:
         for d in sorted(p for p in self.root.iterdir() if (p / "map" / "graph.json").is_file()):
             seqs = tuple(sorted(p.name for p in (d / "sequences").glob("*") if p.is_dir())) \
                 if (d / "sequences").is_dir() else ()
-            meta = json.loads((d / "map" / "graph.json").read_text()).get("meta", {})
-            out[d.name] = SceneInfo(d.name, meta.get("rescan_of"), seqs)
+            # A broken graph.json must not hide the other scenes: it is listed, and opening it
+            # gives its one-line error (SceneGraph.load).
+            try:
+                g = json.loads((d / "map" / "graph.json").read_text())
+            except (OSError, UnicodeDecodeError, ValueError):
+                g = {}
+            meta = g.get("meta", {}) if isinstance(g, dict) else {}
+            rescan_of = meta.get("rescan_of") if isinstance(meta, dict) else None
+            out[d.name] = SceneInfo(d.name, rescan_of if isinstance(rescan_of, str) else None, seqs)
         return out
 
     @cached_property
@@ -187,7 +247,9 @@ class SampleRoot:
         return hints.pop() if hints else None
 
     def _check(self, scene: str) -> SceneInfo:
-        if scene not in self.scenes:
+        # Names are looked up among the folders found under the root, never joined to a path
+        # first: "../x", "/etc" or "a/b" can only ever be an unknown scene (no path traversal).
+        if not isinstance(scene, str) or scene not in self.scenes:
             known = ", ".join(self.scenes) or "none"
             raise SceneFormatError(f"unknown scene {scene!r} (available: {known})")
         return self.scenes[scene]

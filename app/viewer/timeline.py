@@ -1,0 +1,108 @@
+"""Timeline, rewind and branches.
+
+- A slider over every snapshot of the current branch: scrubbing redraws particles, cameras,
+  panels and the plots' cursor line from the stored snapshot (nothing is recomputed; the
+  filter's state is untouched). **Live** follows the newest snapshot again.
+- **Re-run from here**: a new branch that continues from the shown snapshot's state (change
+  parameters, then step); the old branch stays, and the branch picker switches between them.
+- **Compare with branch**: show another branch next to the current one (A/B).
+"""
+
+from __future__ import annotations
+
+import threading
+
+import viser
+
+
+class TimelineView:
+    def __init__(self, viewer):
+        self.viewer = viewer
+        self._sync = threading.local()
+        g = viewer.target.gui
+        with g.add_folder("Timeline", expand_by_default=True):
+            self.slider = g.add_slider("snapshot", 0, 1, 1, 0, hint="Scrub through the stored snapshots (no recompute)")
+            self.btn_prev = g.add_button("◀ back", icon=viser.Icon.PLAYER_TRACK_PREV)
+            self.btn_next = g.add_button("forward ▶", icon=viser.Icon.PLAYER_TRACK_NEXT)
+            self.btn_live = g.add_button("Live", icon=viser.Icon.PLAYER_SKIP_FORWARD, color="green",
+                                         hint="Follow the newest snapshot")
+            self.md = g.add_markdown("live")
+            self.btn_fork = g.add_button("Re-run from here", icon=viser.Icon.GIT_BRANCH, color="orange",
+                                         hint="A new branch continues from the shown snapshot's state; change "
+                                              "parameters, then step. The old branch is kept.")
+            self.branch = g.add_dropdown("branch", options=("A (main)",), initial_value="A (main)",
+                                         hint="Switch between the runs made by 'Re-run from here'")
+            self.other = g.add_dropdown("compare with", options=("A (main)",), initial_value="A (main)",
+                                        hint="The branch 'Compare with branch' shows next to the current one")
+            self.btn_compare = g.add_button("Compare with branch", icon=viser.Icon.ARROWS_SPLIT,
+                                            hint="Show the branch picked here next to the current one (A/B)")
+        self._labels: dict[str, int] = {"A (main)": 0}
+        self.slider.on_update(self._guard(lambda ev: viewer.show_index(int(self.slider.value))))
+        self.btn_prev.on_click(lambda ev: self._nudge(-1))
+        self.btn_next.on_click(lambda ev: self._nudge(+1))
+        self.btn_live.on_click(lambda ev: viewer.show_index(None))
+        self.btn_fork.on_click(lambda ev: self._fork())
+        self.branch.on_update(self._guard(lambda ev: self._switch()))
+        self.btn_compare.on_click(lambda ev: self._compare())
+
+    def _guard(self, fn):
+        def cb(ev):
+            if getattr(self._sync, "on", False):
+                return
+            fn(ev)
+        return cb
+
+    def _nudge(self, d: int) -> None:
+        v = self.viewer
+        n = v.session.n_snapshots
+        cur = v.cursor if v.cursor is not None else n - 1
+        v.show_index(max(0, min(n - 1, cur + d)))
+
+    def _fork(self) -> None:
+        v = self.viewer
+        idx = v.cursor if v.cursor is not None else v.session.n_snapshots - 1
+        v.controls._call(v.session.fork, idx, source="viewer")
+
+    def _selected(self) -> int | None:
+        return self._labels.get(self.branch.value)
+
+    def _switch(self) -> None:
+        bid = self._selected()
+        if bid is not None and bid != self.viewer.session.branch_id:
+            self.viewer.controls._call(self.viewer.session.switch_branch, bid)
+
+    def _compare(self) -> None:
+        v = self.viewer
+        bid = self._labels.get(self.other.value)
+        if bid is None or bid == v.session.branch_id:
+            v.notify("Compare", "pick another branch than the current one under 'compare with' first")
+            return
+        v.controls._call(v.session.compare, bid)
+
+    def sync(self, index: int, n: int, live: bool) -> None:
+        """Slider range/value and the branch picker from the session (no callbacks fire)."""
+        s = self.viewer.session
+        self._sync.on = True
+        try:
+            hi = max(n - 1, 1)
+            if self.slider.max != hi:
+                self.slider.max = hi
+            if self.slider.value != index:
+                self.slider.value = index
+            self.md.content = (f"snapshot **{index}** of {n - 1} · branch **{s.branch.name}** · "
+                               + ("live" if live else "**rewound** (the filter goes on from the newest; "
+                                  "**Re-run from here** continues from this one)"))
+            items = s.branch_list()
+            labels = {b["label"]: b["id"] for b in items}
+            if labels != self._labels:
+                self._labels = labels
+                self.branch.options = tuple(labels)
+                self.other.options = tuple(labels)
+                others = [b["label"] for b in items if not b["current"]]
+                if others:
+                    self.other.value = others[-1]
+            cur = next((b["label"] for b in items if b["current"]), None)
+            if cur is not None and self.branch.value != cur:
+                self.branch.value = cur
+        finally:
+            self._sync.on = False

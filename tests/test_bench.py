@@ -1,0 +1,198 @@
+"""The performance harness runs and writes its schema (never asserts on speed), and the fast
+paths of the hot loop give the same values as the plain formulas they replace."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from sg2loc.cli import main
+from sg2loc.config import ConfigError, preset, with_overrides
+from sg2loc.geometry import Intrinsics, pose_from_state, ray_bundle, tilt_matrix
+from sg2loc.observation import (SSIM_C1, SSIM_C2, _box, prepare_frame, score_poses, score_poses_cascade,
+                                ssim_score)
+from sg2loc import raycast
+from sg2loc.raycast import MISS, RayCaster, patch_labels
+
+K = Intrinsics(300, 300, 159.5, 89.5, 320, 180)
+
+
+def _finite_pos(v):
+    return isinstance(v, (int, float)) and math.isfinite(v) and v > 0
+
+
+def test_bench_quick_json_schema(tmp_path, capsys):
+    out, png = tmp_path / "bench.json", tmp_path / "scaling.png"
+    assert main(["bench", "--quick", "--quiet", "--json", str(out), "--plot", str(png)]) == 0
+    printed = capsys.readouterr().out
+    assert "raw_cast_s" in printed and "2500@20" in printed
+    res = json.loads(out.read_text())
+    assert set(res["configs"]) == {"2500@20", "800@8", "800@4"}
+    for c in res["configs"].values():
+        for k in ("raw_cast_s", "update_s", "ratio"):
+            assert _finite_pos(c[k]), (k, c[k])
+        assert c["ratio"] == pytest.approx(c["update_s"] / c["raw_cast_s"])
+        assert c["rays"] == c["particles"] * ray_bundle(Intrinsics(1, 1, 0, 0, 640, 360), c["stride"]).n_rays
+    for k in ("teaching_updates_per_s", "localize_L10_s", "peak_mem_mb", "schedule_20_8_4_s",
+              "schedule_20_8_4_cascade_s", "initial_update_s"):
+        assert _finite_pos(res[k]), (k, res[k])
+    from sg2loc.datasets.native import SampleRoot, default_root
+    from sg2loc.scene import SceneGraph
+
+    root = SampleRoot(default_root())
+    assert set(res["mapping_s"]) == set(root.scenes) == set(res["storage_bytes"])
+    for name, b in res["storage_bytes"].items():
+        assert isinstance(b, int) and b == SceneGraph.storage_bytes(root.root / name / "map")
+        assert _finite_pos(res["mapping_s"][name])
+    assert [r["particles"] for r in res["scaling"]["particles"]] == sorted(r["particles"] for r in res["scaling"]["particles"])
+    assert all(_finite_pos(r["update_s"]) for r in res["scaling"]["particles"] + res["scaling"]["stride"])
+    assert res["quick"] is True
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.mark.parametrize("argv,msg", [(["bench", "--scene", "nowhere", "--quick"], "unknown scene"),
+                                      (["bench", "--quick", "--repeats", "0"], "--repeats")])
+def test_bench_bad_input_is_one_line(argv, msg, capsys):
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert msg in err and "\n" not in err
+
+
+# ---- fast paths == plain formulas ------------------------------------------------------------
+
+def _plain_patch_labels(mesh_index, bundle, n_labels, min_fraction):
+    """The histogram vote (the original implementation)."""
+    N, R = mesh_index.shape
+    P, Kb = bundle.n_patches, n_labels + 1
+    lab = np.where(mesh_index < 0, n_labels, mesh_index).astype(np.int64)
+    keys = (np.arange(N)[:, None] * P + bundle.patch_index[None, :]) * Kb + lab
+    hist = np.bincount(keys.ravel(), minlength=N * P * Kb).reshape(N, P, Kb)
+    hist[:, :, n_labels] = 0
+    best = hist.argmax(2)
+    count = np.take_along_axis(hist, best[..., None], 2)[..., 0]
+    return np.where((count >= min_fraction * bundle.patch_counts) & (count > 0), best, MISS)
+
+
+@pytest.mark.parametrize("stride", [10, 20, 40, 8])
+@pytest.mark.parametrize("min_fraction", [0.5, 0.25, 1.0])
+def test_pairwise_vote_equals_histogram(stride, min_fraction):
+    b = ray_bundle(K, stride, (16, 9))
+    rng = np.random.default_rng(stride)
+    # Few labels so ties, mixed patches and all-miss patches all occur.
+    m = rng.integers(-1, 4, (30, b.n_rays)).astype(np.int32)
+    m[0] = MISS
+    got = patch_labels(m, b, 5, min_fraction)
+    assert np.array_equal(got, _plain_patch_labels(m, b, 5, min_fraction))
+    assert got.dtype == np.int32
+
+
+def test_pairwise_path_is_taken_and_bundle_grouping():
+    b = ray_bundle(K, 20, (16, 9))  # 16 x 9 rays: one per patch; stride 10: 2 x 2 per patch
+    assert b.rays_per_patch == 1 and 0 < ray_bundle(K, 10, (16, 9)).rays_per_patch <= raycast.PAIRWISE_MAX_RAYS
+    assert ray_bundle(K, 12, (16, 9)).rays_per_patch == 0  # uneven patches: the histogram
+    p = b.patch_index[b.patch_order]
+    assert np.all(np.diff(p) >= 0)
+
+
+def test_flat_colour_lookup_equals_barycentric_blend(tiny_scene):
+    meshes = [o.mesh() for o in tiny_scene.objects]
+    flat = RayCaster(meshes)
+    bary = RayCaster(meshes)
+    assert flat.flat_colors is not None and flat.flat_colors.shape == (len(meshes) + 1, 3)
+    bary.flat_colors = None  # force the (prim, u, v) blend
+    rng = np.random.default_rng(1)
+    xyz = np.column_stack([rng.uniform(0.4, 3.6, 40), rng.uniform(0.4, 2.6, 40), rng.uniform(1.3, 4.0, 40)])
+    T = pose_from_state(xyz, rng.uniform(-np.pi, np.pi, 40), tilt_matrix(-0.2, 0.05))  # some above the room: misses
+    b = ray_bundle(K, 10)
+    h1, h2 = flat.cast(T, b), bary.cast(T, b)
+    assert (h1.mesh_index == MISS).any()
+    assert np.array_equal(h1.mesh_index, h2.mesh_index) and np.array_equal(h1.range, h2.range)
+    assert np.array_equal(h1.rgb, h2.rgb)
+    assert np.all(h1.rgb[h1.mesh_index == MISS] == 0) and np.all(np.isinf(h1.range[h1.mesh_index == MISS]))
+
+
+def test_update_chunk_bounds_rays(tiny_scene):
+    c = tiny_scene.caster
+    assert c.update_chunk(576) * 576 <= 2 * c.chunk_rays_target
+    assert c.update_chunk(10 ** 7) == 1
+    assert 1 <= c.update_chunk(1) <= c.chunk
+
+
+def _plain_ssim(x, hit, y, w):
+    corr = w * w / (w * w - 1.0)
+    my = _box(y[None], w)
+    syy = (_box((y * y)[None], w) - my * my) * corr
+    mx = _box(x, w)
+    sxx = (_box(x * x, w) - mx * mx) * corr
+    sxy = (_box(x * y[None], w) - mx * my) * corr
+    s = ((2 * mx * my + SSIM_C1) * (2 * sxy + SSIM_C2)) / ((mx * mx + my * my + SSIM_C1) * (sxx + syy + SSIM_C2))
+    s = s.mean(-1)
+    full = _box(hit.astype(np.float32)[..., None], w)[..., 0] > 1 - 1e-4
+    n = full.sum((1, 2))
+    return np.where(n > 0, (s * full).sum((1, 2)) / np.maximum(n, 1), 0.0)
+
+
+@pytest.mark.parametrize("C,w", [(3, 7), (1, 7), (1, 3)])
+def test_ssim_equals_plain_formula(C, w):
+    rng = np.random.default_rng(C + w)
+    x = rng.random((6, 18, 32, C)).astype(np.float32)
+    y = rng.random((18, 32, C)).astype(np.float32)
+    hit = rng.random((6, 18, 32)) > 0.03
+    hit[1] = False  # no full window: 0
+    b = ray_bundle(Intrinsics(30, 30, 15.5, 8.5, 32, 18), 1, (4, 2))
+    from sg2loc.observation import FrameObservation
+
+    obs = FrameObservation(bundle=b, sims=np.zeros((8, 1), np.float32), pred=np.zeros(8, np.int32),
+                           pred_sim=np.zeros(8, np.float32), valid=np.ones(8, bool), depth=None, rgb=y,
+                           ssim_gray=C == 1, ssim_window=w)
+    got = ssim_score(x, hit, obs, w)
+    want = _plain_ssim(x, hit, y, w)
+    assert got[1] == 0.0
+    np.testing.assert_allclose(got, want, rtol=0, atol=2e-6)
+
+
+def test_cascade_keeps_fine_scores_for_the_best(tiny_scene):
+    from sg2loc.encoders import PatchEmbeddings
+
+    cfg = preset("paper").observation
+    rng = np.random.default_rng(3)
+    n = 150
+    xyz = np.column_stack([rng.uniform(0.5, 3.5, n), rng.uniform(0.5, 2.5, n), np.full(n, 1.5)])
+    T = pose_from_state(xyz, rng.uniform(-np.pi, np.pi, n), tilt_matrix(-0.1, 0.0))
+    caster = tiny_scene.caster
+    O = len(tiny_scene.objects)
+    fine_b, coarse_b = ray_bundle(K, 5, (16, 9)), ray_bundle(K, 20, (16, 9))
+    # The query: the map rendered from pose 0 (so scores vary), its labels as embeddings.
+    h = caster.cast(T[:1], ray_bundle(K, 1, (16, 9)))
+    rgb = (h.rgb[0].reshape(180, 320, 3) * 255).astype(np.uint8)
+    depth = (h.range[0] * ray_bundle(K, 1, (16, 9)).z_factor).reshape(180, 320).astype(np.float32)
+    lab = patch_labels(h.mesh_index, ray_bundle(K, 1, (16, 9)), O)[0]
+    emb = PatchEmbeddings(embeddings=tiny_scene.embeddings[np.maximum(lab, 0)], valid=lab >= 0, grid=(16, 9))
+    obs_f = prepare_frame(emb, tiny_scene.embeddings, fine_b, rgb, depth, K, cfg)
+    obs_c = prepare_frame(emb, tiny_scene.embeddings, coarse_b, rgb, depth, K, cfg)
+    full_f, _ = score_poses(caster, T, obs_f, cfg, O)
+    full_c, _ = score_poses(caster, T, obs_c, cfg, O)
+    # keep = 1: exactly the fine scores.
+    all_ = score_poses_cascade(caster, T, obs_f, obs_c, cfg, O, 1.0)
+    assert np.array_equal(all_.log_likelihood, full_f.log_likelihood)
+    # keep = 0.5: the best half by coarse likelihood get fine scores, the rest coarse ones.
+    half = score_poses_cascade(caster, T, obs_f, obs_c, cfg, O, 0.5)
+    k = 75
+    best = np.sort(np.argsort(-full_c.log_likelihood, kind="stable")[:k])
+    fine_mask = np.zeros(n, bool)
+    fine_mask[best] = True
+    for term in ("semantic", "depth", "rgb"):
+        got, f, c = getattr(half, term), getattr(full_f, term), getattr(full_c, term)
+        assert np.array_equal(got[fine_mask], f[fine_mask]) and np.array_equal(got[~fine_mask], c[~fine_mask])
+    # The best particle (pose 0 is the query's pose) is among the re-scored.
+    assert fine_mask[0] and int(np.argmax(half.log_likelihood)) == 0
+
+
+def test_cascade_config_is_off_in_presets_and_validated():
+    for name in ("paper", "reference", "teaching", "ci"):
+        assert preset(name).rounds.cascade_stride is None
+    cfg = with_overrides(preset("paper"), {"rounds.cascade_stride": "20", "rounds.cascade_keep": "0.3"})
+    assert cfg.rounds.cascade_stride == 20 and cfg.rounds.cascade_keep == 0.3
+    with pytest.raises(ConfigError, match="cascade_keep"):
+        with_overrides(preset("paper"), {"rounds.cascade_keep": "0"})

@@ -1,0 +1,99 @@
+"""A session with branches saved to a recording and opened again (as `sg2loc replay` and the
+landing page do): same snapshots, same branches, and it resumes exactly; plus the API upload
+and the server-side exports."""
+
+from __future__ import annotations
+
+import io
+
+import httpx
+import numpy as np
+import pytest
+from PIL import Image
+
+from app.replay import RecordingStore
+from app.server import BackgroundServer
+from app.session import Session, SessionError, SessionSpec
+from sg2loc.datasets.native import SampleRoot
+from sg2loc.export import render_topdown, write_animation
+from sg2loc.recording import read_recording
+
+from test_app_support import tiny_root  # noqa: F401  (fixture)
+
+SPEC = dict(scene="tiny", length=4, preset="ci", overrides={"refine.enabled": False})
+
+
+def eq(a, b):
+    return (a.step == b.step and a.phase == b.phase and np.array_equal(a.xyz, b.xyz)
+            and np.array_equal(a.weight, b.weight) and a.pos_error == b.pos_error)
+
+
+def test_round_trip_with_branches_and_resume(tiny_root, tmp_path):  # noqa: F811
+    root = SampleRoot(tiny_root)
+    s = Session(root, SessionSpec(**SPEC))
+    try:
+        s.step("all").result()
+        s.fork(5, overrides={"observation.sigma": 0.4}).result()
+        s.step("frame").result()
+        path = tmp_path / "run.sg2rec"
+        n = s.save_recording(path).result()
+        snaps, meta = read_recording(path)
+        assert n == len(snaps) == len(s.branches[0].snapshots) + (s.n_snapshots - 6)
+        store = RecordingStore()
+        rid = store.add_path(path)
+        rec, spec = store.open(rid)
+        r = Session(root, spec, recording=rec)
+        try:
+            assert [b["label"] for b in r.branch_list()] == [b["label"] for b in s.branch_list()]
+            assert r.branch_id == s.branch_id and r.config.observation.sigma == 0.4
+            assert len(r.snapshots()) == len(s.snapshots())
+            assert all(eq(a, b) for a, b in zip(r.snapshots(), s.snapshots()))
+            # Resumes from the recorded state: the same next steps as the live session.
+            a = s.step("frame").result()
+            b = r.step("frame").result()
+            assert eq(a, b)
+            r.switch_branch(0).result()
+            assert all(eq(x, y) for x, y in zip(r.snapshots(), s.branches[0].snapshots))
+        finally:
+            r.close()
+    finally:
+        s.close()
+    with pytest.raises(SessionError, match="unreadable recording"):
+        bad = tmp_path / "bad.sg2rec"
+        bad.write_bytes(b"not a zip")
+        RecordingStore().add_path(bad)
+
+
+def test_export_and_api_upload(tiny_root, tmp_path):  # noqa: F811
+    root = SampleRoot(tiny_root)
+    s = Session(root, SessionSpec(**SPEC))
+    try:
+        snaps = s.step("frame").result() and s.snapshots()
+        img = render_topdown(s.graph, snaps[-1], snaps[0])
+        assert img.ndim == 3 and img.shape[2] == 3 and img.std() > 5
+        gif = write_animation(tmp_path / "t.gif", [render_topdown(s.graph, x) for x in snaps], fps=4)
+        assert Image.open(gif).n_frames == len(snaps)
+        with pytest.raises(ValueError, match="gif or .mp4"):
+            write_animation(tmp_path / "t.avi", [img])
+    finally:
+        s.close()
+    with BackgroundServer(root=tiny_root) as srv, httpx.Client(base_url=srv.url, timeout=120) as c:
+        sid = c.post("/api/sessions", json={**SPEC}).json()["id"]
+        c.post(f"/api/sessions/{sid}/step", json={"unit": "frame"})
+        assert c.post(f"/api/sessions/{sid}/fork", json={"index": 1, "overrides": {"observation.sigma": 0.5}}).status_code == 200
+        assert len(c.get(f"/api/sessions/{sid}/branches").json()) == 2
+        ins = c.get(f"/api/sessions/{sid}/inspect", params={"pose": "GT", "k": 1}).json()
+        assert set(ins["scores"]) >= {"selected", "MLE"} and "semantic" in ins["scores"]["selected"]
+        data = c.get(f"/api/sessions/{sid}/recording").content
+        up = c.post("/api/recordings", content=data)
+        assert up.status_code == 201 and up.json()["viewer"].startswith("/viewer/?recording=")
+        assert [x["id"] for x in c.get("/api/recordings").json()] == [up.json()["id"]]
+        bad = c.post("/api/recordings", content=b"garbage")
+        assert bad.status_code == 400 and "unreadable recording" in bad.json()["detail"]
+        png = c.get(f"/api/sessions/{sid}/export.png")
+        assert png.status_code == 200 and Image.open(io.BytesIO(png.content)).size == (640, 520)
+        gif = c.get(f"/api/sessions/{sid}/export.gif")
+        assert gif.status_code == 200 and Image.open(io.BytesIO(gif.content)).n_frames >= 2
+        assert c.get(f"/api/sessions/{sid}/export.bmp").status_code == 404
+        r = c.post(f"/api/sessions/{sid}/kidnap", json={"action": "reinit"})
+        assert r.status_code == 200 and r.json()["phase"] == "reinit"

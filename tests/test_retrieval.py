@@ -1,0 +1,182 @@
+"""Sequential scene retrieval (paper Sec. 4) and the generated rooms it is evaluated on."""
+
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sg2loc.cli import main
+from sg2loc.datasets.native import SampleRoot, default_root
+from sg2loc.encoders import PatchEmbeddings
+from sg2loc.retrieval import (QueryEncoder, RetrievalDatabase, candidate_indices, database_from_roots,
+                              evaluate_retrieval, open_roots, rank_frames, ranking, retrieval_table)
+from sg2loc.synth.classes import CLASS_TABLE
+from sg2loc.synth.variants import build_variants
+
+N_ROOMS = 6
+
+
+def _unit(v):
+    v = np.asarray(v, np.float32)
+    return v / np.linalg.norm(v, axis=-1, keepdims=True)
+
+
+class _G:  # the two attributes RetrievalDatabase.from_graphs reads
+    def __init__(self, emb):
+        self.embeddings = _unit(emb)
+        self.objects = list(range(len(emb)))
+
+
+@pytest.fixture(scope="module")
+def rooms(tmp_path_factory):
+    out = tmp_path_factory.mktemp("rooms")
+    build_variants(out, N_ROOMS, n_sequences=1, n_frames=10)
+    return out
+
+
+def test_frame_score_is_mean_over_patches_of_max_cosine():
+    rng = np.random.default_rng(0)
+    ga, gb = rng.normal(size=(3, 8)), rng.normal(size=(5, 8))
+    db = RetrievalDatabase.from_graphs({"a": _G(ga), "b": _G(gb)})
+    q = _unit(rng.normal(size=(6, 8)))
+    valid = np.array([1, 1, 0, 1, 1, 1], bool)
+    p = PatchEmbeddings(np.where(valid[:, None], q, 0).astype(np.float32), valid, (3, 2))
+    want = [np.mean([max(float(_unit(e) @ qq) for e in g) for qq in q[valid]]) for g in (ga, gb)]
+    np.testing.assert_allclose(db.frame_scores(p), want, rtol=1e-5)
+    # the sequence score sums the frames; an all-invalid frame adds nothing
+    empty = PatchEmbeddings(np.zeros((6, 8), np.float32), np.zeros(6, bool), (3, 2))
+    np.testing.assert_allclose(db.sequence_scores([p, p, empty]), 2 * np.asarray(want), rtol=1e-5)
+    np.testing.assert_array_equal(db.frame_scores(empty), [0, 0])
+    # a subset scores its scenes exactly as the full database does
+    np.testing.assert_allclose(db.subset([1, 0]).frame_scores(p), db.frame_scores(p)[[1, 0]], rtol=1e-6)
+    assert [n for n, _ in rank_frames(db, [p])] == [("a", "b")[i] for i in np.argsort(-np.asarray(want))]
+
+
+def test_ranking_is_descending_and_stable():
+    np.testing.assert_array_equal(ranking(np.array([0.2, 0.9, 0.2, 0.5])), [1, 3, 0, 2])
+
+
+def test_candidates_hold_the_target_first_and_are_seeded():
+    c = candidate_indices(53, 17, 10, "q/seq0/0/5", seed=0)
+    assert len(c) == 10 and c[0] == 17 and len(set(c.tolist())) == 10
+    np.testing.assert_array_equal(c, candidate_indices(53, 17, 10, "q/seq0/0/5", seed=0))
+    assert not np.array_equal(c, candidate_indices(53, 17, 10, "q/seq0/5/5", seed=0))
+    with pytest.raises(ValueError, match="cannot draw 60"):
+        candidate_indices(53, 0, 60, "k")
+
+
+def test_generated_rooms_share_the_vocabulary_and_are_deterministic(rooms, tmp_path):
+    root = SampleRoot(rooms)
+    assert len(root.scenes) == 2 * N_ROOMS
+    labels = {}
+    for k in range(N_ROOMS):
+        ref, scan = root.scene_graph(f"room_{k:03d}"), root.scene_graph(f"room_{k:03d}_rescan")
+        assert root.scenes[f"room_{k:03d}_rescan"].rescan_of == f"room_{k:03d}"
+        assert set(scan.instance_ids) <= set(ref.instance_ids) and len(scan.objects) < len(ref.objects)
+        labels[k] = {o.label for o in ref.objects}
+        assert labels[k] <= set(CLASS_TABLE)
+        assert len(root.sequence(f"room_{k:03d}_rescan", "seq0")) == 10
+    # rooms overlap in their object classes beyond the structure (walls, floor, ...)
+    shared = set.intersection(*labels.values()) - {"wall", "floor", "ceiling", "door", "lamp"}
+    assert len(set.union(*labels.values())) > 10 and any(len(labels[a] & labels[b] - {"wall", "floor", "ceiling"}) >= 3
+                                                         for a in labels for b in labels if a < b), shared
+    # a rebuild of one room is byte-identical
+    build_variants(tmp_path, 1, n_sequences=1, n_frames=10)
+
+    def digest(folder):
+        h = hashlib.sha256()
+        for f in sorted(Path(folder).rglob("*")):
+            if f.is_file():
+                h.update(f.relative_to(folder).as_posix().encode() + f.read_bytes())
+        return h.hexdigest()
+
+    for name in ("room_000", "room_000_rescan"):
+        assert digest(tmp_path / name) == digest(rooms / name)
+
+
+def test_plain_simulated_encoder_makes_retrieval_trivial_and_view_noise_does_not(rooms):
+    db, queries = database_from_roots(open_roots([default_root(), rooms]))
+    assert len(db) == 3 + N_ROOMS  # studio, office, symmetric + the generated reference rooms
+    assert {q.target for q in queries if q.scene == "studio_rescan"} == {"studio"}
+    plain = evaluate_retrieval(db, queries, [1], [5], view_noise=0.0)
+    assert plain["candidates"]["5"]["1"]["r1"] == 1.0
+    noisy = evaluate_retrieval(db, queries, [1, 5], [5, len(db)], view_noise=40.0)
+    for K, per in noisy["candidates"].items():
+        for L, s in per.items():
+            assert 0.0 <= s["r1"] <= s["r3"] <= s["r5"] <= 1.0 and s["ms"] > 0 and s["queries"] > 0
+    one = noisy["candidates"][str(len(db))]["1"]
+    assert one["r1"] < 0.9  # near-random embeddings: the right room is often not first
+    assert one["queries"] == sum(len(q.root.sequence(q.scene, q.sequence)) for q in queries)
+    assert noisy["storage_mb"] > 0
+    assert retrieval_table(noisy, [1, 5]).count("\n") == 4
+
+
+def test_query_encoder_view_noise_is_shared_by_an_objects_patches(rooms):
+    root = SampleRoot(rooms)
+    enc = QueryEncoder(view_noise=3.0, view_correlation=1.0)
+    f = root.sequence("room_000_rescan", "seq0").frame(0)
+    sim = enc.encoder_for(root, "room_000_rescan")
+    plain = sim.encode(f, "room_000_rescan/seq0/000000")
+    noisy = enc.encode_frame(sim, f, "room_000_rescan/seq0/000000")
+    np.testing.assert_array_equal(noisy.valid, plain.valid)
+    np.testing.assert_allclose(np.linalg.norm(noisy.embeddings[noisy.valid], axis=1), 1.0, rtol=1e-5)
+    # one noise vector per visible object: patches of one object move together, others apart
+    ids = plain.true_ids
+    objs = [i for i in np.unique(ids[plain.valid]) if np.sum(plain.valid & (ids == i)) >= 2]
+    assert len(objs) >= 2
+    a, b = np.flatnonzero(plain.valid & (ids == objs[0]))[:2]
+    c = np.flatnonzero(plain.valid & (ids == objs[1]))[0]
+    e = noisy.embeddings
+    assert float(e[a] @ e[b]) > 0.9 and float(e[a] @ e[c]) < 0.5
+    assert float(e[a] @ plain.embeddings[a]) < 0.9  # the noise moved it
+    with pytest.raises(ValueError):
+        QueryEncoder(view_noise=-1)
+
+
+def test_cli_retrieve_json_layout_and_errors(rooms, tmp_path, capsys):
+    out = tmp_path / "r.json"
+    assert main(["retrieve", "--db", str(default_root()), str(rooms), "--lengths", "1", "5",
+                 "--candidates", "3", "9", "--json", str(out), "--quiet"]) == 0
+    res = json.loads(out.read_text())
+    assert set(res["candidates"]) == {"3", "9"} and set(res["candidates"]["9"]) == {"1", "5"}
+    assert set(res["candidates"]["3"]["5"]) >= {"r1", "r3", "r5", "ms"} and res["storage_mb"] > 0
+    assert "| 5 |" in capsys.readouterr().out
+    assert main(["retrieve", "--db", str(rooms), "--candidates", "50", "--quiet"]) == 2
+    assert "cannot draw 50 candidates" in capsys.readouterr().err
+    assert main(["retrieve", "--db", str(tmp_path / "missing")]) == 2
+    assert main(["samples", "build", "--rooms", "3"]) == 2  # never into sample_scenes/
+    assert "own folder" in capsys.readouterr().err
+    assert main(["samples", "build", "--rooms", "0", "--out", str(tmp_path / "x")]) == 2
+
+
+def test_explorer_panel_ranks_the_query_scene(tmp_path):
+    import contextlib
+    import io
+
+    import viser
+
+    from app.session import Session, SessionSpec
+    from app.viewer import Viewer
+
+    with contextlib.redirect_stdout(io.StringIO()):
+        srv = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    s = Session(SampleRoot(default_root()), SessionSpec(scene="studio_rescan", length=3, preset="ci",
+                                                        overrides={"refine.enabled": False}))
+    v = Viewer(srv, s, client=None)
+    try:
+        snap = s.step("frame").result(timeout=60)  # frame 0's update, then frame 1's
+        snap = s.step("frame").result(timeout=60)
+        ranked, n, target = v.retrieval.ranking(snap)
+        assert target == "studio" and n == snap.frame + 1 >= 2
+        assert sorted(name for name, _ in ranked) == ["office", "studio", "symmetric"]
+        assert [sc for _, sc in ranked] == sorted((sc for _, sc in ranked), reverse=True)
+        text = v.retrieval.prepare(snap)
+        assert "**studio** ✔" in text and f"over **{n}** frames" in text
+        v.render(snap)
+        assert v.retrieval.md.content == text
+    finally:
+        v.close()
+        s.close()
+        srv.stop()
