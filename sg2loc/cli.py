@@ -141,7 +141,6 @@ def cmd_retrieve(args) -> int:
                              progress=None if args.quiet else (lambda m: print(m, file=sys.stderr, flush=True)))
     print(retrieval_table(res, args.lengths), end="")
     if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(res, indent=1) + "\n")
         print(f"wrote {args.json}")
     return 0
@@ -308,7 +307,7 @@ def cmd_eval(args) -> int:
         run_benchmark(root, cfg, args.lengths, Path(args.out), scenes=args.scenes, ablation=args.ablation,
                       preset_name=args.preset, encoder_cfg=SimulatedEncoderConfig(seed=cfg.seed),
                       max_sequences=args.max_sequences, progress=None if args.quiet else progress,
-                      ablation_lengths=args.ablation_lengths, windows_per_sequence=args.windows_per_sequence,
+                      ablation_lengths=args.ablation_lengths, ablation_windows=args.ablation_windows, windows_per_sequence=args.windows_per_sequence,
                       encoder=encoder, engine=engine, resume=args.resume)
     print((Path(args.out) / "table.md").read_text())
     print(f"wrote {args.out}/results.json, table.md, error_cdf.png and per-sequence CSVs "
@@ -323,6 +322,15 @@ def cmd_bench(args) -> int:
     root._check(args.scene)
     if args.repeats is not None and args.repeats < 1:
         raise UserError("--repeats must be >= 1")
+    for opt, path in (("--json", args.json), ("--plot", args.plot)):
+        if path:  # fail now, not after minutes of measuring
+            parent = Path(path).resolve().parent
+            try:
+                parent.mkdir(parents=True, exist_ok=True)
+            except OSError as e:
+                raise UserError(f"{opt} {path}: cannot create {parent} ({e.strerror})") from None
+            if Path(path).is_dir() or not os.access(parent, os.W_OK):
+                raise UserError(f"{opt} {path}: not a writable file path")
 
     def progress(msg):
         print(f"bench: {msg}", file=sys.stderr, flush=True)
@@ -331,7 +339,6 @@ def cmd_bench(args) -> int:
                     progress=None if args.quiet else progress)
     print(format_table(res))
     if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(res, indent=1) + "\n")
         print(f"wrote {args.json}")
     if args.plot:
@@ -402,6 +409,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--lengths", type=int, nargs="+", default=[5, 10, 25])
     s.add_argument("--ablation", action="store_true", help="add the paper's Table 6 rows: semantic, +depth, +depth+RGB, +PnP")
     s.add_argument("--ablation-lengths", type=int, nargs="+", help="run the ablation rows only at these lengths")
+    s.add_argument("--ablation-windows", type=int, metavar="K",
+                   help="run the ablation rows on the first K windows of each length only (the full row uses all)")
     s.add_argument("--encoder", choices=("simulated", "precomputed"), default="simulated",
                    help="patch embeddings: simulated from GT labels, or the features.npz stored by `sg2loc import --features`")
     s.add_argument("--resume", action="store_true",

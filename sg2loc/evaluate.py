@@ -112,7 +112,7 @@ def run_benchmark(root: SampleRoot, cfg: LocalizerConfig, lengths: list[int], ou
                   scenes: list[str] | None = None, ablation: bool = False, preset_name: str = "paper",
                   encoder_cfg: SimulatedEncoderConfig | None = None, max_sequences: int | None = None,
                   progress: Callable[[str], None] | None = None,
-                  ablation_lengths: list[int] | None = None,
+                  ablation_lengths: list[int] | None = None, ablation_windows: int | None = None,
                   windows_per_sequence: int | None = None, encoder=None, engine=None,
                   resume: bool = False) -> dict:
     """Run every variant x length x window; write results.json, CSVs, a table and a CDF plot.
@@ -144,16 +144,18 @@ def run_benchmark(root: SampleRoot, cfg: LocalizerConfig, lengths: list[int], ou
         lengths_for = {k: (lengths if k == "full" else [L for L in lengths if L in ablation_lengths]) for k in variants}
     else:
         lengths_for = {k: lengths for k in variants}
-    results: dict = {"preset": preset_name, "lengths": {}, "ablation": {},
+    results: dict = {"preset": preset_name, "lengths": {}, "ablation": {}, "ablation_windows": ablation_windows,
                      "encoder": "simulated" if encoder is None else type(encoder).__name__,
                      "patch_grid": list(cfg.patch_grid)}
     per_seq_rows: dict[str, list] = {}
     cdf: dict[str, tuple] = {}
+    abl_full: dict = {}
+    abl_coarse: dict = {}
     for vname, ov in variants.items():
         vcfg = with_overrides(cfg, ov)
         per_len, per_len_coarse = {}, {}
         for L in lengths_for[vname]:
-            rows, pos, rot, cpos, crot, secs, frames = [], [], [], [], [], 0.0, 0
+            rows = []
             tasks = []
             for pr in pairings(root, scenes):
                 for seq in root.scenes[pr.query_scene].sequences:
@@ -161,6 +163,8 @@ def run_benchmark(root: SampleRoot, cfg: LocalizerConfig, lengths: list[int], ou
                     starts = list(range(0, n - L + 1, L))[:windows_per_sequence]
                     tasks += [WindowTask(pr, seq, start, L) for start in starts]
             tasks = tasks[:max_sequences]
+            if vname != "full" and ablation_windows is not None:
+                tasks = tasks[:ablation_windows]  # ablation rows on the first K windows only
             # engine (sg2loc/engine.py): in this process, a process pool or Ray; rows in task order
             todo = [t for t in tasks if _window_key(vname, t) not in reused]
             computed = iter(engine.map_windows(root, vcfg, todo, encoder, encoder_cfg) if engine else
@@ -173,31 +177,28 @@ def run_benchmark(root: SampleRoot, cfg: LocalizerConfig, lengths: list[int], ou
                     with open(out_dir / "progress.jsonl", "a") as fh:  # survives an interrupted run
                         fh.write(json.dumps({"variant": vname, **row}) + "\n")
                 rows.append(row)
-                pe, re, dt = row["PositionError"], row["RotationError"], row["Seconds"]
-                cpe, cre = row["CoarsePositionError"], row["CoarseRotationError"]
-                pos.append(pe)
-                rot.append(re)
-                cpos.append(cpe)
-                crot.append(cre)
-                secs += dt
-                frames += L
                 if progress:
-                    progress(f"{vname} L={L} {pr.query_scene}/{seq}@{start}: {pe:.2f} m {re:.1f}° ({dt:.1f} s)")
-            summary = summarize(pos, rot, secs / max(frames, 1))
-            summary["mean_particles"] = float(np.mean([r["MeanParticles"] for r in rows])) if rows else float("nan")
-            summary["refined_fraction"] = float(np.mean([r["Refined"] for r in rows])) if rows else float("nan")
-            per_len[str(L)] = summary
-            per_len_coarse[str(L)] = {**summarize(cpos, crot, secs / max(frames, 1)),
-                                      "mean_particles": summary["mean_particles"]}
+                    progress(f"{vname} L={L} {pr.query_scene}/{seq}@{start}: {row['PositionError']:.2f} m "
+                             f"{row['RotationError']:.1f}° ({row['Seconds']:.1f} s)")
+            per_len[str(L)], per_len_coarse[str(L)] = _summaries(rows, L)
+            if vname == "full" and ablation_windows is not None:
+                # the ablation table compares every row on the same windows
+                abl_full[str(L)], abl_coarse[str(L)] = _summaries(rows[:ablation_windows], L)
             per_seq_rows[f"{vname}_L{L}"] = rows
-            cdf[f"{vname} L={L}"] = (np.array(pos), np.array(rot))
+            cdf[f"{vname} L={L}"] = (np.array([r["PositionError"] for r in rows]),
+                                     np.array([r["RotationError"] for r in rows]))
         if vname == "full":
             results["lengths"] = per_len
+            if ablation_windows is None:
+                abl_full, abl_coarse = per_len, per_len_coarse
         if ablation:
             if vname == "full":
-                results["ablation"]["semantic+depth+rgb"] = {k: v for k, v in per_len_coarse.items()
-                                                             if k in map(str, lengths_for["semantic"])}
-            results["ablation"][vname] = per_len
+                keep = set(map(str, lengths_for["semantic"]))
+                results["ablation"]["semantic+depth+rgb"] = {k: v for k, v in abl_coarse.items() if k in keep}
+                results["ablation"]["full"] = {k: v for k, v in abl_full.items() if k in keep} \
+                    if ablation_windows is not None else per_len
+            else:
+                results["ablation"][vname] = per_len
     write_text(out_dir / "results.json", json.dumps(results, indent=2) + "\n")
     for key, rows in per_seq_rows.items():
         if rows:
@@ -212,6 +213,18 @@ def run_benchmark(root: SampleRoot, cfg: LocalizerConfig, lengths: list[int], ou
     write_text(out_dir / "table.md", markdown_table(table_rows, lengths))
     plot_cdfs(cdf, out_dir / "error_cdf.png")
     return results
+
+
+def _summaries(rows: list[dict], L: int) -> tuple[dict, dict]:
+    """The summary of the final poses and of the filter poses before PnP ("coarse") of rows."""
+    secs = sum(r["Seconds"] for r in rows) / max(len(rows) * L, 1)
+    mp = float(np.mean([r["MeanParticles"] for r in rows])) if rows else float("nan")
+    summary = summarize([r["PositionError"] for r in rows], [r["RotationError"] for r in rows], secs)
+    summary["mean_particles"] = mp
+    summary["refined_fraction"] = float(np.mean([r["Refined"] for r in rows])) if rows else float("nan")
+    coarse = {**summarize([r["CoarsePositionError"] for r in rows], [r["CoarseRotationError"] for r in rows], secs),
+              "mean_particles": mp}
+    return summary, coarse
 
 
 def _window_key(variant: str, task: WindowTask) -> tuple:

@@ -144,3 +144,19 @@ def test_eval_resume_reuses_finished_windows(root, tmp_path, capsys):
     assert main(args[:-2] + ["--set", "observation.sigma=0.3", "--out", str(out), "--resume"]) == 2
     err = capsys.readouterr().err
     assert "cannot resume" in err and err.count("\n") == 1
+
+
+def test_eval_ablation_on_the_first_windows(root, tmp_path):
+    """--ablation-windows K runs the ablation rows on the first K windows; the full row keeps
+    every window, and the ablation table's full / +rgb rows use the same K windows."""
+    out = tmp_path / "ev"
+    args = ["--root", str(root), "eval", "--lengths", "3", "--preset", "ci", "--quiet",
+            "--set", "refine.enabled=false", "--out", str(out)]
+    assert main(args) == 0
+    assert main(args + ["--ablation", "--ablation-windows", "1", "--resume"]) == 0
+    variants = [json.loads(x)["variant"] for x in (out / "progress.jsonl").read_text().splitlines()]
+    assert variants == ["full", "full", "semantic", "semantic+depth"]  # the full rows were reused
+    res = json.loads((out / "results.json").read_text())
+    assert res["lengths"]["3"]["sequences"] == 2 and res["ablation_windows"] == 1
+    assert {k: v["3"]["sequences"] for k, v in res["ablation"].items()} == \
+        {"semantic": 1, "semantic+depth": 1, "semantic+depth+rgb": 1, "full": 1}
