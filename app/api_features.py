@@ -130,14 +130,15 @@ def build_feature_router(explorer) -> APIRouter:
                         headers={"Content-Disposition": f'attachment; filename="sg2loc-{s.id}.sg2rec"'})
 
     @r.post("/recordings", status_code=201, summary="Upload a recording (the raw file as the body)")
-    async def upload(request: Request) -> dict:
+    async def upload(request: Request, name: str | None = Query(None, max_length=300,
+                                                                description="the file name to list it under")) -> dict:
         data = await request.body()
         if not data:
             raise SessionError("the request body is empty: send the recording file as the body")
         if len(data) > MAX_RECORDING_BYTES:
             raise SessionError(f"recording too large ({len(data) >> 20} MB; the limit is {MAX_RECORDING_BYTES >> 20} MB)",
                                413)
-        rid = explorer.recordings.add_bytes(data)
+        rid = explorer.recordings.add_bytes(data, name=name)
         return {"id": rid, "viewer": f"/viewer/?recording={rid}"}
 
     @r.get("/recordings", summary="Recordings this server can open")

@@ -18,6 +18,15 @@ from .session import DEFAULT_PRESET, SessionError, SessionSpec, flatten_config
 RECORDING_MAX_BYTES = 256 << 20  #: the upload limit (POST /api/recordings)
 
 
+def _clean_name(name: str | None) -> str | None:
+    """A listed name: the last path part, printable, at most 100 characters (None if empty)."""
+    if not name:
+        return None
+    base = str(name).replace("\\", "/").rsplit("/", 1)[-1]
+    base = "".join(c for c in base if c.isprintable()).strip()[:100]
+    return base or None
+
+
 def spec_from_meta(meta: dict) -> SessionSpec:
     """The session spec a recording refers to (explorer recordings and `sg2loc localize --record`)."""
     if meta.get("kind") == "sg2loc-session":
@@ -48,30 +57,41 @@ def spec_from_meta(meta: dict) -> SessionSpec:
                        length=res.get("length"), preset=preset_name, overrides=ov, seed=res.get("seed"))
 
 
+def summary(snaps: list, meta: dict) -> dict:
+    """What the landing page lists for a recording: scene, sequence, snapshot and branch counts."""
+    spec = spec_from_meta(meta)
+    branches = meta.get("branches") if meta.get("kind") == "sg2loc-session" else None
+    return {"scene": spec.scene, "sequence": spec.sequence, "snapshots": len(snaps),
+            "branches": len(branches) if branches else 1}
+
+
 class RecordingStore:
     def __init__(self):
         self._paths: dict[str, Path] = {}
+        self._info: dict[str, dict] = {}
         self._lock = threading.Lock()
         self._dir: tempfile.TemporaryDirectory | None = None
 
-    def add_path(self, path: str | Path) -> str:
-        """Register a recording file (checked now); -> its id."""
+    def add_path(self, path: str | Path, name: str | None = None) -> str:
+        """Register a recording file (checked now); -> its id. ``name``: the name to list it
+        under (default: the file's)."""
         p = Path(path)
         snaps, meta = self._read(p)
-        spec_from_meta(meta)
+        info = {"name": _clean_name(name) or p.name, **summary(snaps, meta)}
         rid = secrets.token_hex(4)
         with self._lock:
             self._paths[rid] = p
+            self._info[rid] = info
         return rid
 
-    def add_bytes(self, data: bytes) -> str:
+    def add_bytes(self, data: bytes, name: str | None = None) -> str:
         with self._lock:
             if self._dir is None:
                 self._dir = tempfile.TemporaryDirectory(prefix="sg2loc-recordings-")
             p = Path(self._dir.name) / f"{secrets.token_hex(6)}.sg2rec"
         p.write_bytes(data)
         try:
-            return self.add_path(p)
+            return self.add_path(p, name=name)
         except SessionError:
             p.unlink(missing_ok=True)
             raise
@@ -97,7 +117,8 @@ class RecordingStore:
             items = list(self._paths.items())
         out = []
         for rid, p in items:
-            out.append({"id": rid, "name": p.name, "viewer": f"/viewer/?recording={rid}"})
+            info = self._info.get(rid, {"name": p.name})
+            out.append({"id": rid, **info, "viewer": f"/viewer/?recording={rid}"})
         return out
 
     def close(self) -> None:

@@ -74,7 +74,8 @@ class Branch:
         at = "start" if self.fork_index is None else f"snapshot {self.fork_index}"
         if self.parent is None:
             return f"{self.name} (main)"
-        return f"{self.name} (from {at} of branch {self.parent}{': ' + self.note if self.note else ''})"
+        parent = chr(ord("A") + self.parent) if self.parent < 26 else f"#{self.parent}"
+        return f"{self.name} (from {at} of {parent}{': ' + self.note if self.note else ''})"
 
 
 class Listener(Protocol):
@@ -148,8 +149,10 @@ class Session:
         self._build(spec)  # raises SessionError on a bad spec, before any thread exists
         self._state = self.loc.initial_state(self.seed)
         self._init_branches()
+        self.replayed: dict | None = None  #: {"snapshots", "branches"} when opened from a recording
         if recording is not None:
             self._load_recording(*recording)
+            self.replayed = {"snapshots": len(recording[0]), "branches": len(self.branches)}
         self._worker = threading.Thread(target=self._run, name=f"session-{self.id}", daemon=True)
         self._worker.start()
         try:
@@ -385,6 +388,7 @@ class Session:
                 self._apply_config(replace(self.config, seed=int(seed)), None, source="reset")
             dropped = self._other_branches()
             self._restart()
+            self.replayed = None
             self._log("reset", seed=self.seed, dropped_branches=dropped)
             self._emit("reset", seed=self.seed, dropped_branches=dropped)
             return self._do_step_once()
@@ -438,6 +442,7 @@ class Session:
             for k in ("spec", "pairing", "window", "graph", "config", "encoder_config", "encoder", "loc"):
                 setattr(self, k, getattr(probe, k))
             self._restart()
+            self.replayed = None
             self._log("open", scene=self.spec.scene, sequence=self.spec.sequence, start=self.spec.start,
                       length=self.spec.length, dropped_branches=dropped)
             self._emit("opened", map_changed=old_map != self.pairing.map_scene, dropped_branches=dropped)

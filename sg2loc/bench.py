@@ -225,6 +225,39 @@ def mapping_seconds(root: SampleRoot, scene: str, repeats: int) -> dict:
             "storage_bytes": SceneGraph.storage_bytes(folder)}
 
 
+def ssim_backends_ms(bench: Bench, stride: int = 20, repeats: int = 5) -> dict:
+    """Milliseconds of one update chunk's SSIM (the numpy/OpenCV kernel against the torch
+    backend on the CPU, and on CUDA when there is one), best of ``repeats``."""
+    from .observation import ssim_score, ssim_score_torch
+
+    b = bench.bundle(stride)
+    n = bench.caster.update_chunk(b.n_rays)
+    ps = bench.particles(n, "global")
+    h = bench.caster.cast_chunk(pose_from_state(ps.xyz, ps.yaw, bench.tilt), b)
+    img = h.rgb.reshape(n, b.rows, b.cols, 3)
+    hit = (h.mesh_index >= 0).reshape(n, b.rows, b.cols)
+    obs = bench.observation(stride)
+
+    def best(fn):
+        fn()
+        ts = []
+        for _ in range(repeats):
+            t = time.perf_counter()
+            fn()
+            ts.append(time.perf_counter() - t)
+        return 1000 * min(ts)
+
+    out = {"particles": n, "stride": stride, "numpy": best(lambda: ssim_score(img, hit, obs, 7))}
+    try:
+        import torch
+    except ImportError:  # torch is a dependency, but the harness should not need it
+        return out
+    out["torch_cpu"] = best(lambda: ssim_score_torch(img, hit, obs, 7, torch.device("cpu")))
+    if torch.cuda.is_available():
+        out["torch_cuda"] = best(lambda: ssim_score_torch(img, hit, obs, 7, torch.device("cuda")))
+    return out
+
+
 def peak_mem_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
@@ -285,6 +318,9 @@ def run_bench(root: SampleRoot, scene: str = "studio", quick: bool = False, repe
     say("mapping")
     maps = {name: mapping_seconds(root, name, 1 if quick else 3) for name in root.scenes}
 
+    say("SSIM backends")
+    ssim_ms = ssim_backends_ms(bench, repeats=rep)
+
     say("scaling")
     parts = [500, 1000, 2500, 5000, 10000] if not quick else [50, 100, 200]
     strides = [20, 16, 12, 8, 6, 4] if not quick else [20, 12]
@@ -314,6 +350,7 @@ def run_bench(root: SampleRoot, scene: str = "studio", quick: bool = False, repe
         "embree_build_s": {k: v["embree_build_s"] for k, v in maps.items()},
         "storage_bytes": {k: v["storage_bytes"] for k, v in maps.items()},
         "scaling": {"particles": scaling_p, "stride": scaling_s},
+        "ssim_chunk_ms": ssim_ms,
         "peak_mem_mb": peak_mem_mb(),
         "scene": scene, "quick": quick, "threads": bench.caster.threads, "repeats": rep,
         "cpu_count": os.cpu_count(), "load_avg": list(os.getloadavg()),
@@ -406,5 +443,7 @@ def format_table(res: dict) -> str:
               + ", ".join(f"{r['particles']}: {r['update_s']:.3f}" for r in res["scaling"]["particles"]),
               f"                    stride @ {res['scaling']['stride'][0]['particles']} particles: "
               + ", ".join(f"s{r['stride']}: {r['update_s']:.3f}" for r in res["scaling"]["stride"]),
+              "SSIM of one chunk (" + f"{res['ssim_chunk_ms']['particles']} particles @ {res['ssim_chunk_ms']['stride']}): "
+              + ", ".join(f"{k} {v:.2f} ms" for k, v in res["ssim_chunk_ms"].items() if k not in ("particles", "stride")),
               f"peak memory {res['peak_mem_mb']:.0f} MB, harness {res['bench_seconds']:.0f} s"]
     return "\n".join(lines)

@@ -79,6 +79,11 @@ class ObservationConfig:
     """Paper Sec. 3.3: a patch counts (with its cosine + 1) only where the encoder's top-1
     object equals the ray-cast object. False: use S[patch, ray-cast object] for every patch
     labelled with an object (a "full-distribution" variant, spec §10)."""
+    backend: str = "numpy"
+    """Scoring kernels (similarity table, SSIM): "numpy" (numpy + OpenCV; the fastest on
+    CPU, measured by `sg2loc bench`) or "torch" (torch, on CUDA when available, else on
+    the CPU; 20x slower than numpy on a 2-core CPU). Same values up to float32 rounding
+    (SSIM within ~3e-4 on flat renders, where the box variances cancel). Not a paper setting."""
 
 
 @dataclass(frozen=True)
@@ -338,6 +343,7 @@ def validate(cfg: LocalizerConfig) -> None:
         (o.depth_mode in ("paper", "reference"), "observation.depth_mode must be 'paper' or 'reference'"),
         (o.ssim_window >= 3 and o.ssim_window % 2 == 1, "observation.ssim_window must be odd and >= 3"),
         (0 < o.patch_min_fraction <= 1, "observation.patch_min_fraction must be in (0, 1]"),
+        (o.backend in ("numpy", "torch"), "observation.backend must be 'numpy' or 'torch'"),
         (len(r.strides) >= 1 and all(s >= 1 for s in r.strides), "rounds.strides must be >= 1"),
         (len(r.box_sizes) >= len(r.strides) - 1, "rounds.box_sizes needs one size per round after the first"),
         (len(r.yaw_sigmas) >= len(r.strides) - 1, "rounds.yaw_sigmas needs one value per round after the first"),

@@ -123,11 +123,10 @@ def _ray_window(root_path: str, task: WindowTask, cfg, encoder, encoder_cfg, sce
 
 
 def ray_available() -> bool:
-    try:
-        import ray  # noqa: F401
-    except ImportError:
-        return False
-    return True
+    """Whether the optional ``ray`` extra is installed."""
+    import importlib.util
+
+    return importlib.util.find_spec("ray") is not None
 
 
 class RayEngine(SequentialEngine):

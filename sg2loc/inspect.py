@@ -16,7 +16,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from .observation import Scores, score_poses
-from .raycast import patch_labels
 
 
 @dataclass(frozen=True, eq=False)

@@ -132,7 +132,14 @@ def prepare_frame(emb: PatchEmbeddings, object_embeddings: np.ndarray, bundle: R
     if emb.embeddings.shape[0] != bundle.n_patches:
         raise ValueError(f"encoder gives {emb.embeddings.shape[0]} patches but the bundle has "
                          f"{bundle.n_patches}; patch grids differ")
-    sims = (emb.embeddings @ object_embeddings.T).astype(np.float32)  # (P, O) once per frame
+    if cfg.backend == "torch":
+        import torch
+
+        dev = torch_device()
+        sims = (torch.as_tensor(emb.embeddings, device=dev) @ torch.as_tensor(object_embeddings, device=dev).T)
+        sims = sims.float().cpu().numpy()
+    else:
+        sims = (emb.embeddings @ object_embeddings.T).astype(np.float32)  # (P, O) once per frame
     pred = np.where(emb.valid, sims.argmax(1), -1).astype(np.int32)
     pred_sim = np.where(emb.valid, 1.0 + sims.max(1), 0.0).astype(np.float32)
     q = _cell_average(np.asarray(rgb, np.float32) / 255.0, bundle)
@@ -167,7 +174,7 @@ def _box(a: np.ndarray, window: int) -> np.ndarray:
 def _full_windows(hit: np.ndarray, window: int) -> np.ndarray:
     """(N, rows, cols) bool -> (N, rows-2h, cols-2h) bool: the window x window box holds no miss.
 
-    A 7x7 erosion of the stacked uint8 mask (the same as "box mean of the hit mask == 1", at a
+    A window x window erosion of the stacked uint8 mask (the same as "box mean of the hit mask == 1", at a
     fraction of a float box filter's cost); rows next to a seam are cropped as in _box."""
     N, rows, cols = hit.shape
     h = window // 2
@@ -256,6 +263,45 @@ def ssim_score(render: np.ndarray, hit: np.ndarray, obs: FrameObservation, windo
         ssim = ssim.mean(-1)
     n = full.sum((1, 2))
     return np.where(n > 0, (ssim * full).sum((1, 2)) / np.maximum(n, 1), 0.0).astype(np.float32)
+
+
+def torch_device():
+    """The torch device of the "torch" backend: CUDA when available, else the CPU."""
+    import torch
+
+    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+
+
+def ssim_score_torch(render: np.ndarray, hit: np.ndarray, obs: FrameObservation, window: int,
+                     device=None) -> np.ndarray:
+    """:func:`ssim_score` in torch (``observation.backend = "torch"``): box means by
+    ``avg_pool2d`` (stride 1, no padding = the valid region), the mask by a min-pool of the
+    hit mask. On ``device`` (default :func:`torch_device`); same values up to rounding."""
+    import torch
+    import torch.nn.functional as F
+
+    N, rows, cols, C = render.shape
+    if rows < window or cols < window:
+        return np.zeros(N, np.float32)
+    dev = device or torch_device()
+    x = torch.as_tensor(np.ascontiguousarray(render, np.float32), device=dev).permute(0, 3, 1, 2)
+    y = torch.as_tensor(np.ascontiguousarray(obs.rgb, np.float32), device=dev).permute(2, 0, 1)[None]
+    corr = window * window / (window * window - 1.0)
+
+    def box(a):
+        return F.avg_pool2d(a, window, stride=1)
+
+    my, mx = box(y), box(x)
+    syy = (box(y * y) - my * my) * corr
+    sxx = (box(x * x) - mx * mx) * corr
+    sxy = (box(x * y) - mx * my) * corr
+    ssim = ((2 * mx * my + SSIM_C1) * (2 * sxy + SSIM_C2)) / ((mx * mx + my * my + SSIM_C1) * (sxx + syy + SSIM_C2))
+    ssim = ssim.mean(1)
+    h = torch.as_tensor(np.ascontiguousarray(hit, np.float32), device=dev)[:, None]
+    full = (-F.max_pool2d(-h, window, stride=1))[:, 0] > 0.5  # no miss in the window
+    n = full.sum((1, 2))
+    s = torch.where(n > 0, (ssim * full).sum((1, 2)) / n.clamp(min=1), torch.zeros_like(n, dtype=ssim.dtype))
+    return s.float().cpu().numpy()
 
 
 def s_max_of(cfg: ObservationConfig, has_depth: bool) -> float:
@@ -347,7 +393,8 @@ def score_poses(caster: RayCaster, world_from_cam: np.ndarray, obs: FrameObserva
                 if obs.ssim_gray:
                     img = to_gray(img)
             hit = (hits.mesh_index >= 0).reshape(e - a, b.rows, b.cols)
-            col[a:e] = cfg.rgb_scale * ssim_score(img, hit, obs, cfg.ssim_window)
+            ssim = ssim_score_torch if cfg.backend == "torch" else ssim_score
+            col[a:e] = cfg.rgb_scale * ssim(img, hit, obs, cfg.ssim_window)
             lap("ssim")
 
     caster.map_chunks(work, N, chunk)

@@ -151,8 +151,8 @@ class RayCaster:
 
     #: Rays per chunk of a filter update (``update_chunk``): 57 particles at stride 20 on a
     #: 640 x 360 image, 2 at stride 4. Chunks of ~33k rays keep the per-ray arrays (~100 B
-    #: a ray) in cache at every stride; fixed chunks of 96 particles made a stride-4 chunk
-    #: 1.4 M rays (update 1.5-1.65x the raw cast in CPU time, against ~1.5x at 16-55k rays).
+    #: a ray) in cache at every stride; the former fixed chunks of 96 particles made a
+    #: stride-4 chunk 1.4 M rays. 16k-55k rays measured alike; 110k was 5-10 % slower.
     chunk_rays_target = 32768
 
     def update_chunk(self, n_rays: int) -> int:
@@ -175,7 +175,7 @@ class RayCaster:
         rng = res["tfar"].reshape(n, -1)
         col = nrm = None
         if rgb and self.flat_colors is not None:
-            col = self.flat_colors[geom]  # (n, R, 3); the last row (0) for geomID -1
+            col = np.take(self.flat_colors, geom, axis=0, mode="wrap")  # (n, R, 3); row -1 (0) on a miss
         elif rgb:
             hit = geom >= 0
             prim = res["primID"].reshape(n, -1)

@@ -57,9 +57,15 @@ async function listRecordings() {
     const r = await fetch("/api/recordings");
     if (!r.ok) return;
     ul.replaceChildren();
-    for (const rec of await r.json()) {
-      ul.append(el("li", {}, el("span", { text: rec.name + " " }),
-        el("a", { class: "button small", href: rec.viewer, "data-recording": rec.id, text: "Open" })));
+    const recs = await r.json();
+    document.getElementById("recording-list-title").hidden = recs.length === 0;
+    for (const rec of recs) {
+      const what = (rec.scene ? rec.scene + "/" + rec.sequence + " · " : "") +
+        (rec.snapshots !== undefined ? rec.snapshots + " snapshots · " + rec.branches +
+          (rec.branches === 1 ? " branch" : " branches") : "");
+      ul.append(el("li", {},
+        el("span", {}, el("strong", { text: rec.name }), el("span", { class: "muted", text: "  " + what })),
+        el("a", { class: "button primary small", href: rec.viewer, "data-recording": rec.id, text: "Open" })));
     }
   } catch (err) { /* the list is a convenience */ }
 }
@@ -71,7 +77,7 @@ async function openRecording() {
   if (!f) { status.textContent = "Choose a recording file first."; return; }
   status.textContent = "Uploading " + f.name + "…";
   try {
-    const r = await fetch("/api/recordings", { method: "POST", body: f,
+    const r = await fetch("/api/recordings?name=" + encodeURIComponent(f.name), { method: "POST", body: f,
                                                 headers: { "content-type": "application/octet-stream" } });
     const body = await r.json();
     if (!r.ok) throw new Error(body.detail || r.statusText);

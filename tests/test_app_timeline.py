@@ -6,9 +6,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from app.session import Session, SessionError, SessionSpec, teleported_window
+from app.session import Session, SessionError, SessionSpec
 from app.viewer.plots import add_cursor, compare_errors
-from app.viewer.teaching import LESSONS, explain
+from app.viewer.teaching import LESSONS, distinct_particles, explain, weight_modes
 from sg2loc.config import ConfigError, preset, with_overrides
 from sg2loc.datasets.native import SampleRoot
 from sg2loc.geometry import relative_motion
@@ -148,14 +148,19 @@ def test_cursor_and_compare_series():
 def test_teaching_explains_with_live_numbers(session):
     s = session
     s.step("frame").result()
-    snaps = s.step("phase").result(), None
+    s.step("phase").result()
     hist = s.snapshots()
     upd, res = hist[1], hist[2]
     t = explain(upd, res, s.config, 4)
     assert "Resample" in t and f"{res.n_particles}" in t and f"{upd.ess:.0f}" in t
     t = explain(hist[0], upd, s.config, 4)
     assert "ESS" in t and f"{upd.ess:.0f}" in t and "σ = " in t
-    assert len(LESSONS) == 3 and {ls.scene for ls in LESSONS} == {"studio_rescan", "office", "symmetric"}
+    nm = len(weight_modes(upd.state.particles))  # the modes of the weights, counted
+    assert ("**one** mode" in t) if nm == 1 else (f"**{nm}** separated modes" in t)
+    t = explain(upd, res, s.config, 4)
+    assert f"**{distinct_particles(res.state.particles)}** distinct" in t
+    assert [ls.key for ls in LESSONS] == ["depletion", "ambiguity", "symmetry"]
+    assert {ls.scene for ls in LESSONS} == {"office", "symmetric"}
 
 
 def test_augmented_mcl_config_and_injection(root):
@@ -180,3 +185,102 @@ def test_augmented_mcl_config_and_injection(root):
     finally:
         off.close()
         on.close()
+
+
+@pytest.fixture
+def viewer(root):
+    import contextlib
+    import io
+
+    import viser
+
+    from app.viewer import Viewer
+
+    with contextlib.redirect_stdout(io.StringIO()):
+        srv = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    s = Session(root, SessionSpec(scene="tiny", length=4, preset="ci", overrides={"refine.enabled": False}))
+    v = Viewer(srv, s, client=None)
+    yield v
+    v.close()
+    s.close()
+    srv.stop()
+
+
+def test_rewound_status_describes_the_shown_snapshot(viewer):
+    v, s = viewer, viewer.session
+    s.step("round").result()
+    v.show_index(3)
+    shown = s.snapshot(3)
+    assert v._shown == (3, shown) and v.cursor == 3
+    st = v.status.content
+    assert f"viewing snapshot 3 of {s.n_snapshots - 1}" in st
+    assert f"phase **{shown.phase}** (then: {shown.state.next_phase})" in st
+    assert f"frame **{shown.frame + 1}/4**" in st and f"step {shown.step}:" in st
+    assert "(next:" not in st  # not the live filter's next phase
+    s.step("phase").result()  # the filter goes on; the shown snapshot stays
+    assert v._shown[1] is shown and f"(then: {shown.state.next_phase})" in v.status.content
+    v.show_index(None)
+    assert v.cursor is None and f"(next: {s.state.next_phase})" in v.status.content
+
+
+def test_reset_and_reopen_say_which_branches_they_drop(viewer):
+    v, s = viewer, viewer.session
+    s.step("frame").result()
+    s.fork(1, overrides={"observation.sigma": 0.4}).result()
+    s.fork(0).result()
+    assert len(s.branch_list()) == 3
+    s.reset().result()
+    assert s.log[-1]["event"] == "reset" and s.log[-1]["dropped_branches"] == ["A", "B"]
+    assert v.notices[-1][0] == "Branches dropped" and "(A, B)" in v.notices[-1][1]
+    assert len(s.branch_list()) == 1 and v.timeline.branch.options == ("A (main)",)
+    n = len(v.notices)
+    s.reset().result()  # nothing to drop: no notice
+    assert len(v.notices) == n and s.log[-1]["dropped_branches"] == []
+    s.fork(0).result()
+    s.open(length=3).result()
+    assert s.log[-1]["event"] == "open" and s.log[-1]["dropped_branches"] == ["A"]
+    assert "Opening another window removed" in v.notices[-1][1]
+    assert "dropped branches A" in v.history.content
+
+
+def test_parameters_changed_while_rewound_wait_for_the_rerun(viewer):
+    v, s = viewer, viewer.session
+    s.step("round").result()
+    old = s.snapshots()
+    sigma0 = s.config.observation.sigma
+    v.show_index(4)
+    v.controls.widgets["observation.sigma"].value = 0.05  # as a user's edit (fires on_update)
+    assert s.submit(lambda: s.config.observation.sigma).result() == sigma0  # branch A keeps its σ
+    assert v.timeline.pending["overrides"] == {"observation.sigma": 0.05}
+    assert "observation.sigma 0.05" in v.timeline.pending_md.content
+    v.timeline.btn_fork.value = True  # "Re-run from here"
+    bid = s.submit(lambda: s.branch_id).result()
+    assert bid == 1 and s.config.observation.sigma == 0.05 and s.n_snapshots == 5
+    assert all(a is b for a, b in zip(s.snapshots(), old[:5]))
+    labels = [b["label"] for b in s.branch_list()]
+    assert labels[1] == f"B (from snapshot 4 of A: observation.sigma {sigma0:g}→0.05)"
+    assert v.timeline.pending == {} and v.timeline.pending_md.content == ""
+    s.switch_branch(0).result()
+    assert s.config.observation.sigma == sigma0 and s.snapshots() == old
+    # Held changes and "Live": they apply to the current branch.
+    v.show_index(2)
+    v.controls.widgets["observation.sigma"].value = 0.3
+    v.timeline.btn_live.value = True
+    assert v.cursor is None
+    assert s.submit(lambda: s.config.observation.sigma).result() == 0.3
+
+
+def test_teaching_mode_marks_the_weight_modes_in_3d(viewer):
+    v, s = viewer, viewer.session
+    upd = s.step("phase").result()  # the first update
+    assert not any(h.visible for h in v.teaching.mode_labels)  # teaching mode is off
+    v.teaching.on.value = True  # redraws
+    modes = weight_modes(upd.state.particles)
+    shown = [h for h in v.teaching.mode_labels if h.visible]
+    assert len(shown) == min(len(modes), 4) >= 1
+    i, mass = modes[0]
+    assert shown[0].text == f"mode 1 · {mass:.0%}"
+    assert np.allclose(shown[0].position, upd.state.particles.xyz[i] + [0, 0, 0.35], atol=1e-5)
+    assert "ESS fell" in v.explain_md.content or "ESS rose" in v.explain_md.content
+    v.teaching.on.value = False
+    assert not any(h.visible for h in v.teaching.mode_labels) and v.explain_md.content == ""

@@ -11,7 +11,7 @@ from sg2loc.cli import main
 from sg2loc.config import ConfigError, preset, with_overrides
 from sg2loc.geometry import Intrinsics, pose_from_state, ray_bundle, tilt_matrix
 from sg2loc.observation import (SSIM_C1, SSIM_C2, _box, prepare_frame, score_poses, score_poses_cascade,
-                                ssim_score)
+                                ssim_score, ssim_score_torch)
 from sg2loc import raycast
 from sg2loc.raycast import MISS, RayCaster, patch_labels
 
@@ -34,6 +34,7 @@ def test_bench_quick_json_schema(tmp_path, capsys):
             assert _finite_pos(c[k]), (k, c[k])
         assert c["ratio"] == pytest.approx(c["update_s"] / c["raw_cast_s"])
         assert c["rays"] == c["particles"] * ray_bundle(Intrinsics(1, 1, 0, 0, 640, 360), c["stride"]).n_rays
+    assert _finite_pos(res["ssim_chunk_ms"]["numpy"]) and _finite_pos(res["ssim_chunk_ms"]["torch_cpu"])
     for k in ("teaching_updates_per_s", "localize_L10_s", "peak_mem_mb", "schedule_20_8_4_s",
               "schedule_20_8_4_cascade_s", "initial_update_s"):
         assert _finite_pos(res[k]), (k, res[k])
@@ -52,8 +53,12 @@ def test_bench_quick_json_schema(tmp_path, capsys):
 
 
 @pytest.mark.parametrize("argv,msg", [(["bench", "--scene", "nowhere", "--quick"], "unknown scene"),
-                                      (["bench", "--quick", "--repeats", "0"], "--repeats")])
-def test_bench_bad_input_is_one_line(argv, msg, capsys):
+                                      (["bench", "--quick", "--repeats", "0"], "--repeats"),
+                                      (["bench", "--quick", "--json", "{tmp}"], "--json"),
+                                      (["bench", "--quick", "--plot", "{tmp}/f/x.png"], "--plot")])
+def test_bench_bad_input_is_one_line(argv, msg, capsys, tmp_path):
+    (tmp_path / "f").write_text("a file, not a folder")
+    argv = [a.replace("{tmp}", str(tmp_path)) for a in argv]
     assert main(argv) == 2
     err = capsys.readouterr().err.strip()
     assert msg in err and "\n" not in err
@@ -150,6 +155,12 @@ def test_ssim_equals_plain_formula(C, w):
     want = _plain_ssim(x, hit, y, w)
     assert got[1] == 0.0
     np.testing.assert_allclose(got, want, rtol=0, atol=2e-6)
+    # The torch backend (here on the CPU) agrees up to float rounding.
+    import torch
+
+    t = ssim_score_torch(x, hit, obs, w, torch.device("cpu"))
+    assert t[1] == 0.0
+    np.testing.assert_allclose(t, want, rtol=0, atol=5e-5)
 
 
 def test_cascade_keeps_fine_scores_for_the_best(tiny_scene):
@@ -196,3 +207,55 @@ def test_cascade_config_is_off_in_presets_and_validated():
     assert cfg.rounds.cascade_stride == 20 and cfg.rounds.cascade_keep == 0.3
     with pytest.raises(ConfigError, match="cascade_keep"):
         with_overrides(preset("paper"), {"rounds.cascade_keep": "0"})
+
+
+def test_torch_backend_scores_match_numpy(tiny_scene):
+    cfg = preset("paper").observation
+    tcfg = with_overrides(preset("paper"), {"observation.backend": "torch"}).observation
+    rng = np.random.default_rng(5)
+    n = 40
+    xyz = np.column_stack([rng.uniform(0.5, 3.5, n), rng.uniform(0.5, 2.5, n), np.full(n, 1.5)])
+    T = pose_from_state(xyz, rng.uniform(-np.pi, np.pi, n), tilt_matrix(-0.1, 0.0))
+    from sg2loc.encoders import PatchEmbeddings
+
+    b = ray_bundle(K, 10, (16, 9))
+    h = tiny_scene.caster.cast(T[:1], ray_bundle(K, 1, (16, 9)))
+    rgb = (h.rgb[0].reshape(180, 320, 3) * 255).astype(np.uint8)
+    lab = patch_labels(h.mesh_index, ray_bundle(K, 1, (16, 9)), len(tiny_scene.objects))[0]
+    emb = PatchEmbeddings(embeddings=tiny_scene.embeddings[np.maximum(lab, 0)], valid=lab >= 0, grid=(16, 9))
+    on = prepare_frame(emb, tiny_scene.embeddings, b, rgb, None, None, cfg)
+    ot = prepare_frame(emb, tiny_scene.embeddings, b, rgb, None, None, tcfg)
+    np.testing.assert_allclose(ot.sims, on.sims, atol=1e-5)
+    sn, _ = score_poses(tiny_scene.caster, T, on, cfg, len(tiny_scene.objects))
+    st, _ = score_poses(tiny_scene.caster, T, ot, tcfg, len(tiny_scene.objects))
+    assert np.array_equal(sn.semantic, st.semantic)
+    # float32 variances of flat renders cancel: the two summation orders differ by ~1e-4
+    np.testing.assert_allclose(st.rgb, sn.rgb, atol=5e-4)
+    assert np.ptp(sn.rgb) > 0.05  # the poses do differ in SSIM
+    with pytest.raises(ConfigError, match="backend"):
+        with_overrides(preset("paper"), {"observation.backend": "jax"})
+
+
+def test_localize_with_cascade_end_to_end(tiny_scene, tmp_path, monkeypatch):
+    """The localizer takes the cascade path exactly in its finer round, and still localizes."""
+    import sg2loc.localizer as L
+    from render_fixture import write_native_root
+
+    root = write_native_root(tiny_scene, tmp_path / "scenes")
+    calls = []
+    real = L.score_poses_cascade
+
+    def spy(caster, T, obs, coarse, *a, **k):
+        calls.append((obs.bundle.stride, coarse.bundle.stride, len(T)))
+        return real(caster, T, obs, coarse, *a, **k)
+
+    monkeypatch.setattr(L, "score_poses_cascade", spy)
+    js = tmp_path / "c.json"
+    assert main(["--root", str(root), "localize", "--scene", "tiny", "--sequence", "seq0", "--length", "4",
+                 "--preset", "ci", "--set", "refine.enabled=false", "--set", "rounds.cascade_stride=20",
+                 "--set", "rounds.cascade_keep=0.3", "--json", str(js)]) == 0
+    res = json.loads(js.read_text())
+    # ci: strides (20, 10); only the 4 updates of the stride-10 round are cascaded.
+    assert [c[:2] for c in calls] == [(10, 20)] * 4
+    assert [c[2] for c in calls] == res["particles_per_update"][4:]
+    assert res["position_error_m"] < 0.25

@@ -6,10 +6,6 @@ sample scenes come from ``python -m app.feature_shots``."""
 
 from __future__ import annotations
 
-import os
-import re
-from pathlib import Path
-
 import numpy as np
 import pytest
 
@@ -40,14 +36,15 @@ def test_timeline_scrub_redraws_a_stored_snapshot(opened):
     p, v = opened
     page = p.page
     page.get_by_role("button", name="Run round", exact=True).click()
-    poll(lambda: v.session.n_snapshots >= 8 and not v.session.busy, 60, "a round")
+    poll(lambda: v.session.latest().phase == "update" and v.session.state.next_phase == "reinit"
+         and v._shown[1] is v.session.latest(), 60, "a round")
     poll(lambda: v.timeline.slider.max == v.session.n_snapshots - 1, 30, "the slider range")
     target = 3
     row = page.locator("label", has_text="snapshot").first.locator("xpath=ancestor::div[contains(@class,'Flex-root')][1]")
     box = row.locator("input:not([type='hidden'])").first
     box.fill(str(target))
     box.press("Enter")
-    poll(lambda: v.cursor == target, 30, "the viewer to show the scrubbed snapshot")
+    poll(lambda: v.cursor == target and v._shown[0] == target, 30, "the viewer to show the scrubbed snapshot")
     want = v.session.snapshot(target)
     assert v._shown[1] is want
     assert np.allclose(v.particles.cloud.points, want.xyz)  # drawn from the stored snapshot
@@ -77,16 +74,16 @@ def project(cam, xyz, bb):
 
 def clickable_particle(page, cam, snap, bb):
     """(index, u, v) of a displayed particle drawn alone on screen (no other particle within
-    40 px except ones at the same spot), over the three.js canvas and not under a panel."""
+    14 px except ones at the same spot), over the three.js canvas and not under a panel."""
     u, v, z = project(cam, snap.xyz, bb)
     uv = np.stack([u, v], 1)
     inside = (z > 0.2) & (u > bb["x"] + 0.3 * bb["width"]) & (u < bb["x"] + 0.7 * bb["width"]) \
         & (v > bb["y"] + 0.15 * bb["height"]) & (v < bb["y"] + 0.85 * bb["height"])
     for i in np.flatnonzero(inside):
         d = np.linalg.norm(uv - uv[i], axis=1)
-        if np.any((d > 3) & (d < 40)):
+        if np.any((d > 0.5) & (d < 14)):
             continue
-        group = np.flatnonzero(d <= 3)  # duplicates (same position, other heading)
+        group = np.flatnonzero(d <= 0.5)  # duplicates (same position, another heading)
         on_canvas = page.evaluate(
             "([x, y]) => { const e = document.elementFromPoint(x, y); return !!e && e.tagName === 'CANVAS' "
             "&& (e.dataset.engine || '').startsWith('three.js'); }", [float(u[i]), float(v[i])])
@@ -101,7 +98,7 @@ def test_inspector_click_on_a_particle(opened):
     page = p.page
     page.get_by_role("button", name="Live", exact=True).click()
     poll(lambda: v.cursor is None, 30, "live")
-    page.get_by_role("button", name="Step", exact=True).click()  # an update: particles of unequal weight
+    page.get_by_role("button", name="Next frame", exact=True).click()  # to an update: unequal weights
     poll(lambda: v.session.latest().phase == "update" and not v.session.busy and v._shown[1] is v.session.latest(),
          60, "an update")
     snap = v.displayed()

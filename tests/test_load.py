@@ -65,7 +65,10 @@ def _probe_run(http: httpx.Client) -> list:
 
 
 def test_load_viewers_and_rest(tiny_root, tmp_path):  # noqa: F811
-    with BackgroundServer(root=tiny_root, max_sessions=VIEWERS + REST_CLIENTS + 1, max_workers=2,
+    # Headroom over the 8 viewer + 3 REST + 1 probe sessions, so that the cap can never be what
+    # turns a viewer away here (one full-suite run under heavy load saw 7 of 8 viewers connect);
+    # the cap itself is tested in test_faults.py.
+    with BackgroundServer(root=tiny_root, max_sessions=VIEWERS + 2 * REST_CLIENTS + 4, max_workers=2,
                           idle_timeout_s=120) as srv:
         ex = srv.explorer
         http = httpx.Client(base_url=srv.url, timeout=120)

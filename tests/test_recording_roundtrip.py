@@ -15,7 +15,7 @@ from app.replay import RecordingStore
 from app.server import BackgroundServer
 from app.session import Session, SessionError, SessionSpec
 from sg2loc.datasets.native import SampleRoot
-from sg2loc.export import render_topdown, write_animation
+from sg2loc.export import ExportError, export_timeline, render_topdown, write_animation
 from sg2loc.recording import read_recording
 
 from test_app_support import tiny_root  # noqa: F401  (fixture)
@@ -26,6 +26,67 @@ SPEC = dict(scene="tiny", length=4, preset="ci", overrides={"refine.enabled": Fa
 def eq(a, b):
     return (a.step == b.step and a.phase == b.phase and np.array_equal(a.xyz, b.xyz)
             and np.array_equal(a.weight, b.weight) and a.pos_error == b.pos_error)
+
+
+def mp4_frames(data: bytes, tmp_path) -> tuple[int, float, np.ndarray]:
+    """(frame count, fps, first frame RGB) of an MP4, decoded with OpenCV."""
+    import cv2
+
+    p = tmp_path / "read.mp4"
+    p.write_bytes(data)
+    cap = cv2.VideoCapture(str(p))
+    ok, first = cap.read()
+    n = 1 if ok else 0
+    while cap.read()[0]:
+        n += 1
+    fps = cap.get(cv2.CAP_PROP_FPS)
+    cap.release()
+    assert ok, "the MP4 does not decode"
+    return n, fps, first[:, :, ::-1]
+
+
+def test_mp4_and_gif_export_one_frame_per_snapshot(tiny_root, tmp_path, monkeypatch):  # noqa: F811
+    root = SampleRoot(tiny_root)
+    s = Session(root, SessionSpec(**SPEC))
+    try:
+        s.step("frame").result()
+        s.step("frame").result()
+        snaps = s.snapshots()
+        frames = [render_topdown(s.graph, x) for x in snaps]
+        mp4 = export_timeline(tmp_path / "t.mp4", s.graph, snaps, fps=4)
+        n, fps, first = mp4_frames(mp4.read_bytes(), tmp_path)
+        assert n == len(snaps) and fps == pytest.approx(4.0)
+        assert first.shape == frames[0].shape and np.abs(first.astype(float) - frames[0]).mean() < 12  # lossy
+        gif = export_timeline(tmp_path / "t.gif", s.graph, snaps, fps=4)
+        im = Image.open(gif)
+        assert im.n_frames == len(snaps)
+        im.seek(2)
+        assert np.abs(np.asarray(im.convert("RGB"), float) - frames[2]).mean() < 12
+    finally:
+        s.close()
+
+    # A machine whose OpenCV has no MP4 encoder: one clear line, no traceback.
+    import cv2
+
+    class NoEncoder:
+        def __init__(self, *a, **k):
+            pass
+
+        def isOpened(self):  # noqa: N802 - OpenCV's name
+            return False
+
+        def release(self):
+            pass
+
+    monkeypatch.setattr(cv2, "VideoWriter", NoEncoder)
+    with pytest.raises(ExportError, match=r"^cannot write MP4 here: .*export a GIF instead\)$"):
+        write_animation(tmp_path / "x.mp4", frames)
+    with BackgroundServer(root=tiny_root) as srv, httpx.Client(base_url=srv.url, timeout=120) as c:
+        sid = c.post("/api/sessions", json={**SPEC}).json()["id"]
+        r = c.get(f"/api/sessions/{sid}/export.mp4")
+        assert r.status_code == 501 and r.json()["detail"].startswith("cannot write MP4 here")
+        assert "\n" not in r.json()["detail"]
+        assert c.get(f"/api/sessions/{sid}/export.gif").status_code == 200  # GIF still works
 
 
 def test_round_trip_with_branches_and_resume(tiny_root, tmp_path):  # noqa: F811
@@ -44,6 +105,7 @@ def test_round_trip_with_branches_and_resume(tiny_root, tmp_path):  # noqa: F811
         rec, spec = store.open(rid)
         r = Session(root, spec, recording=rec)
         try:
+            assert r.replayed == {"snapshots": len(snaps), "branches": 2}
             assert [b["label"] for b in r.branch_list()] == [b["label"] for b in s.branch_list()]
             assert r.branch_id == s.branch_id and r.config.observation.sigma == 0.4
             assert len(r.snapshots()) == len(s.snapshots())
@@ -85,15 +147,24 @@ def test_export_and_api_upload(tiny_root, tmp_path):  # noqa: F811
         ins = c.get(f"/api/sessions/{sid}/inspect", params={"pose": "GT", "k": 1}).json()
         assert set(ins["scores"]) >= {"selected", "MLE"} and "semantic" in ins["scores"]["selected"]
         data = c.get(f"/api/sessions/{sid}/recording").content
-        up = c.post("/api/recordings", content=data)
+        up = c.post("/api/recordings", content=data, params={"name": "../dir/run 1.sg2rec"})
         assert up.status_code == 201 and up.json()["viewer"].startswith("/viewer/?recording=")
-        assert [x["id"] for x in c.get("/api/recordings").json()] == [up.json()["id"]]
+        listed = c.get("/api/recordings").json()
+        assert [x["id"] for x in listed] == [up.json()["id"]]
+        n_rec = 2  # stored once: A's init and update; B (forked at 1, not stepped) shares them
+        assert {k: listed[0][k] for k in ("name", "scene", "sequence", "branches")} == {
+            "name": "run 1.sg2rec", "scene": "tiny", "sequence": "walk", "branches": 2}
+        assert listed[0]["snapshots"] == n_rec
         bad = c.post("/api/recordings", content=b"garbage")
         assert bad.status_code == 400 and "unreadable recording" in bad.json()["detail"]
         png = c.get(f"/api/sessions/{sid}/export.png")
         assert png.status_code == 200 and Image.open(io.BytesIO(png.content)).size == (640, 520)
+        n = c.get(f"/api/sessions/{sid}/state").json()["snapshots"]
         gif = c.get(f"/api/sessions/{sid}/export.gif")
-        assert gif.status_code == 200 and Image.open(io.BytesIO(gif.content)).n_frames >= 2
+        assert gif.status_code == 200 and Image.open(io.BytesIO(gif.content)).n_frames == n  # one per snapshot
+        mp4 = c.get(f"/api/sessions/{sid}/export.mp4", params={"fps": 5})
+        assert mp4.status_code == 200 and mp4.headers["content-type"] == "video/mp4"
+        assert mp4_frames(mp4.content, tmp_path)[0] == n
         assert c.get(f"/api/sessions/{sid}/export.bmp").status_code == 404
         r = c.post(f"/api/sessions/{sid}/kidnap", json={"action": "reinit"})
         assert r.status_code == 200 and r.json()["phase"] == "reinit"

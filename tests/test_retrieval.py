@@ -100,6 +100,8 @@ def test_plain_simulated_encoder_makes_retrieval_trivial_and_view_noise_does_not
     db, queries = database_from_roots(open_roots([default_root(), rooms]))
     assert len(db) == 3 + N_ROOMS  # studio, office, symmetric + the generated reference rooms
     assert {q.target for q in queries if q.scene == "studio_rescan"} == {"studio"}
+    # the generated rooms' queries and one sample rescan sequence (reading every sample frame is slow)
+    queries = [q for q in queries if q.scene.startswith("room_") or (q.scene, q.sequence) == ("studio_rescan", "seq0")]
     plain = evaluate_retrieval(db, queries, [1], [5], view_noise=0.0)
     assert plain["candidates"]["5"]["1"]["r1"] == 1.0
     noisy = evaluate_retrieval(db, queries, [1, 5], [5, len(db)], view_noise=40.0)
@@ -137,12 +139,14 @@ def test_query_encoder_view_noise_is_shared_by_an_objects_patches(rooms):
 
 def test_cli_retrieve_json_layout_and_errors(rooms, tmp_path, capsys):
     out = tmp_path / "r.json"
-    assert main(["retrieve", "--db", str(default_root()), str(rooms), "--lengths", "1", "5",
-                 "--candidates", "3", "9", "--json", str(out), "--quiet"]) == 0
+    assert main(["retrieve", "--db", str(rooms), "--lengths", "1", "5",
+                 "--candidates", "3", "6", "--json", str(out), "--quiet"]) == 0
     res = json.loads(out.read_text())
-    assert set(res["candidates"]) == {"3", "9"} and set(res["candidates"]["9"]) == {"1", "5"}
+    assert set(res["candidates"]) == {"3", "6"} and set(res["candidates"]["6"]) == {"1", "5"}
     assert set(res["candidates"]["3"]["5"]) >= {"r1", "r3", "r5", "ms"} and res["storage_mb"] > 0
     assert "| 5 |" in capsys.readouterr().out
+    assert main(["retrieve", "--db", str(rooms), str(rooms), "--quiet"]) == 2  # a scene twice
+    assert "is in both" in capsys.readouterr().err
     assert main(["retrieve", "--db", str(rooms), "--candidates", "50", "--quiet"]) == 2
     assert "cannot draw 50 candidates" in capsys.readouterr().err
     assert main(["retrieve", "--db", str(tmp_path / "missing")]) == 2

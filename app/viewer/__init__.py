@@ -9,6 +9,7 @@ any lock and assigns them inside one short ``atomic()`` block (one websocket mes
 from __future__ import annotations
 
 import logging
+import threading
 import time
 
 import viser
@@ -123,6 +124,7 @@ class Viewer:
         self.cursor: int | None = None  #: the timeline's snapshot index; None = live (the newest)
         self._shown = None  #: (index, snapshot) drawn last
         self.last_pick: int | None = None  #: particle index of the last 3D click (None: missed)
+        self._render_lock = threading.RLock()  #: render() runs on the worker and on GUI callback threads
         g = target.gui
         scenes = scenes or list(session.root.scenes)
 
@@ -191,9 +193,13 @@ class Viewer:
     # ---- helpers -------------------------------------------------------------------------
     def _header(self) -> str:
         s = self.session
+        rep = getattr(s, "replayed", None)
+        rep = "" if not rep else (f"  \n<small>**replayed from a recording**: {rep['snapshots']} stored snapshots, "
+                                  f"{rep['branches']} branch{'es' if rep['branches'] != 1 else ''}, nothing re-run"
+                                  f"</small>")
         return (f"**SG2Loc explorer** · session `{s.id}`  \n"
                 f"<small>{s.spec.scene} queries on the {s.pairing.map_scene} map · "
-                f"API: /api/sessions/{s.id}/state</small>")
+                f"API: /api/sessions/{s.id}/state</small>{rep}")
 
     def _names(self) -> dict[int, str]:
         return {int(o.instance_id): o.label for o in self.session.graph.objects}
@@ -271,17 +277,18 @@ class Viewer:
     def show_index(self, index: int | None) -> None:
         """Draw stored snapshot ``index`` (None: live, the newest) without recomputing."""
         s = self.session
-        if index is None or index >= s.n_snapshots - 1:
-            self.cursor = None
-            snap = s.latest()
-        else:
-            try:
-                snap = s.snapshot(max(int(index), 0))
-            except Exception:  # noqa: BLE001 - dropped from the front
-                return
-            self.cursor = max(int(index), s.n_snapshots - len(s.snapshots()))
-        if snap is not None:
-            self.render(snap, self.cursor)
+        with self._render_lock:  # one draw at a time: the worker's live draw cannot undo a scrub
+            if index is None or index >= s.n_snapshots - 1:
+                self.cursor = None
+                snap = s.latest()
+            else:
+                try:
+                    snap = s.snapshot(max(int(index), 0))
+                except Exception:  # noqa: BLE001 - dropped from the front
+                    return
+                self.cursor = max(int(index), s.n_snapshots - len(s.snapshots()))
+            if snap is not None:
+                self.render(snap, self.cursor)
 
     def redraw(self) -> None:
         self.show_index(self.cursor)
@@ -304,6 +311,10 @@ class Viewer:
         """Draw ``snap`` (snapshot ``index`` of the current branch; None: the newest)."""
         if self.closed:
             return
+        with self._render_lock:
+            self._render(snap, index)
+
+    def _render(self, snap, index: int | None) -> None:
         t0 = time.perf_counter()
         s = self.session
         n = s.n_snapshots
@@ -331,6 +342,7 @@ class Viewer:
             except Exception:  # noqa: BLE001
                 prev = None
         explanation = self.teaching.text(prev, snap)
+        modes = self.teaching.modes(snap) if self.pov is None else []
         with self.target.atomic():
             self.particles.apply(pp)
             self.cameras.apply(cp)
@@ -340,6 +352,7 @@ class Viewer:
             self.retrieval.apply(rp)
             self.status.content = status
             self.explain_md.content = explanation
+            self.teaching.apply_modes(modes)
             self._hide_for_pov()
         self._shown = (idx, snap)
         self.timeline.sync(idx, n, index is None)
@@ -347,15 +360,18 @@ class Viewer:
         self.renders += 1
 
     def on_snapshot(self, session: Session, snap) -> None:
-        if self.cursor is None:
-            self.render(snap)
-        else:  # rewound: stay on the shown snapshot, let the timeline grow
-            self.timeline.sync(self.cursor, session.n_snapshots, False)
+        with self._render_lock:
+            if self.cursor is None:
+                self.render(snap)
+            else:  # rewound: stay on the shown snapshot, let the timeline grow
+                self.timeline.sync(self.cursor, session.n_snapshots, False)
 
     def on_event(self, session: Session, kind: str, info: dict) -> None:
         if self.closed:
             return
         dropped = info.get("dropped_branches") if kind in ("opened", "reset") else None
+        if kind in ("opened", "reset", "branch"):
+            self.timeline.take_pending()  # held re-run parameters belong to the old view
         if dropped:
             what = "Reset" if kind == "reset" else "Opening another window"
             self.notify("Branches dropped",
@@ -374,6 +390,7 @@ class Viewer:
             self.controls.sync_from_session()
         elif kind == "reset":
             self.cursor = None
+            self.header.content = self._header()
             self.cameras.reset()
             self.images.reset()
             self.controls.sync_from_session()

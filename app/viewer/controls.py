@@ -165,8 +165,7 @@ class Controls:
                                          hint="Replaces every parameter with the preset's values")
             for p in FILTER_PARAMS:
                 self.widgets[p.key] = self._add_param(g, p, HINTS.get(p.key) or self._docs.get(p.key))
-        self.preset.on_update(self._guard(lambda ev: self._call(
-            self.session.configure, preset=self.preset.value, source="viewer")))
+        self.preset.on_update(self._guard(lambda ev: self._preset_changed()))
         with g.add_folder("Encoder (simulated)", expand_by_default=False):
             for p in ENCODER_PARAMS:
                 self.widgets[p.key] = self._add_param(g, p, HINTS.get(p.key))
@@ -199,8 +198,17 @@ class Controls:
     def _param_changed(self, p: Param, w) -> Callable:
         def cb(ev):
             ov, enc = widget_overrides(self.session, p, w.value)
+            if self.viewer.cursor is not None:  # rewound: the change waits for "Re-run from here"
+                self.viewer.timeline.hold(overrides=ov, encoder=enc)
+                return
             self._call(self.session.configure, overrides=ov, encoder=enc, source="viewer", origin=p.key)
         return cb
+
+    def _preset_changed(self) -> None:
+        if self.viewer.cursor is not None:
+            self.viewer.timeline.hold(preset=self.preset.value)
+            return
+        self._call(self.session.configure, preset=self.preset.value, source="viewer")
 
     def _call(self, fn, *args, **kwargs) -> None:
         """Enqueue on the session; report failures as a notification and resync widgets."""

@@ -15,7 +15,9 @@ import viser
 from sg2loc.export import ExportError, export_timeline, render_topdown
 
 from .common import pose_to_viser
-from .teaching import LESSON_BY_TITLE, LESSONS, explain
+from .teaching import LESSON_BY_TITLE, LESSONS, explain, weight_modes
+
+MAX_MODE_LABELS = 4
 
 
 class TeachingView:
@@ -32,9 +34,34 @@ class TeachingView:
                                              hint="Run the lesson's healthy setting as B, same seed, in lockstep")
             self.lesson_md = g.add_markdown("")
         self.current = None  #: the lesson started last
+        # Teaching mode marks the weight's separated modes in 3D ("mode 1 · 45 %").
+        self.mode_labels = [viewer.target.scene.add_label(
+            f"/teaching/mode_{i}", "", position=(0.0, 0.0, 0.0), visible=False, font_screen_scale=1.1)
+            for i in range(MAX_MODE_LABELS)]
         self.on.on_update(lambda ev: self.viewer.redraw())
         self.btn_lesson.on_click(lambda ev: self.start_lesson(self.lesson.value))
         self.btn_contrast.on_click(lambda ev: self.compare_contrast())
+
+    def modes(self, snap) -> list[tuple[np.ndarray, str]]:
+        """(position, text) of the snapshot's weight modes while teaching mode is on (else [])."""
+        st = getattr(snap, "state", None)
+        if not self.on.value or st is None or st.particles is None or snap.phase not in ("update", "resample"):
+            return []
+        ps = st.particles
+        ms = weight_modes(ps)
+        if len(ms) < 2 and snap.phase == "resample":
+            return []
+        return [(np.asarray(ps.xyz[i], float) + np.array([0.0, 0.0, 0.35]), f"mode {k + 1} · {m:.0%}")
+                for k, (i, m) in enumerate(ms[:MAX_MODE_LABELS])]
+
+    def apply_modes(self, modes) -> None:
+        """Inside the viewer's atomic block."""
+        for k, h in enumerate(self.mode_labels):
+            if k < len(modes):
+                h.position, h.text = tuple(float(x) for x in modes[k][0]), modes[k][1]
+                h.visible = True
+            elif h.visible:
+                h.visible = False
 
     def text(self, prev, snap) -> str:
         if not self.on.value or snap is None:

@@ -83,10 +83,14 @@ def explain(prev, snap, config, window_length: int | None = None) -> str:
             fell = f"ESS rose from **{ess0:.0f}** to **{snap.ess:.0f}**"
         sem = None if snap.score_semantic is None or len(snap.score_semantic) == 0 else float(snap.score_semantic[0])
         best = "" if sem is None else f" The winner's semantic score is {sem:.2f} of 2."
+        nm = len(weight_modes(st.particles)) if st is not None and st.particles is not None else None
+        modes = "" if not nm else (" The weight sits in **one** mode." if nm == 1 else
+                                   f" The weight sits in **{nm}** separated modes (≥ 10 % each, 1 m apart): "
+                                   f"several places explain the query.")
         return (f"**Update** (frame {snap.frame + 1}{L}, stride {snap.stride} px): each particle's view of the "
                 f"coarse map was ray-cast and compared with the query (patch labels, depth, colour); the weight "
                 f"was multiplied by exp(-(s_max - s)² / 2σ²) with σ = {cfg.observation.sigma:g}. "
-                f"{fell + '.' if fell else ''}{best} The MLE is now {_err(snap)} from GT.{sp}")
+                f"{fell + '.' if fell else ''}{best}{modes} The MLE is now {_err(snap)} from GT.{sp}")
     if ph == "resample":
         ess0 = prev.ess if prev is not None else snap.ess
         bins = f" in **{snap.kld_bins}** bins" if snap.kld_bins is not None else ""
@@ -95,9 +99,13 @@ def explain(prev, snap, config, window_length: int | None = None) -> str:
                f"{st.w_fast / st.w_slow:.2f})." if inj and st.w_slow > 0 else
                (f" **{inj}** random particles were injected." if inj else ""))
         kind = "KLD-sampling" if cfg.resample.adaptive else "fixed-size resampling"
+        nd = distinct_particles(st.particles) if st is not None and st.particles is not None else None
+        dist = "" if nd is None else (f" Only **{nd}** distinct particles survive"
+                                      + (" — particle depletion: the cloud is copies of a few." if nd <= max(3, n // 50)
+                                         else "."))
         return (f"**Resample** ({kind}): ESS was **{ess0:.0f}** of {prev.n_particles if prev else n}; "
                 f"resampling keeps **{n}** particles{bins}, drawn in proportion to their weights, so heavy "
-                f"particles are copied and light ones vanish. All weights are equal again.{aug}{sp}")
+                f"particles are copied and light ones vanish.{dist} All weights are equal again.{aug}{sp}")
     if ph == "refine":
         r = snap.refine
         how = "" if r is None else f" ({'accepted' if r.accepted else 'not accepted'}: {r.reason})"
@@ -151,7 +159,7 @@ LESSONS = (
            "that a wrong pose explains best, and with nothing left to explore the filter never leaves it: "
            "round 1 ends about 1.5 m off. Then go back to the first update (Timeline), set σ to 0.3 "
            "(Parameters) and **Re-run from here**, or start an A/B compare on σ: the cloud stays wide, "
-           "and the error falls below 0.1 m."),
+           "and the error falls to 0.1–0.2 m."),
     Lesson("ambiguity", "encoder accuracy falls → ambiguity in the office", "office", "seq2", 8, 8, "teaching",
            {"observation.sigma": 0.8, "init.cell_size": 0.25, "init.samples_per_cell": 6},
            {"accuracy": 0.3, "same_class_share": 1.0, "noise": 0.1}, {}, dict(DEFAULT_ENCODER),

@@ -27,6 +27,7 @@ class TimelineView:
             self.btn_live = g.add_button("Live", icon=viser.Icon.PLAYER_SKIP_FORWARD, color="green",
                                          hint="Follow the newest snapshot")
             self.md = g.add_markdown("live")
+            self.pending_md = g.add_markdown("")
             self.btn_fork = g.add_button("Re-run from here", icon=viser.Icon.GIT_BRANCH, color="orange",
                                          hint="A new branch continues from the shown snapshot's state; change "
                                               "parameters, then step. The old branch is kept.")
@@ -37,10 +38,11 @@ class TimelineView:
             self.btn_compare = g.add_button("Compare with branch", icon=viser.Icon.ARROWS_SPLIT,
                                             hint="Show the branch picked here next to the current one (A/B)")
         self._labels: dict[str, int] = {"A (main)": 0}
+        self.pending: dict = {}  #: parameter changes made while rewound (for the next re-run)
         self.slider.on_update(self._guard(lambda ev: viewer.show_index(int(self.slider.value))))
         self.btn_prev.on_click(lambda ev: self._nudge(-1))
         self.btn_next.on_click(lambda ev: self._nudge(+1))
-        self.btn_live.on_click(lambda ev: viewer.show_index(None))
+        self.btn_live.on_click(lambda ev: self._live())
         self.btn_fork.on_click(lambda ev: self._fork())
         self.branch.on_update(self._guard(lambda ev: self._switch()))
         self.btn_compare.on_click(lambda ev: self._compare())
@@ -52,16 +54,54 @@ class TimelineView:
             fn(ev)
         return cb
 
+    def _live(self) -> None:
+        self.viewer.show_index(None)
+        self.apply_pending_live()
+
     def _nudge(self, d: int) -> None:
         v = self.viewer
         n = v.session.n_snapshots
         cur = v.cursor if v.cursor is not None else n - 1
         v.show_index(max(0, min(n - 1, cur + d)))
 
+    # ---- parameter changes made while rewound ---------------------------------------------
+    def hold(self, preset: str | None = None, overrides: dict | None = None, encoder: dict | None = None) -> None:
+        """Keep a parameter change made while rewound for the next "Re-run from here" (the
+        current branch keeps its parameters, so its stored run stays what it was)."""
+        if preset is not None:
+            self.pending = {"preset": preset, "overrides": {}, "encoder": {}}
+        self.pending.setdefault("overrides", {}).update(overrides or {})
+        self.pending.setdefault("encoder", {}).update(encoder or {})
+        self._show_pending()
+
+    def _show_pending(self) -> None:
+        p = self.pending
+        items = ([f"preset {p['preset']}"] if p.get("preset") else []) + [
+            f"{k} {_fmt(v)}" for k, v in {**p.get("overrides", {}),
+                                          **{f"encoder.{k}": v for k, v in p.get("encoder", {}).items()}}.items()]
+        self.pending_md.content = ("" if not items else
+                                   "<small>**for the re-run:** " + ", ".join(items) + " (press **Re-run from "
+                                   "here**; **Live** applies them to this branch instead)</small>")
+
+    def take_pending(self) -> dict:
+        p, self.pending = self.pending, {}
+        self._show_pending()
+        return p
+
+    def apply_pending_live(self) -> None:
+        """Back to live with held changes: they apply to the current branch, as live edits do."""
+        p = self.take_pending()
+        if p.get("preset") or p.get("overrides") or p.get("encoder"):
+            v = self.viewer
+            v.controls._call(v.session.configure, preset=p.get("preset"), overrides=p.get("overrides") or None,
+                             encoder=p.get("encoder") or None, source="viewer")
+
     def _fork(self) -> None:
         v = self.viewer
         idx = v.cursor if v.cursor is not None else v.session.n_snapshots - 1
-        v.controls._call(v.session.fork, idx, source="viewer")
+        p = self.take_pending()
+        v.controls._call(v.session.fork, idx, preset=p.get("preset"), overrides=p.get("overrides") or None,
+                         encoder=p.get("encoder") or None, source="viewer")
 
     def _selected(self) -> int | None:
         return self._labels.get(self.branch.value)
@@ -106,3 +146,11 @@ class TimelineView:
                 self.branch.value = cur
         finally:
             self._sync.on = False
+
+
+def _fmt(v) -> str:
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    if isinstance(v, (list, tuple)):
+        return ",".join(_fmt(x) for x in v)
+    return str(v)

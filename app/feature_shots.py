@@ -1,0 +1,410 @@
+"""Screenshots of the explorer's features on the shipped sample scenes (headless Chromium),
+for docs/explorer.md:
+
+    python -m app.feature_shots --out docs/img [--only timeline,inspector,...]
+
+Writes explorer_<feature>.png: timeline (rewound), branches_before / branches_after (the
+branch picker with two branches), inspector (GT scored lower than a wrong winner), compare
+(A/B with both error curves), kidnap (teleport + gizmo), teaching (the explanation text),
+lesson_depletion / lesson_ambiguity / lesson_symmetry, recordings (the Save/Export folder),
+landing_recordings (the landing page's recordings list), replay (a recording opened from the
+landing page's upload), export_gif_frame (one frame of the server-side GIF). Each shot is
+driven through the UI (buttons, sliders, dropdowns, the landing page's file upload); Python
+waits on the session's state and places this client's camera (closer to the room or to the
+particles). Prints one line per screenshot.
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import re
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+from .bench import ARGS
+
+SHOTS = ("timeline", "branches", "inspector", "compare", "kidnap", "teaching", "lessons", "recordings",
+         "landing", "export")
+
+
+def small_png(path: Path) -> None:
+    """Re-save a screenshot as a 256-colour PNG (about a quarter of the size; fine for UI shots)."""
+    from PIL import Image
+
+    im = Image.open(path).convert("RGB")
+    im.quantize(colors=256, method=Image.Quantize.FASTOCTREE, dither=Image.Dither.NONE).save(path, optimize=True)
+
+
+def wait(fn, timeout=120.0, what="condition"):
+    t0 = time.time()
+    while time.time() - t0 < timeout:
+        v = fn()
+        if v:
+            return v
+        time.sleep(0.05)
+    raise TimeoutError(f"timed out waiting for {what}")
+
+
+class Driver:
+    """One headless Chromium page on one explorer viewer."""
+
+    def __init__(self, ctx, srv, out: Path):
+        self.ctx, self.srv, self.out = ctx, srv, out
+        self.page = None
+        self.viewer = None
+
+    # ---- opening ----------------------------------------------------------------------
+    def open(self, query: str = "", path: str | None = None):
+        if self.page is not None:
+            self.page.close()
+            wait(lambda: self.viewer is None or self.viewer.closed, 30, "the old viewer to close")
+        page = self.ctx.new_page()
+        page.goto(path or f"{self.srv.url}/viewer/{query}")
+        return self.attach(page)
+
+    def attach(self, page):
+        self.page = page
+        page.wait_for_selector("canvas[data-engine^='three.js']", state="visible", timeout=90_000)
+        page.wait_for_function("() => !document.body.innerText.includes('Connecting...')", timeout=90_000)
+        sid = wait(lambda: re.search(r"session\s+([0-9a-f]{8})", page.inner_text("body")), 90, "the session").group(1)
+        self.viewer = wait(lambda: self.srv.explorer.viewer_for_session(sid), 60, "the viewer")
+        page.wait_for_function("() => window.__viserTestpoints && "
+                               "window.__viserTestpoints.rendererInfo.render.frame >= 3", timeout=90_000)
+        try:
+            note = page.locator(".mantine-Notification-root", has_text="Software WebGL")
+            note.wait_for(timeout=5000)
+            note.get_by_role("button").click()
+        except Exception:  # noqa: BLE001 - no toast on a real GPU
+            pass
+        self.zoom(0.72)
+        return self.viewer
+
+    def zoom(self, factor: float = 0.6, shift=(0.0, 0.0, 0.0)):
+        """Move this client's camera ``factor`` of the way from the map's home view to its target."""
+        import numpy as np
+
+        pos, target = self.viewer.map.home_view()
+        pos, target = np.asarray(pos, float), np.asarray(target, float) + np.asarray(shift, float)
+        cam = self.viewer.client.camera
+        cam.position = target + factor * (pos - target)
+        cam.look_at = target
+        self.page.wait_for_timeout(500)
+
+    def focus(self, xyz, distance: float = 4.0):
+        """Look at ``xyz`` from the home view's direction, ``distance`` m away."""
+        import numpy as np
+
+        pos, target = (np.asarray(x, float) for x in self.viewer.map.home_view())
+        dirn = (pos - target) / np.linalg.norm(pos - target)
+        cam = self.viewer.client.camera
+        cam.position = np.asarray(xyz, float) + distance * dirn
+        cam.look_at = np.asarray(xyz, float)
+        self.page.wait_for_timeout(500)
+
+    @property
+    def session(self):
+        return self.viewer.session
+
+    # ---- UI -----------------------------------------------------------------------------
+    RUN_BUTTONS = ("Step", "Next frame", "Run round", "Run to end")
+
+    def button(self, name: str):
+        if name in self.RUN_BUTTONS:
+            self.folder("Run", True)
+        b = self.page.get_by_role("button", name=name, exact=True).first
+        b.scroll_into_view_if_needed()
+        b.click()
+
+    def folder(self, title: str, open_: bool = True):
+        """Open (or close) a GUI folder by its title."""
+        loc = self.page.get_by_text(title, exact=True).first
+        loc.scroll_into_view_if_needed()
+        # The title is a Paper inside the folder's bordered Paper: open when the folder is taller.
+        is_open = self.page.evaluate("(el) => el.parentElement.getBoundingClientRect().height > "
+                                     "el.getBoundingClientRect().height + 30", loc.element_handle())
+        if is_open != open_:
+            loc.click()
+            self.page.wait_for_timeout(400)
+
+    def row_input(self, label: str):
+        row = self.page.locator("label", has_text=label).first.locator(
+            "xpath=ancestor::div[contains(@class,'Flex-root')][1]")
+        return row.locator("input:not([type='hidden'])").first
+
+    def number(self, label: str, value):
+        box = self.row_input(label)
+        box.scroll_into_view_if_needed()
+        box.fill(str(value))
+        box.press("Enter")
+
+    def choose(self, label: str, option: str):
+        box = self.row_input(label)
+        box.scroll_into_view_if_needed()
+        box.click()
+        self.page.get_by_role("option", name=option, exact=True).first.click()
+
+    def idle(self, timeout=300):
+        """Wait until the session is idle and the viewer has drawn its newest snapshot (or its cursor)."""
+        s, v = self.session, self.viewer
+        wait(lambda: not s.busy and not s._goals and s._queue.empty() and v._shown is not None
+             and (v.cursor is not None or v._shown[1] is s.latest()), timeout, "the session to be idle")
+        self.page.wait_for_timeout(300)
+
+    def run_to(self, pred, unit="Next frame", timeout=300):
+        for _ in range(200):
+            if pred():
+                return
+            self.button(unit)
+            self.idle(timeout)
+        raise TimeoutError("the condition was never reached")
+
+    def top(self, text: str | None = None):
+        """Scroll the control panel so ``text`` (default: the session header) is at its top."""
+        loc = self.page.get_by_text(text, exact=True).first if text else self.page.get_by_text(
+            re.compile(r"^SG2Loc explorer · session")).first
+        loc.evaluate("(e) => e.scrollIntoView({block: 'start'})")
+        self.page.wait_for_timeout(300)
+
+    def height(self, h: int):
+        self.page.set_viewport_size({"width": 1500, "height": h})
+        self.page.wait_for_timeout(800)
+
+    def shot(self, name: str, settle_ms: int = 2500):
+        self.page.mouse.move(5, 5)
+        self.page.wait_for_timeout(settle_ms)
+        path = self.out / f"explorer_{name}.png"
+        self.page.screenshot(path=str(path))
+        small_png(path)
+        sn = self.viewer.displayed() if self.viewer is not None else None
+        what = "" if sn is None else (f"{self.session.spec.scene}/{self.session.spec.sequence} step {sn.step} "
+                                      f"{sn.phase} frame {sn.frame + 1} N={sn.n_particles} "
+                                      f"err={'–' if sn.pos_error is None else f'{sn.pos_error:.2f} m'}")
+        print(f"{path}: {what}", flush=True)
+
+
+def lesson(d: Driver, title: str):
+    d.folder("Teaching", True)
+    d.choose("lesson", title)
+    d.button("Start lesson")
+    from .viewer.teaching import LESSON_BY_TITLE
+
+    ls = LESSON_BY_TITLE[title]
+    wait(lambda: d.session.spec.scene == ls.scene and d.session.spec.start == ls.start
+         and d.session.config.to_dict()["observation"]["sigma"] == ls.spec().overrides.get(
+             "observation.sigma", d.session.config.observation.sigma)
+         and d.session.n_snapshots == 1, 120, "the lesson to open")
+    d.idle()
+    return ls
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--root", help="scene root (default: sample_scenes/)")
+    ap.add_argument("--out", default="docs/img")
+    ap.add_argument("--only", default=",".join(SHOTS), help=f"comma-separated subset of {', '.join(SHOTS)}")
+    a = ap.parse_args(argv)
+    only = set(a.only.split(","))
+
+    import httpx
+    from PIL import Image
+    from playwright.sync_api import sync_playwright
+
+    from .server import BackgroundServer
+
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    with BackgroundServer(root=a.root, max_sessions=8) as srv, httpx.Client(base_url=srv.url, timeout=600) as api:
+        ud = tempfile.mkdtemp(prefix="pw-feature-shots-")
+        with sync_playwright() as p:
+            ctx = p.chromium.launch_persistent_context(ud, executable_path="/usr/bin/chromium", args=ARGS,
+                                                       headless=True, viewport={"width": 1500, "height": 1100})
+            d = Driver(ctx, srv, out)
+
+            if "timeline" in only or "branches" in only:
+                d.open("?scene=studio_rescan&sequence=seq0&length=6")
+                d.button("Run round")
+                d.idle()
+                d.button("Run to end")
+                d.idle()
+                d.folder("Run", False)
+                d.number("snapshot", 4)
+                wait(lambda: d.viewer._shown[0] == 4, 30, "the scrub")
+                d.shot("timeline")
+                if "branches" in only:
+                    d.folder("Plots", False)
+                    d.folder("Parameters", True)
+                    d.number("σ likelihood", 0.03)
+                    wait(lambda: d.viewer.timeline.pending, 30, "the held σ")
+                    d.folder("Parameters", False)
+                    d.page.get_by_text("Timeline", exact=True).first.scroll_into_view_if_needed()
+                    d.shot("branches_before")
+                    d.button("Re-run from here")
+                    wait(lambda: len(d.session.branch_list()) == 2, 30, "the fork")
+                    d.idle()
+                    d.button("Run to end")
+                    d.idle()
+                    d.folder("Plots", True)
+                    d.row_input("branch").scroll_into_view_if_needed()
+                    d.row_input("branch").click()
+                    d.shot("branches_after", 1200)
+                    d.page.keyboard.press("Escape")
+
+            if "inspector" in only:
+                d.open("?scene=symmetric")
+                lesson(d, "symmetric room → two modes until a view breaks the tie")
+                # Frame 3's update: the MLE sits on the twin, and GT scores a little lower than it.
+                d.run_to(lambda: d.session.latest().frame >= 2 and d.session.latest().phase == "update")
+                d.page.get_by_text("Inspector", exact=True).first.click()
+                d.choose("inspect", "GT")
+                d.button("Inspect")
+                wait(lambda: d.viewer.inspector.last is not None and d.viewer.inspector.last["which"] == "GT", 60,
+                     "the inspector")
+                t = d.viewer.inspector.last["table"]
+                print(f"  inspector: GT log-lik {t['selected']['log_likelihood']:.2f} (rank "
+                      f"{t['selected']['likelihood_rank']} of {t['selected']['of']}), MLE "
+                      f"{t['MLE']['log_likelihood']:.2f}, MLE error {t['MLE'].get('pos_error', float('nan')):.2f} m")
+                d.shot("inspector")
+                d.page.get_by_text("Query and patch labels", exact=True).first.click()
+
+            if "compare" in only:
+                d.open("?scene=office")
+                lesson(d, "σ too small → particle depletion")
+                d.button("Compare with the contrast (A/B)")
+                wait(lambda: d.session.compare_id is not None, 60, "run B")
+                d.idle()
+                d.button("Run round")
+                d.idle()
+                d.folder("Timeline", False)
+                d.folder("Teaching", False)
+                d.page.locator(".u-legend").first.scroll_into_view_if_needed()
+                a_mle, gt = d.session.latest().mle_pose[:3, 3], d.session.latest().gt_pose[:3, 3]
+                d.focus((a_mle + gt) / 2, 7.0)
+                d.shot("compare")
+
+            if "kidnap" in only:
+                d.open("?scene=studio_rescan&sequence=seq0&length=10")
+                d.run_to(lambda: d.session.latest().frame >= 3 and d.session.latest().phase == "update")
+                d.folder("Timeline", False)
+                d.folder("Kidnap and relocalize", True)
+                d.choose("teleport to sequence", "seq1")
+                d.number("teleport to frame", 15)
+                d.button("Teleport the query")
+                wait(lambda: d.session.segments[-1][0] == "seq1", 30, "the teleport")
+                d.run_to(lambda: d.session.latest().frame >= 5 and d.session.latest().phase == "update")
+                d.page.get_by_role("checkbox", name="pose estimate gizmo").check()
+                wait(lambda: d.viewer.kidnap.gizmo is not None, 30, "the gizmo")
+                for f in ("Run", "Timeline", "Query"):
+                    d.folder(f, False)
+                d.height(1600)
+                d.top()
+                d.shot("kidnap")
+                d.height(1100)
+
+            if "teaching" in only or "lessons" in only:
+                d.open("?scene=office")
+                lesson(d, "σ too small → particle depletion")
+                d.run_to(lambda: d.session.latest().frame >= 2)
+                d.button("Step")  # a resample: teaching mode counts the survivors
+                d.idle()
+                for f in ("Run", "Timeline", "Plots", "Query", "Teaching"):
+                    d.folder(f, False)
+                d.top()
+                d.shot("teaching")
+                if "lessons" in only:
+                    d.height(1700)
+                    for key, title, frame in (
+                            ("depletion", "σ too small → particle depletion", 4),
+                            ("ambiguity", "encoder accuracy falls → ambiguity in the office", 2),
+                            ("symmetry", "symmetric room → two modes until a view breaks the tie", 2)):
+                        if key != "depletion":
+                            lesson(d, title)
+                        if key == "ambiguity":  # the rank scale shows the clusters (log: all alike)
+                            d.folder("View", True)
+                            d.choose("weight colour scale", "rank")
+                            d.folder("View", False)
+                        d.run_to(lambda: d.session.latest().frame >= frame and d.session.latest().phase == "update")
+                        for f in ("Run", "Timeline", "Query"):
+                            d.folder(f, False)
+                        d.folder("Plots", True)
+                        d.folder("Teaching", True)
+                        if key == "depletion":
+                            d.focus(d.session.latest().gt_pose[:3, 3], 7.0)
+                        else:
+                            d.zoom(0.85)
+                        d.top("Plots")  # the plots, then the lesson's text
+                        d.shot(f"lesson_{key}")
+                    d.height(1100)
+
+            rec_bytes = None
+            if "recordings" in only or "landing" in only or "export" in only:
+                d.open("?scene=studio_rescan&sequence=seq0&length=6")
+                d.button("Run round")
+                d.idle()
+                d.number("snapshot", 4)  # a second branch: re-run from snapshot 4 with σ 0.5
+                wait(lambda: d.viewer._shown[0] == 4, 30, "the scrub")
+                d.folder("Parameters", True)
+                d.number("σ likelihood", 0.5)
+                wait(lambda: d.viewer.timeline.pending, 30, "the held σ")
+                d.folder("Parameters", False)
+                d.button("Re-run from here")
+                wait(lambda: len(d.session.branch_list()) == 2, 30, "the fork")
+                d.idle()
+                d.button("Run round")
+                d.idle()
+                d.folder("Timeline", False)
+                d.folder("Plots", False)
+                d.folder("Recordings and export", True)
+                with d.page.expect_download() as dl:
+                    d.button("Save recording")
+                rec_bytes = Path(dl.value.path()).read_bytes()
+                wait(lambda: "sent" in d.viewer.recordings.md.content, 60, "the recording")
+                d.shot("recordings")
+                if "export" in only:
+                    gif = api.get(f"/api/sessions/{d.session.id}/export.gif")
+                    gif.raise_for_status()
+                    im = Image.open(io.BytesIO(gif.content))
+                    print(f"  export.gif: {im.n_frames} frames for {d.session.n_snapshots} snapshots")
+                    im.seek(min(12, im.n_frames - 1))
+                    im.convert("RGB").save(out / "explorer_export_gif_frame.png")
+                    print(f"{out / 'explorer_export_gif_frame.png'}: frame {im.tell()} of the GIF")
+
+            if "landing" in only and rec_bytes is not None:
+                r = api.post("/api/recordings", content=rec_bytes, params={"name": "studio_rescan-two-branches.sg2rec"})
+                r.raise_for_status()
+                page = ctx.new_page()
+                page.goto(srv.url + "/")
+                page.locator(f"a[data-recording='{r.json()['id']}']").wait_for(timeout=30_000)
+                page.wait_for_function("() => [...document.querySelectorAll('.card img')].every(i => i.naturalWidth > 0)",
+                                       timeout=30_000)
+                page.locator("#recordings").scroll_into_view_if_needed()
+                page.wait_for_timeout(500)
+                page.screenshot(path=str(out / "explorer_landing_recordings.png"))
+                small_png(out / "explorer_landing_recordings.png")
+                print(f"{out / 'explorer_landing_recordings.png'}: landing page, recordings section")
+                # Upload a file through the landing page: it opens the viewer on the recording.
+                f = Path(ud) / "uploaded-from-the-landing-page.sg2rec"
+                f.write_bytes(rec_bytes)
+                page.set_input_files("#recording-file", str(f))
+                page.click("#recording-open")
+                page.wait_for_url(re.compile(r"/viewer/"), timeout=60_000)
+                if d.page is not None:
+                    d.page.close()
+                d.attach(page)
+                assert d.session.replayed is not None and len(d.session.branch_list()) == 2
+                d.folder("Run", False)
+                d.folder("Plots", False)
+                d.number("snapshot", 9)
+                wait(lambda: d.viewer._shown[0] == 9, 30, "the scrub")
+                d.row_input("branch").click()
+                d.shot("replay", 1200)
+                d.page.keyboard.press("Escape")
+            ctx.close()
+        shutil.rmtree(ud, ignore_errors=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
