@@ -64,7 +64,7 @@ def _probe_run(http: httpx.Client) -> list:
     return st["mle_pose"]
 
 
-def test_load_viewers_and_rest(tiny_root, tmp_path):  # noqa: F811
+def test_load_viewers_and_rest(tiny_root, tmp_path, caplog):  # noqa: F811
     # Headroom over the 8 viewer + 3 REST + 1 probe sessions, so that the cap can never be what
     # turns a viewer away here (one full-suite run under heavy load saw 7 of 8 viewers connect);
     # the cap itself is tested in test_faults.py.
@@ -142,7 +142,10 @@ def test_load_viewers_and_rest(tiny_root, tmp_path):  # noqa: F811
                 await asyncio.gather(*(c.__aenter__() for c in clients))
                 by_seed = await wait_for(lambda: (lambda m: m if len(m) == VIEWERS else None)(
                     {v.session.seed: v for v in list(ex.viewers.values())}), 120)
-                assert by_seed, f"only {len(ex.viewers)} of {VIEWERS} viewers connected"
+                assert by_seed, (f"only {len(ex.viewers)} of {VIEWERS} viewers connected; sessions: "
+                                 f"{[(x.kind, x.seed) for x in ex.sessions.list()]}, viser clients: "
+                                 f"{len(ex.viser.get_clients())}; server errors: "
+                                 f"{[r.getMessage() + ' ' + repr(r.exc_info[1]) for r in caplog.records if r.levelname == 'ERROR' and r.exc_info]}")
                 views = [by_seed[500 + i] for i in range(VIEWERS)]
                 sessions = [v.session for v in views]
                 t_end = time.monotonic() + seconds
