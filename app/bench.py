@@ -27,14 +27,15 @@ ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-f
         "--enable-unsafe-swiftshader"]
 
 
-def _wait(fn, timeout=60.0):
+def _wait(fn, timeout=60.0, what="condition"):
+    """Poll ``fn()`` until it is truthy; its value, or TimeoutError naming ``what``."""
     t0 = time.time()
     while time.time() - t0 < timeout:
         v = fn()
         if v:
             return v
         time.sleep(0.05)
-    raise TimeoutError("bench: timed out")
+    raise TimeoutError(f"timed out waiting for {what}")
 
 
 def run(root: str | None, scene: str | None, presets: list[str], counts: list[int], steps: int,

@@ -21,10 +21,9 @@ import io
 import re
 import shutil
 import tempfile
-import time
 from pathlib import Path
 
-from .bench import ARGS
+from .bench import ARGS, _wait
 
 SHOTS = ("timeline", "branches", "inspector", "compare", "kidnap", "teaching", "lessons", "recordings",
          "landing", "export")
@@ -39,13 +38,7 @@ def small_png(path: Path) -> None:
 
 
 def wait(fn, timeout=120.0, what="condition"):
-    t0 = time.time()
-    while time.time() - t0 < timeout:
-        v = fn()
-        if v:
-            return v
-        time.sleep(0.05)
-    raise TimeoutError(f"timed out waiting for {what}")
+    return _wait(fn, timeout, what)
 
 
 class Driver:

@@ -14,7 +14,7 @@ import time
 
 import viser
 
-from ..session import Session
+from ..session import Session, _short
 from .cameras import CamerasView
 from .compare import CompareView
 from .controls import Controls
@@ -100,12 +100,6 @@ def _dropped(e: dict) -> str:
     return f"; **dropped branches {', '.join(d)}**" if d else ""
 
 
-def _short(v) -> str:
-    if isinstance(v, float):
-        return f"{v:.4g}"
-    if isinstance(v, list):
-        return ",".join(_short(x) for x in v)
-    return str(v)
 
 
 class Viewer:
