@@ -27,6 +27,23 @@ ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-f
         "--enable-unsafe-swiftshader"]
 
 
+def wait_viewer_ready(page) -> str:
+    """Wait until a viewer page has connected, drawn a few frames and shown its session;
+    dismiss headless Chromium's "Software WebGL" toast. Returns the session id."""
+    page.wait_for_selector("canvas[data-engine^='three.js']", state="visible", timeout=90_000)
+    page.wait_for_function("() => !document.body.innerText.includes('Connecting...')", timeout=90_000)
+    sid = _wait(lambda: re.search(r"session\s+([0-9a-f]{8})", page.inner_text("body")), 90, "the session").group(1)
+    page.wait_for_function("() => window.__viserTestpoints && "
+                           "window.__viserTestpoints.rendererInfo.render.frame >= 3", timeout=90_000)
+    try:
+        note = page.locator(".mantine-Notification-root", has_text="Software WebGL")
+        note.wait_for(timeout=5000)
+        note.get_by_role("button").click()
+    except Exception:  # noqa: BLE001 - no toast on a real GPU
+        pass
+    return sid
+
+
 def _wait(fn, timeout=60.0, what="condition"):
     """Poll ``fn()`` until it is truthy; its value, or TimeoutError naming ``what``."""
     t0 = time.time()

@@ -23,7 +23,7 @@ import shutil
 import tempfile
 from pathlib import Path
 
-from .bench import ARGS, _wait
+from .bench import ARGS, _wait, wait_viewer_ready
 
 SHOTS = ("timeline", "branches", "inspector", "compare", "kidnap", "teaching", "lessons", "recordings",
          "landing", "export")
@@ -60,18 +60,8 @@ class Driver:
 
     def attach(self, page):
         self.page = page
-        page.wait_for_selector("canvas[data-engine^='three.js']", state="visible", timeout=90_000)
-        page.wait_for_function("() => !document.body.innerText.includes('Connecting...')", timeout=90_000)
-        sid = wait(lambda: re.search(r"session\s+([0-9a-f]{8})", page.inner_text("body")), 90, "the session").group(1)
+        sid = wait_viewer_ready(page)
         self.viewer = wait(lambda: self.srv.explorer.viewer_for_session(sid), 60, "the viewer")
-        page.wait_for_function("() => window.__viserTestpoints && "
-                               "window.__viserTestpoints.rendererInfo.render.frame >= 3", timeout=90_000)
-        try:
-            note = page.locator(".mantine-Notification-root", has_text="Software WebGL")
-            note.wait_for(timeout=5000)
-            note.get_by_role("button").click()
-        except Exception:  # noqa: BLE001 - no toast on a real GPU
-            pass
         self.zoom(0.72)
         return self.viewer
 

@@ -10,12 +10,11 @@ filter settles in the mirror-image pose. Prints one line per screenshot with the
 from __future__ import annotations
 
 import argparse
-import re
 import shutil
 import tempfile
 from pathlib import Path
 
-from .bench import ARGS, _wait
+from .bench import ARGS, _wait, wait_viewer_ready
 
 
 def main(argv=None) -> int:
@@ -42,18 +41,7 @@ def main(argv=None) -> int:
             def open_viewer(query: str):
                 page = ctx.new_page()
                 page.goto(f"{srv.url}/viewer/{query}")
-                page.wait_for_selector("canvas[data-engine^='three.js']", state="visible", timeout=90_000)
-                page.wait_for_function("() => !document.body.innerText.includes('Connecting...')", timeout=90_000)
-                sid = _wait(lambda: re.search(r"session\s+([0-9a-f]{8})", page.inner_text("body"))).group(1)
-                page.wait_for_function("() => window.__viserTestpoints && "
-                                       "window.__viserTestpoints.rendererInfo.render.frame >= 3", timeout=90_000)
-                try:
-                    note = page.locator(".mantine-Notification-root", has_text="Software WebGL")
-                    note.wait_for(timeout=5000)
-                    note.get_by_role("button").click()
-                except Exception:
-                    pass
-                return page, sid
+                return page, wait_viewer_ready(page)
 
             def shot(page, sid, name):
                 page.wait_for_timeout(2500)

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import threading
 from dataclasses import dataclass, field, fields, is_dataclass, replace
 from typing import Any, get_type_hints
 
@@ -422,8 +423,24 @@ def parse_set_args(items: list[str] | None) -> dict[str, str]:
     return out
 
 
+_FIELD_DOCS: dict[str, str] | None = None
+_FIELD_DOCS_LOCK = threading.Lock()
+
+
 def field_docs() -> dict[str, str]:
-    """Dotted field name -> its documentation (from the attribute docstrings in this file)."""
+    """Dotted field name -> its documentation (from the attribute docstrings in this file).
+
+    Parsed once under a lock: CPython 3.11's ``ast.parse`` is not safe to run in several
+    threads at once ("AST constructor recursion depth mismatch"), and every explorer viewer
+    asks for the docs while others are being built."""
+    global _FIELD_DOCS
+    with _FIELD_DOCS_LOCK:
+        if _FIELD_DOCS is None:
+            _FIELD_DOCS = _parse_field_docs()
+        return dict(_FIELD_DOCS)
+
+
+def _parse_field_docs() -> dict[str, str]:
     import ast
     import inspect
     import sys
