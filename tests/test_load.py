@@ -65,9 +65,11 @@ def _probe_run(http: httpx.Client) -> list:
 
 
 def test_load_viewers_and_rest(tiny_root, tmp_path, caplog):  # noqa: F811
-    # Headroom over the 8 viewer + 3 REST + 1 probe sessions, so that the cap can never be what
-    # turns a viewer away here (one full-suite run under heavy load saw 7 of 8 viewers connect);
-    # the cap itself is tested in test_faults.py.
+    # Headroom over the 8 viewer + 3 REST + 1 probe sessions, so that the cap is never what turns
+    # a viewer away here (the cap itself is tested in test_faults.py). This test found that
+    # viewers built at the same time could fail in ast.parse (CPython 3.11 is not thread-safe
+    # there: config.field_docs now parses once, under a lock); its failure message carries the
+    # server's logged exceptions for that reason.
     with BackgroundServer(root=tiny_root, max_sessions=VIEWERS + 2 * REST_CLIENTS + 4, max_workers=2,
                           idle_timeout_s=120) as srv:
         ex = srv.explorer
