@@ -33,7 +33,7 @@ from sg2loc.datasets.native import SampleRoot
 from sg2loc.encoders import SimulatedEncoder, SimulatedEncoderConfig
 from sg2loc.evaluate import Pairing, make_window, pairings
 from sg2loc.filter import init_box, init_uniform
-from sg2loc.localizer import Localizer, QueryWindow, Snapshot
+from sg2loc.localizer import Localizer, QueryWindow, Snapshot, check_strides
 from sg2loc.scene import SceneFormatError
 
 log = logging.getLogger("sg2loc.app")
@@ -201,6 +201,10 @@ class Session:
         self.graph = graph
         self.config = cfg
         self.encoder_config = enc_cfg
+        try:
+            check_strides(cfg, window.intrinsics)
+        except ValueError as e:
+            raise SessionError(str(e), 400) from None
         self.encoder = SimulatedEncoder(graph, tuple(cfg.patch_grid), enc_cfg)
         self.loc = Localizer(graph, window, self.encoder, cfg)
 
@@ -461,6 +465,10 @@ class Session:
         if "seed" in (overrides or {}):
             raise SessionError("change the seed with reset (the seed defines the run)")
         cfg = self._make_config(base_preset, ov, self.seed)
+        try:  # refused here, before the worker changes anything
+            check_strides(cfg, self.window.intrinsics)
+        except ValueError as e:
+            raise SessionError(str(e), 400) from None
         enc = {k: getattr(self.encoder_config, k) for k in ENCODER_FIELDS}
         enc.update(encoder or {})
         enc_cfg = self._make_encoder_config(enc, cfg.seed)

@@ -142,6 +142,20 @@ class Snapshot:
         return self.phase == "done"
 
 
+def check_strides(config: LocalizerConfig, intrinsics: Intrinsics) -> None:
+    """One-line ValueError when a round's stride (or the cascade's) leaves no ray on the image,
+    so a bad config is refused when it is given, not at the first update of that round."""
+    if config.patch_centre_rays:
+        return
+    strides = list(config.rounds.strides)
+    if config.rounds.cascade_stride is not None:
+        strides.append(config.rounds.cascade_stride)
+    for s in strides:
+        if intrinsics.width // int(s) < 1 or intrinsics.height // int(s) < 1:
+            raise ValueError(f"rounds.strides: stride {s} is larger than the "
+                             f"{intrinsics.width}x{intrinsics.height} image")
+
+
 class Localizer:
     """SG2Loc over one query window against one map."""
 
@@ -152,6 +166,7 @@ class Localizer:
         self.scene = scene
         self.window = window
         self.config = config or LocalizerConfig()
+        check_strides(self.config, window.intrinsics)
         self.encoder = encoder
         self._emb: dict[int, PatchEmbeddings] = {}
         self._obs: dict[tuple[int, int], FrameObservation] = {}

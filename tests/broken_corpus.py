@@ -267,7 +267,7 @@ CASES: list[Case] = [
          argv=["--set", "rounds.strides=0"], api={"overrides": {"rounds.strides": [0]}}, api_status=400),
     Case("stride_larger_than_image", "rounds.strides = 1000 on a 320x180 image",
          "stride 1000 is larger than the 320x180 image", scene="tiny",
-         argv=["--set", "rounds.strides=1000"], api=None),
+         argv=["--set", "rounds.strides=1000"], api={"overrides": {"rounds.strides": [1000]}}, api_status=400),
     Case("unknown_preset", "--preset fastest", "unknown preset 'fastest'", scene="tiny",
          argv=["--preset", "fastest"], api={"preset": "fastest"}, api_status=400),
     Case("unknown_setting", "--set observation.sigmaa=1", "unknown setting 'observation.sigmaa'", scene="tiny",

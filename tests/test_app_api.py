@@ -89,6 +89,17 @@ def test_config_endpoint_logs_changes(http, sid):
     assert http.get(f"/api/sessions/{sid}/config").json()["preset"] == "ci"
 
 
+def test_config_with_a_stride_larger_than_the_image_is_refused_unchanged(http, sid):
+    """Refused when given (400, one line), not at the next update; the session keeps its
+    parameters and steps on."""
+    before = http.get(f"/api/sessions/{sid}/config").json()["config"]
+    r = http.post(f"/api/sessions/{sid}/config", json={"overrides": {"rounds.strides": [20, 1000]}})
+    assert r.status_code == 400 and "stride 1000 is larger than the" in r.json()["detail"]
+    assert "\n" not in r.json()["detail"]
+    assert http.get(f"/api/sessions/{sid}/config").json()["config"] == before
+    assert http.post(f"/api/sessions/{sid}/step").json()["phase"] in ("init", "update")
+
+
 def test_create_with_everything(http):
     r = http.post("/api/sessions", json={"scene": "tiny", "sequence": "walk", "start": 2, "length": 3,
                                          "preset": "teaching", "overrides": {"rounds.strides": "20"},
