@@ -60,6 +60,12 @@ def pairings(root: SampleRoot, scenes: list[str] | None = None) -> list[Pairing]
     return out
 
 
+def window_starts(n_frames: int, length: int, limit: int | None = None) -> list[int]:
+    """Start frames of the non-overlapping windows of ``length`` in a sequence of ``n_frames``
+    (the paper's evaluation windows), the first ``limit`` of them if given."""
+    return list(range(0, n_frames - length + 1, length))[:limit]
+
+
 def make_window(root: SampleRoot, pairing: Pairing, seq: str, start: int, length: int) -> QueryWindow:
     s = root.sequence(pairing.query_scene, seq)
     if start < 0 or length < 1 or start + length > len(s):
@@ -160,7 +166,7 @@ def run_benchmark(root: SampleRoot, cfg: LocalizerConfig, lengths: list[int], ou
             for pr in pairings(root, scenes):
                 for seq in root.scenes[pr.query_scene].sequences:
                     n = len(root.sequence(pr.query_scene, seq))
-                    starts = list(range(0, n - L + 1, L))[:windows_per_sequence]
+                    starts = window_starts(n, L, windows_per_sequence)
                     tasks += [WindowTask(pr, seq, start, L) for start in starts]
             tasks = tasks[:max_sequences]
             if vname != "full" and ablation_windows is not None:

@@ -25,7 +25,7 @@ import numpy as np
 from .config import LocalizerConfig
 from .datasets.native import SampleRoot
 from .encoders import PatchEmbeddings, SimulatedEncoder, SimulatedEncoderConfig
-from .evaluate import Pairing, make_window, pairings
+from .evaluate import Pairing, make_window, pairings, window_starts
 from .geometry import pose_errors
 from .localizer import Localizer, QueryWindow
 from .metrics import summarize
@@ -149,7 +149,7 @@ def evaluate_merged(root: SampleRoot, cfg: LocalizerConfig, query_scenes: list[s
         r = env.room_index(pr.map_scene)
         for seq in root.scenes[pr.query_scene].sequences:
             n = len(root.sequence(pr.query_scene, seq))
-            for start in list(range(0, n - length + 1, length))[:windows_per_sequence]:
+            for start in window_starts(n, length, windows_per_sequence):
                 if max_windows is not None and len(rows) >= max_windows:
                     break
                 win = env.window(root, pr, seq, start, length)

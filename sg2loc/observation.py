@@ -150,7 +150,7 @@ def prepare_frame(emb: PatchEmbeddings, object_embeddings: np.ndarray, bundle: R
         qd = sample_depth(depth, depth_intr, bundle)
     # The query's SSIM moments are the same for every particle: once per frame.
     my = syy = None
-    w, h = cfg.ssim_window, cfg.ssim_window // 2
+    w = cfg.ssim_window
     if bundle.rows >= w and bundle.cols >= w:
         my = _box(q[None], w)[0]
         syy = (_box((q * q)[None], w)[0] - my * my) * (w * w / (w * w - 1.0))
@@ -337,7 +337,7 @@ def score_poses(caster: RayCaster, world_from_cam: np.ndarray, obs: FrameObserva
     """Ray-cast every pose (N, 4, 4) and score it. -> (Scores, patch labels (N, P) or None).
 
     Poses are cast and scored in chunks (``chunk`` particles, default
-    ``caster.update_chunk(rays)``: about 55k rays, so the working set stays in cache at any
+    ``caster.update_chunk(rays)``: about 33k rays, so the working set stays in cache at any
     stride) on the caster's threads. On a flat-coloured map (``caster.flat_colors``) the
     render is a lookup of the hit object's colour (or luminance) table.
 
@@ -422,24 +422,22 @@ def score_poses_cascade(caster: RayCaster, world_from_cam: np.ndarray, obs: Fram
     """
     T = np.asarray(world_from_cam, np.float32)
     N = len(T)
+    k = int(min(N, max(CASCADE_MIN_KEEP, int(np.ceil(keep * N)))))
+    if k >= N:  # every particle would be re-scored: the coarse pass buys nothing
+        return score_poses(caster, T, obs, cfg, n_objects, timings=timings)[0]
     tc: dict = {}
     sc, _ = score_poses(caster, T, coarse, cfg, n_objects, timings=tc)
-    k = int(min(N, max(CASCADE_MIN_KEEP, int(np.ceil(keep * N)))))
     tf: dict = {}
-    if k < N:
-        prio = sc.log_likelihood + (0.0 if log_w is None else np.asarray(log_w, float))
-        sel = np.sort(np.argpartition(-prio, k - 1)[:k])
-        fine, _ = score_poses(caster, T[sel], obs, cfg, n_objects, timings=tf)
-        terms = []
-        for a, b in ((sc.semantic, fine.semantic), (sc.depth, fine.depth), (sc.rgb, fine.rgb)):
-            if a is not None:
-                a = a.copy()
-                a[sel] = b
-            terms.append(a)
-        sem, dep, col = terms
-    else:
-        fine, _ = score_poses(caster, T, obs, cfg, n_objects, timings=tf)
-        sem, dep, col = fine.semantic, fine.depth, fine.rgb
+    prio = sc.log_likelihood + (0.0 if log_w is None else np.asarray(log_w, float))
+    sel = np.sort(np.argpartition(-prio, k - 1)[:k])
+    fine, _ = score_poses(caster, T[sel], obs, cfg, n_objects, timings=tf)
+    terms = []
+    for a, b in ((sc.semantic, fine.semantic), (sc.depth, fine.depth), (sc.rgb, fine.rgb)):
+        if a is not None:
+            a = a.copy()
+            a[sel] = b
+        terms.append(a)
+    sem, dep, col = terms
     if timings is not None:
         for d in (tc, tf):
             for name, v in d.items():

@@ -34,6 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from .datasets.native import SampleRoot
+from .evaluate import window_starts
 from .encoders import PatchEmbeddings, SimulatedEncoder, SimulatedEncoderConfig
 from .scene import SceneFormatError, SceneGraph
 
@@ -243,7 +244,7 @@ def evaluate_retrieval(db: RetrievalDatabase, queries: list[QuerySequence], leng
             ranks, secs = [], 0.0
             for q in queries:
                 n = len(q.root.sequence(q.scene, q.sequence))
-                for start in range(0, n - L + 1, L):
+                for start in window_starts(n, L):
                     qkey = f"{q.scene}/{q.sequence}/{start}/{L}"
                     cand = candidate_indices(len(db), index[q.target], K, qkey, seed)
                     sub = db.subset(cand)
