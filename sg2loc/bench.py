@@ -197,16 +197,22 @@ def localize_seconds(root: SampleRoot, scene: str, length: int, cfg: LocalizerCo
     enc = SimulatedEncoder(sg, tuple(cfg.patch_grid), SimulatedEncoderConfig(seed=cfg.seed))
     loc = Localizer(sg, win, enc, cfg)
     per_round: dict[int, float] = {}
+    refine_s = 0.0
     t0 = time.perf_counter()
     snap = None
     for snap in loc.run():
-        per_round[snap.round] = per_round.get(snap.round, 0.0) + snap.timings.get("total", 0.0)
+        if snap.phase in ("refine", "done"):  # PnP is not part of the last round's filter time
+            refine_s += snap.timings.get("total", 0.0)
+        else:
+            per_round[snap.round] = per_round.get(snap.round, 0.0) + snap.timings.get("total", 0.0)
     total = time.perf_counter() - t0
     return {"scene": scene, "map": pr.map_scene, "length": length, "seconds": total,
             "s_per_frame": total / length, "position_error_m": snap.pos_error,
             "rotation_error_deg": snap.rot_error,
             "round_seconds": {str(cfg.rounds.strides[r] if r < len(cfg.rounds.strides) else r): v
-                              for r, v in sorted(per_round.items())}}
+                              for r, v in sorted(per_round.items())},
+            "refine_seconds": refine_s if cfg.refine.enabled else None,
+            "refine_accepted": bool(snap.refine.accepted) if snap.refine is not None else None}
 
 
 def mapping_seconds(root: SampleRoot, scene: str, repeats: int) -> dict:
@@ -434,7 +440,9 @@ def format_table(res: dict) -> str:
               f"localize L={res['localize']['length']} incl. PnP ({res['localize']['scene']} vs "
               f"{res['localize']['map']}): {res['localize_L10_s']:.2f} s "
               f"({res['localize']['s_per_frame']:.2f} s/frame; per round: "
-              + ", ".join(f"s{k} {v:.1f} s" for k, v in res["localize"]["round_seconds"].items()) + ")",
+              + ", ".join(f"stride {k} {v:.1f} s" for k, v in res["localize"]["round_seconds"].items())
+              + (f", PnP {res['localize']['refine_seconds']:.1f} s" if res["localize"].get("refine_seconds") is not None else "")
+              + ")",
               "", f"{'scene':<16}{'mapping_s':>10}{'embree_s':>10}{'storage':>12}"]
     for k in res["mapping_s"]:
         lines.append(f"{k:<16}{res['mapping_s'][k]:>10.3f}{res['embree_build_s'][k]:>10.3f}"

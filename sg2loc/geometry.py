@@ -263,6 +263,18 @@ class RayBundle:
         return o
 
     @functools.cached_property
+    def slot_order(self) -> np.ndarray | None:
+        """(R,) int64 ray indices slot-major when all patches have the same count r: the
+        first ray of every patch, then the second, ... (``x[:, slot_order].reshape(N, r, P)``
+        has the patches on the contiguous last axis); None when the counts differ."""
+        r = self.rays_per_patch
+        if r == 0:
+            return None
+        o = np.ascontiguousarray(self.patch_order.reshape(self.n_patches, r).T.ravel())
+        o.setflags(write=False)
+        return o
+
+    @functools.cached_property
     def rays_per_patch(self) -> int:
         """Rays in every patch when all patches have the same count, else 0."""
         c = self.patch_counts

@@ -239,11 +239,9 @@ def ssim_score(render: np.ndarray, hit: np.ndarray, obs: FrameObservation, windo
     full = _full_windows(hit, window)
     mxmx = mx * mx
     mxmy = mx * my
-    sxx = np.ascontiguousarray(_box(x * x, window))
-    sxx -= mxmx
+    sxx = np.subtract(_box(x * x, window), mxmx)  # reads the crop, writes a dense array
     sxx *= corr
-    sxy = np.ascontiguousarray(_box(x * y[None], window))
-    sxy -= mxmy
+    sxy = np.subtract(_box(x * y[None], window), mxmy)
     sxy *= corr
     # num = (2 mx my + C1)(2 sxy + C2) into mxmy; den = (mx² + my² + C1)(sxx + syy + C2) into mxmx
     mxmy *= 2
@@ -366,17 +364,24 @@ def score_poses(caster: RayCaster, world_from_cam: np.ndarray, obs: FrameObserva
     if chunk is None:
         chunk = caster.update_chunk(b.n_rays)
 
-    def work(a: int, e: int) -> None:
+    def add(name: str, t0: float) -> float:
+        now = time.perf_counter()
+        with lock:
+            stage[name] += now - t0
+        return now
+
+    def cast(a: int, e: int):
+        t0 = time.perf_counter()
+        hits = caster.cast_chunk(T[a:e], b, rgb=cast_rgb)
+        add("raycast", t0)
+        return hits
+
+    def score(a: int, e: int, hits) -> None:
         t = [time.perf_counter()]
 
         def lap(name):
-            now = time.perf_counter()
-            with lock:
-                stage[name] += now - t[0]
-            t[0] = now
+            t[0] = add(name, t[0])
 
-        hits = caster.cast_chunk(T[a:e], b, rgb=cast_rgb)
-        lap("raycast")
         lab = patch_labels(hits.mesh_index, b, n_objects, cfg.patch_min_fraction)
         sem[a:e] = semantic_score(lab, obs, cfg.semantic_top1)
         if labels_out is not None:
@@ -397,7 +402,7 @@ def score_poses(caster: RayCaster, world_from_cam: np.ndarray, obs: FrameObserva
             col[a:e] = cfg.rgb_scale * ssim(img, hit, obs, cfg.ssim_window)
             lap("ssim")
 
-    caster.map_chunks(work, N, chunk)
+    caster.cast_and_score(cast, score, N, chunk)
     if timings is not None:
         timings.update(stage)
         timings["score_wall"] = time.perf_counter() - t_wall

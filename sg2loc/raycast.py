@@ -9,6 +9,7 @@ while chunks keep the working set in cache and memory bounded.
 from __future__ import annotations
 
 import os
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -119,7 +120,31 @@ class RayCaster:
                 nrm[a:b] = h.normal
 
         # Big bundles (stride-1 renders) get smaller particle chunks to bound memory.
-        self.map_chunks(work, N, max(1, min(self.chunk, (1 << 18) // max(R, 1))))
+        pchunk = max(1, min(self.chunk, (1 << 18) // max(R, 1)))
+        if self._pool is not None and -(-N // pchunk) < self.threads and R >= 2 * self.chunk_rays_target:
+            # Fewer chunks than threads (one full-resolution render): split each pose's rays
+            # instead, so a PnP or viewer render uses every thread.
+            span = -(-R // (2 * self.threads))
+            mesh2, rng2 = mesh.reshape(-1), rng.reshape(-1)
+            col2 = None if col is None else col.reshape(-1, 3)
+            nrm2 = None if nrm is None else nrm.reshape(-1, 3)
+
+            def work_rays(a: int, b: int) -> None:
+                for i in range(a // R, (b - 1) // R + 1):  # the poses that [a, b) touches
+                    lo, hi = max(a, i * R) - i * R, min(b, (i + 1) * R) - i * R
+                    dirs = bundle.dirs_cam[lo:hi] @ T[i, :3, :3].T
+                    orig = np.ascontiguousarray(np.broadcast_to(T[i, :3, 3], dirs.shape), np.float32)
+                    h = self._trace(orig, np.ascontiguousarray(dirs, np.float32), 1, rgb, normals)
+                    o = i * R + lo
+                    mesh2[o:o + hi - lo], rng2[o:o + hi - lo] = h.mesh_index[0], h.range[0]
+                    if col2 is not None:
+                        col2[o:o + hi - lo] = h.rgb[0]
+                    if nrm2 is not None:
+                        nrm2[o:o + hi - lo] = h.normal[0]
+
+            self.map_chunks(work_rays, N * R, span)
+        else:
+            self.map_chunks(work, N, pchunk)
         return Hits(mesh_index=mesh, range=rng, rgb=col, normal=nrm)
 
     def cast_chunk(self, world_from_cam: np.ndarray, bundle: RayBundle, *, rgb: bool = True,
@@ -144,6 +169,77 @@ class RayCaster:
             for a, b in spans:
                 fn(a, b)
 
+    def cast_and_score(self, cast, score, n: int, chunk: int, max_pending: int = 4) -> None:
+        """Run ``cast(start, stop) -> hits`` over [0, n) in chunks and ``score(start, stop, hits)``
+        on every result, on the caster's threads, with at most one thread scoring at a time.
+
+        Why: numpy work on two threads at once serialises on the GIL, with a costly hand-off
+        at every operation (two threads scoring 33k-ray chunks together took 2-4x as long as
+        one thread scoring both). Embree releases the GIL, so a thread that finds the scorer
+        busy casts the next chunk instead (at most ``max_pending`` cast chunks wait); one
+        that finds it free scores what is waiting. Each chunk is scored once, whatever the
+        order, so results do not depend on the schedule.
+        """
+        spans = [(i, min(i + chunk, n)) for i in range(0, n, chunk)]
+        if self._pool is None or len(spans) < 2:
+            for a, b in spans:
+                score(a, b, cast(a, b))
+            return
+        state = threading.Lock()  # guards `todo`, `pending` and `failed`
+        scorer = threading.Lock()
+        todo = list(reversed(spans))
+        pending: list = []
+        failed: list = []
+
+        def drain() -> None:  # holding `scorer`: score until nothing waits
+            while True:
+                with state:
+                    if not pending or failed:
+                        return
+                    a, b, h = pending.pop()
+                score(a, b, h)
+
+        def worker() -> None:
+            try:
+                while True:
+                    with state:
+                        if failed:
+                            return
+                        span = todo.pop() if todo and len(pending) < max_pending else None
+                        waiting = bool(pending)
+                    if span is None:
+                        if not waiting:
+                            with state:
+                                if not todo and not pending:
+                                    return
+                            scorer.acquire()  # the other thread is scoring the last chunks
+                            scorer.release()
+                            continue
+                        with scorer:
+                            drain()
+                        continue
+                    if waiting and scorer.acquire(blocking=False):
+                        try:
+                            drain()
+                        finally:
+                            scorer.release()
+                    h = cast(*span)
+                    with state:
+                        pending.append((*span, h))
+                    if scorer.acquire(blocking=False):
+                        try:
+                            drain()
+                        finally:
+                            scorer.release()
+            except BaseException as exc:
+                with state:
+                    failed.append(exc)
+                raise
+
+        futures = [self._pool.submit(worker) for _ in range(self.threads)]
+        for f in futures:
+            f.result()  # re-raises a worker's exception here
+
     @property
     def embree_scene(self):
         """The embreex scene (for benchmarks that time Embree alone)."""
@@ -167,8 +263,11 @@ class RayCaster:
         return orig, dirs
 
     def _cast_chunk(self, T, bundle, rgb: bool, normals: bool) -> Hits:
-        n = len(T)
         orig, dirs = self.chunk_rays(T, bundle)
+        return self._trace(orig, dirs, len(T), rgb, normals)
+
+    def _trace(self, orig: np.ndarray, dirs: np.ndarray, n: int, rgb: bool, normals: bool) -> Hits:
+        """Cast rays (n R, 3) of n poses; -> Hits over (n, R)."""
         # tfar starts at inf, so a miss keeps range = inf; embreex reports geomID -1 on a miss.
         res = self._scene.run(orig, dirs, dists=np.inf, output=1)
         geom = res["geomID"].reshape(n, -1)
@@ -206,6 +305,9 @@ class RayCaster:
 #: N x P x (labels + 1) bins costs more than the votes themselves.
 PAIRWISE_MAX_RAYS = 9
 
+#: The histogram vote uses int32 (pose, patch, label) keys below this many bins, else int64.
+KEY32_LIMIT = 2 ** 31
+
 
 def patch_labels(mesh_index: np.ndarray, bundle: RayBundle, n_labels: int,
                  min_fraction: float = 0.5) -> np.ndarray:
@@ -221,13 +323,15 @@ def patch_labels(mesh_index: np.ndarray, bundle: RayBundle, n_labels: int,
     P = bundle.n_patches
     r = bundle.rays_per_patch
     if 0 < r <= PAIRWISE_MAX_RAYS:
-        lab = np.take(mesh_index, bundle.patch_order, axis=1).reshape(N, P, r)
+        # Slot-major (N, r, P): every comparison below runs over the contiguous patch axis
+        # (a trailing axis of r = 4 made numpy's inner loops 3x slower).
+        lab = np.take(mesh_index, bundle.slot_order, axis=1).reshape(N, r, P)
         if r == 1:
-            return lab[:, :, 0].astype(np.int32)  # one ray: its label (MISS stays MISS)
+            return lab[:, 0].astype(np.int32)  # one ray: its label (MISS stays MISS)
         # Votes for each ray's label within its patch (misses get none).
-        cnt = (lab == lab[:, :, :1]).astype(np.int32)
+        cnt = (lab == lab[:, :1]).astype(np.int32)
         for j in range(1, r):
-            cnt += lab == lab[:, :, j:j + 1]
+            cnt += lab == lab[:, j:j + 1]
         cnt *= lab >= 0
         # The most votes, then the smallest label: as the histogram's argmax.
         # key = votes (L + 2) + (L - label), L - label in [1, L + 1]: its maximum encodes both.
@@ -235,18 +339,21 @@ def patch_labels(mesh_index: np.ndarray, bundle: RayBundle, n_labels: int,
         cnt *= base
         cnt += np.int32(n_labels)
         cnt -= lab
-        kmax = cnt.max(axis=2)
+        kmax = cnt.max(axis=1)
         count = kmax // base
         best = np.int32(n_labels) - (kmax - count * base)
         out = np.where((count >= min_fraction * r) & (count > 0), best, MISS)
         return out.astype(np.int32)
     K = n_labels + 1  # last bin = miss
-    lab = np.where(mesh_index < 0, n_labels, mesh_index).astype(np.int64)
-    keys = (np.arange(N, dtype=np.int64)[:, None] * P + bundle.patch_index[None, :]) * K + lab
+    # int32 keys where they fit (most calls): 35 % faster than int64 at stride 8.
+    dt = np.int32 if N * P * K < KEY32_LIMIT else np.int64
+    keys = np.where(mesh_index < 0, n_labels, mesh_index).astype(dt, copy=False)
+    keys += (bundle.patch_index.astype(dt) * dt(K))[None, :]
+    keys += (np.arange(N, dtype=dt) * dt(P * K))[:, None]
     hist = np.bincount(keys.ravel(), minlength=N * P * K).reshape(N, P, K)
     hist[:, :, n_labels] = 0  # misses never win
     best = hist.argmax(axis=2)
-    count = hist.max(axis=2)
+    count = np.take_along_axis(hist, best[..., None], 2)[..., 0]
     need = min_fraction * bundle.patch_counts[None, :]
     out = np.where((count >= need) & (count > 0), best, MISS)
     return out.astype(np.int32)

@@ -14,6 +14,7 @@ and count) and a bound on the correction, else the filter pose is kept (referenc
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import cv2
@@ -46,10 +47,14 @@ def _sift(max_features: int):
     return cv2.SIFT_create(nfeatures=max_features)
 
 
-def match_views(query_gray: np.ndarray, render_gray: np.ndarray, cfg: RefineConfig, sift=None):
-    """SIFT + ratio test. -> (query pts (M, 2), render pts (M, 2)) float64, OpenCV pixels."""
+def match_views(query_gray: np.ndarray, render_gray: np.ndarray, cfg: RefineConfig, sift=None,
+                query_features=None):
+    """SIFT + ratio test. -> (query pts (M, 2), render pts (M, 2)) float64, OpenCV pixels.
+
+    ``query_features``: the query's (keypoints, descriptors) when already computed (one
+    query is matched against every rendered view of its frame)."""
     sift = sift or _sift(cfg.max_features)
-    kq, dq = sift.detectAndCompute(query_gray, None)
+    kq, dq = query_features if query_features is not None else sift.detectAndCompute(query_gray, None)
     kr, dr = sift.detectAndCompute(render_gray, None)
     if dq is None or dr is None or len(kq) < 2 or len(kr) < 2:
         return np.zeros((0, 2)), np.zeros((0, 2))
@@ -87,11 +92,12 @@ def refine_frame(caster: RayCaster, query_rgb: np.ndarray, intr: Intrinsics,
     pans = [0.0] + (list(np.linspace(-cfg.yaw_range_deg, cfg.yaw_range_deg, cfg.n_views - 1))
                     if cfg.n_views > 1 else [])
     sift = _sift(cfg.max_features)
+    query_features = sift.detectAndCompute(qg, None)  # once per frame, not once per view
     p2, p3 = [], []
     for pan in pans:
         Tv = pose_from_state(xyz[None], [yaw + np.radians(pan)], tilt)[0].astype(float)
         rgb, rng = render_view(caster, Tv, ri)
-        rq, rr = match_views(qg, cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY), cfg, sift)
+        rq, rr = match_views(qg, cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY), cfg, sift, query_features)
         if len(rq) == 0:
             continue
         w, keep = lift(rr, rng, Tv, ri)
@@ -135,15 +141,26 @@ def refine_window(loc, state):
     L = len(win)
     last = np.asarray(state.round_mles[-1], float)
     xyz_l, yaw_l, _ = state_from_pose(last)
-    frames = range(L) if cfg.frames == "all" else [L - 1]
-    per, best = [], None
-    for j in frames:
+    frames = list(range(L)) if cfg.frames == "all" else [L - 1]
+
+    def one(j: int) -> FrameRefinement:
         if j == L - 1:
             Tj = last
         else:
             xj, yj = oplus(xyz_l[None], np.array([yaw_l]), win.motion_between(L - 1, j))
             Tj = pose_from_state(xj, yj, win.tilt(j))[0].astype(float)
-        fr = refine_frame(loc.caster, win.frames[j].rgb, win.intrinsics, Tj, cfg, seed=loc.config.seed + j)
+        return refine_frame(loc.caster, win.frames[j].rgb, win.intrinsics, Tj, cfg, seed=loc.config.seed + j)
+
+    # Frames are independent (own SIFT, seeded RANSAC): refine them on the caster's number of
+    # threads (OpenCV and the Embree renders release the GIL); results are taken in frame order.
+    workers = min(len(frames), loc.caster.threads)
+    if workers > 1:
+        with ThreadPoolExecutor(workers) as pool:
+            results = list(pool.map(one, frames))
+    else:
+        results = [one(j) for j in frames]
+    per, best = [], None
+    for j, fr in zip(frames, results):
         per.append((j, fr.inliers, fr.matches, fr.accepted))
         if fr.accepted and (best is None or fr.inliers > best[1].inliers):
             best = (j, fr)

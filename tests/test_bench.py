@@ -38,6 +38,9 @@ def test_bench_quick_json_schema(tmp_path, capsys):
     for k in ("teaching_updates_per_s", "localize_L10_s", "peak_mem_mb", "schedule_20_8_4_s",
               "schedule_20_8_4_cascade_s", "initial_update_s"):
         assert _finite_pos(res[k]), (k, res[k])
+    loc = res["localize"]  # the PnP refinement is timed apart from the last round's filter steps
+    assert _finite_pos(loc["refine_seconds"]) and isinstance(loc["refine_accepted"], bool)
+    assert sum(loc["round_seconds"].values()) + loc["refine_seconds"] <= loc["seconds"] + 1e-6
     from sg2loc.datasets.native import SampleRoot, default_root
     from sg2loc.scene import SceneGraph
 
@@ -92,12 +95,26 @@ def test_pairwise_vote_equals_histogram(stride, min_fraction):
     assert got.dtype == np.int32
 
 
+def test_histogram_vote_int64_keys_agree(monkeypatch):
+    b = ray_bundle(K, 12, (16, 9))  # uneven patches: the histogram path
+    m = np.random.default_rng(5).integers(-1, 6, (7, b.n_rays)).astype(np.int32)
+    want = patch_labels(m, b, 6, 0.5)
+    monkeypatch.setattr(raycast, "KEY32_LIMIT", 0)  # as if the bins did not fit int32
+    assert np.array_equal(patch_labels(m, b, 6, 0.5), want)
+    assert np.array_equal(want, _plain_patch_labels(m, b, 6, 0.5))
+
+
 def test_pairwise_path_is_taken_and_bundle_grouping():
     b = ray_bundle(K, 20, (16, 9))  # 16 x 9 rays: one per patch; stride 10: 2 x 2 per patch
     assert b.rays_per_patch == 1 and 0 < ray_bundle(K, 10, (16, 9)).rays_per_patch <= raycast.PAIRWISE_MAX_RAYS
     assert ray_bundle(K, 12, (16, 9)).rays_per_patch == 0  # uneven patches: the histogram
     p = b.patch_index[b.patch_order]
     assert np.all(np.diff(p) >= 0)
+    b10 = ray_bundle(K, 10, (16, 9))
+    slots = b10.patch_index[b10.slot_order].reshape(b10.rays_per_patch, b10.n_patches)
+    assert np.array_equal(slots, np.broadcast_to(np.arange(b10.n_patches), slots.shape))
+    assert sorted(b10.slot_order) == list(range(b10.n_rays))  # every ray once
+    assert ray_bundle(K, 12, (16, 9)).slot_order is None
 
 
 def test_flat_colour_lookup_equals_barycentric_blend(tiny_scene):

@@ -70,6 +70,29 @@ def test_chunked_equals_single_batch(tiny_scene):
     assert np.allclose(a.range, one.range)
 
 
+def test_full_resolution_render_splits_rays_over_threads(tiny_scene):
+    """One pose with many rays (a PnP or viewer render) is cast in ray spans on the threads:
+    the same hits, colours and normals as one call on one thread."""
+    c = RayCaster([o.mesh() for o in tiny_scene.objects], threads=2)
+    b = ray_bundle(Intrinsics(400, 400, 319.5, 179.5, 640, 360), 1, (1, 1))
+    assert b.n_rays >= 2 * c.chunk_rays_target
+    T = _poses(2, seed=4)
+    for poses in (T[:1], T[1]):
+        h = c.cast(poses, b, rgb=True, normals=True)
+        ref = c.cast_chunk(poses, b, rgb=True, normals=True)
+        for got, want in ((h.mesh_index, ref.mesh_index), (h.range, ref.range), (h.rgb, ref.rgb),
+                          (h.normal, ref.normal)):
+            assert got.shape == want.shape and np.array_equal(got, want)
+    calls = []
+    orig = c.map_chunks
+    c.map_chunks = lambda fn, n, chunk: (calls.append((n, chunk)), orig(fn, n, chunk))[1]
+    try:
+        c.cast(T[:1], b, rgb=False)
+    finally:
+        del c.map_chunks
+    assert calls and calls[0][0] == b.n_rays and calls[0][1] < b.n_rays  # several ray spans
+
+
 def test_patch_majority_and_mixed_rule():
     b = ray_bundle(Intrinsics(10, 10, 5.5, 3.5, 12, 8), 2, (2, 1))  # 6x4 rays, 2 patches of 3x4=12
     lab = np.full((1, 24), MISS, np.int32)
@@ -90,3 +113,79 @@ def test_patch_majority_and_mixed_rule():
 def test_build_time_reported(tiny_scene):
     assert tiny_scene.caster.build_seconds > 0
     assert tiny_scene.caster.n_meshes == len(tiny_scene.objects)
+
+
+def _pipeline_caster(tiny_scene):
+    return RayCaster([o.mesh() for o in tiny_scene.objects], threads=2)
+
+
+@pytest.mark.parametrize("n,chunk", [(1, 4), (37, 4), (64, 1), (10, 10)])
+def test_cast_and_score_scores_every_chunk_once_one_scorer_at_a_time(tiny_scene, n, chunk):
+    import threading
+    import time
+
+    c = _pipeline_caster(tiny_scene)
+    seen, active, peak = [], [0], [0]
+    lock = threading.Lock()
+
+    def cast(a, b):
+        time.sleep(0.001)  # Embree-like: no GIL held
+        return ("hits", a, b)
+
+    def score(a, b, h):
+        assert h == ("hits", a, b)
+        with lock:
+            active[0] += 1
+            peak[0] = max(peak[0], active[0])
+        time.sleep(0.0005)
+        with lock:
+            active[0] -= 1
+            seen.append((a, b))
+
+    c.cast_and_score(cast, score, n, chunk)
+    want = [(i, min(i + chunk, n)) for i in range(0, n, chunk)]
+    assert sorted(seen) == want  # each chunk once, none lost
+    assert peak[0] == 1  # never two scorers at once
+    c.close()
+
+
+def test_cast_and_score_reraises_and_the_caster_keeps_working(tiny_scene):
+    c = _pipeline_caster(tiny_scene)
+
+    def score(a, b, h):
+        if a == 8:
+            raise RuntimeError("bad chunk")
+
+    with pytest.raises(RuntimeError, match="bad chunk"):
+        c.cast_and_score(lambda a, b: None, score, 40, 4)
+    done = []
+    c.cast_and_score(lambda a, b: None, lambda a, b, h: done.append(a), 40, 4)
+    assert sorted(done) == list(range(0, 40, 4))
+    c.close()
+
+
+def test_threaded_scoring_equals_one_thread(tiny_scene):
+    """The cast/score pipeline on two threads gives bit-identical scores and labels."""
+    from sg2loc.config import preset
+    from sg2loc.encoders import PatchEmbeddings
+    from sg2loc.observation import prepare_frame, score_poses
+
+    cfg = preset("paper").observation
+    b = ray_bundle(K, 4, (16, 9))
+    rng = np.random.default_rng(2)
+    E = tiny_scene.embeddings
+    emb = PatchEmbeddings(embeddings=E[rng.integers(0, len(E), b.n_patches)], valid=np.ones(b.n_patches, bool),
+                          grid=(16, 9))
+    rgb = rng.integers(0, 255, (K.height, K.width, 3)).astype(np.uint8)
+    depth = rng.uniform(0.5, 3.0, (K.height, K.width)).astype(np.float32)
+    obs = prepare_frame(emb, E, b, rgb, depth, K, cfg)
+    T = _poses(23, seed=9)
+    meshes = [o.mesh() for o in tiny_scene.objects]
+    one = RayCaster(meshes, threads=1)
+    two = RayCaster(meshes, threads=2)
+    s1, l1 = score_poses(one, T, obs, cfg, len(meshes), chunk=2, keep_labels=True)
+    s2, l2 = score_poses(two, T, obs, cfg, len(meshes), chunk=2, keep_labels=True)
+    assert np.array_equal(l1, l2)
+    for f in ("semantic", "depth", "rgb", "log_likelihood"):
+        assert np.array_equal(getattr(s1, f), getattr(s2, f)), f
+    two.close()
