@@ -174,8 +174,8 @@ class RayCaster:
         on every result, on the caster's threads, with at most one thread scoring at a time.
 
         Why: numpy work on two threads at once serialises on the GIL, with a costly hand-off
-        at every operation (two threads scoring 33k-ray chunks together took 2-4x as long as
-        one thread scoring both). Embree releases the GIL, so a thread that finds the scorer
+        at every operation (two threads each scoring the same chunks took 1.6-4.6x as long
+        as one thread alone). Embree releases the GIL, so a thread that finds the scorer
         busy casts the next chunk instead (at most ``max_pending`` cast chunks wait); one
         that finds it free scores what is waiting. Each chunk is scored once, whatever the
         order, so results do not depend on the schedule.
@@ -208,13 +208,8 @@ class RayCaster:
                         span = todo.pop() if todo and len(pending) < max_pending else None
                         waiting = bool(pending)
                     if span is None:
-                        if not waiting:
-                            with state:
-                                if not todo and not pending:
-                                    return
-                            scorer.acquire()  # the other thread is scoring the last chunks
-                            scorer.release()
-                            continue
+                        if not waiting:  # nothing left to cast or score: a chunk still being
+                            return       # cast is scored by the thread that casts it
                         with scorer:
                             drain()
                         continue

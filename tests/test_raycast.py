@@ -119,17 +119,19 @@ def _pipeline_caster(tiny_scene):
     return RayCaster([o.mesh() for o in tiny_scene.objects], threads=2)
 
 
+@pytest.mark.parametrize("threads", [2, 3])
 @pytest.mark.parametrize("n,chunk", [(1, 4), (37, 4), (64, 1), (10, 10)])
-def test_cast_and_score_scores_every_chunk_once_one_scorer_at_a_time(tiny_scene, n, chunk):
+def test_cast_and_score_scores_every_chunk_once_one_scorer_at_a_time(tiny_scene, n, chunk, threads):
     import threading
     import time
 
-    c = _pipeline_caster(tiny_scene)
+    c = RayCaster([o.mesh() for o in tiny_scene.objects], threads=threads)
     seen, active, peak = [], [0], [0]
     lock = threading.Lock()
+    jitter = np.random.default_rng(n * chunk + threads).uniform(0, 0.002, 2 * n + 2)
 
     def cast(a, b):
-        time.sleep(0.001)  # Embree-like: no GIL held
+        time.sleep(jitter[a])  # Embree-like: no GIL held, uneven durations
         return ("hits", a, b)
 
     def score(a, b, h):
@@ -137,7 +139,7 @@ def test_cast_and_score_scores_every_chunk_once_one_scorer_at_a_time(tiny_scene,
         with lock:
             active[0] += 1
             peak[0] = max(peak[0], active[0])
-        time.sleep(0.0005)
+        time.sleep(jitter[n + a])
         with lock:
             active[0] -= 1
             seen.append((a, b))
