@@ -15,26 +15,18 @@ from fastapi import APIRouter, Query, Request
 from fastapi.responses import Response
 from pydantic import BaseModel, ConfigDict, Field
 
-from .api import STEP_TIMEOUT_S, EncoderSettings, OverrideValue
+from .api import STEP_TIMEOUT_S, ConfigureRequest
 from .session import SessionError
 
 from .replay import RECORDING_MAX_BYTES as MAX_RECORDING_BYTES
 
 
-class ForkRequest(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+class ForkRequest(ConfigureRequest):  # + the parameters to change, validated as a config change
     index: int | None = Field(None, description="snapshot to continue from (None: from the very start, same seed)")
-    preset: str | None = Field(None, max_length=40)
-    overrides: dict[str, OverrideValue] | None = None
-    encoder: EncoderSettings | None = None
 
 
-class CompareRequest(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+class CompareRequest(ConfigureRequest):
     branch: int | None = Field(None, description="an existing branch; else a new run B from the start")
-    preset: str | None = Field(None, max_length=40)
-    overrides: dict[str, OverrideValue] | None = None
-    encoder: EncoderSettings | None = None
 
 
 class KidnapRequest(BaseModel):

@@ -155,6 +155,22 @@ class Driver:
         self.page.set_viewport_size({"width": 1500, "height": h})
         self.page.wait_for_timeout(800)
 
+    def scrub_to(self, index: int):
+        self.number("snapshot", index)
+        wait(lambda: self.viewer._shown[0] == index, 30, "the scrub")
+
+    def hold_sigma(self, sigma: float):
+        """Set σ while rewound: held until "Re-run from here"."""
+        self.folder("Parameters", True)
+        self.number("σ likelihood", sigma)
+        wait(lambda: self.viewer.timeline.pending, 30, "the held σ")
+        self.folder("Parameters", False)
+
+    def rerun_here(self):
+        self.button("Re-run from here")
+        wait(lambda: len(self.session.branch_list()) == 2, 30, "the fork")
+        self.idle()
+
     def shot(self, name: str, settle_ms: int = 2500):
         self.page.mouse.move(5, 5)
         self.page.wait_for_timeout(settle_ms)
@@ -213,20 +229,14 @@ def main(argv=None) -> int:
                 d.button("Run to end")
                 d.idle()
                 d.folder("Run", False)
-                d.number("snapshot", 4)
-                wait(lambda: d.viewer._shown[0] == 4, 30, "the scrub")
+                d.scrub_to(4)
                 d.shot("timeline")
                 if "branches" in only:
                     d.folder("Plots", False)
-                    d.folder("Parameters", True)
-                    d.number("σ likelihood", 0.03)
-                    wait(lambda: d.viewer.timeline.pending, 30, "the held σ")
-                    d.folder("Parameters", False)
+                    d.hold_sigma(0.03)
                     d.page.get_by_text("Timeline", exact=True).first.scroll_into_view_if_needed()
                     d.shot("branches_before")
-                    d.button("Re-run from here")
-                    wait(lambda: len(d.session.branch_list()) == 2, 30, "the fork")
-                    d.idle()
+                    d.rerun_here()
                     d.button("Run to end")
                     d.idle()
                     d.folder("Plots", True)
@@ -326,15 +336,9 @@ def main(argv=None) -> int:
                 d.open("?scene=studio_rescan&sequence=seq0&length=6")
                 d.button("Run round")
                 d.idle()
-                d.number("snapshot", 4)  # a second branch: re-run from snapshot 4 with σ 0.5
-                wait(lambda: d.viewer._shown[0] == 4, 30, "the scrub")
-                d.folder("Parameters", True)
-                d.number("σ likelihood", 0.5)
-                wait(lambda: d.viewer.timeline.pending, 30, "the held σ")
-                d.folder("Parameters", False)
-                d.button("Re-run from here")
-                wait(lambda: len(d.session.branch_list()) == 2, 30, "the fork")
-                d.idle()
+                d.scrub_to(4)  # a second branch: re-run from snapshot 4 with σ 0.5
+                d.hold_sigma(0.5)
+                d.rerun_here()
                 d.button("Run round")
                 d.idle()
                 d.folder("Timeline", False)
@@ -379,8 +383,7 @@ def main(argv=None) -> int:
                 assert d.session.replayed is not None and len(d.session.branch_list()) == 2
                 d.folder("Run", False)
                 d.folder("Plots", False)
-                d.number("snapshot", 9)
-                wait(lambda: d.viewer._shown[0] == 9, 30, "the scrub")
+                d.scrub_to(9)
                 d.row_input("branch").click()
                 d.shot("replay", 1200)
                 d.page.keyboard.press("Escape")

@@ -458,20 +458,7 @@ class Session:
                   encoder: dict | None = None, source: str = "api", origin: str | None = None) -> Future:
         """Change parameters from the next step on. A preset replaces all overrides; then
         ``overrides`` (dotted keys) and ``encoder`` settings apply. Validated here."""
-        base_preset = preset or self.spec.preset
-        ov = {} if preset is not None else self.overrides()
-        ov.pop("seed", None)
-        ov.update(overrides or {})
-        if "seed" in (overrides or {}):
-            raise SessionError("change the seed with reset (the seed defines the run)")
-        cfg = self._make_config(base_preset, ov, self.seed)
-        try:  # refused here, before the worker changes anything
-            check_strides(cfg, self.window.intrinsics)
-        except ValueError as e:
-            raise SessionError(str(e), 400) from None
-        enc = {k: getattr(self.encoder_config, k) for k in ENCODER_FIELDS}
-        enc.update(encoder or {})
-        enc_cfg = self._make_encoder_config(enc, cfg.seed)
+        cfg, enc_cfg, base_preset = self._resolve(preset, overrides, encoder)
 
         def do():
             return self._apply_config(cfg, enc_cfg, source=source, preset=base_preset, origin=origin)
@@ -553,14 +540,19 @@ class Session:
             self.branch_id = bid
 
     def _resolve(self, preset: str | None, overrides: dict | None, encoder: dict | None):
-        """(config, encoder config, preset) for changed parameters, relative to the current ones."""
+        """(config, encoder config, preset) for changed parameters, relative to the current ones
+        (a config change, a fork, an A/B run). Validated here, before the worker changes anything."""
         base_preset = preset or self.spec.preset
         ov = {} if preset is not None else self.overrides()
         ov.pop("seed", None)
         ov.update(overrides or {})
         if "seed" in (overrides or {}):
-            raise SessionError("a branch keeps the run's seed (change it with reset)")
+            raise SessionError("the seed defines the run: change it with reset")
         cfg = self._make_config(base_preset, ov, self.seed)
+        try:
+            check_strides(cfg, self.window.intrinsics)
+        except ValueError as e:
+            raise SessionError(str(e), 400) from None
         enc = {k: getattr(self.encoder_config, k) for k in ENCODER_FIELDS}
         enc.update(encoder or {})
         return cfg, self._make_encoder_config(enc, cfg.seed), base_preset

@@ -100,6 +100,17 @@ def test_config_with_a_stride_larger_than_the_image_is_refused_unchanged(http, s
     assert http.post(f"/api/sessions/{sid}/step").json()["phase"] in ("init", "update")
 
 
+@pytest.mark.parametrize("route,body", [("fork", {"index": 0}), ("compare", {})])
+def test_fork_and_compare_with_a_stride_larger_than_the_image_are_refused(http, sid, route, body):
+    """The same check as a config change: refused when asked (400, one line), no new branch."""
+    http.post(f"/api/sessions/{sid}/step")
+    n = len(http.get(f"/api/sessions/{sid}/branches").json())
+    r = http.post(f"/api/sessions/{sid}/{route}", json={**body, "overrides": {"rounds.strides": [20, 1000]}})
+    assert r.status_code == 400 and "stride 1000 is larger than the" in r.json()["detail"]
+    assert "\n" not in r.json()["detail"]
+    assert len(http.get(f"/api/sessions/{sid}/branches").json()) == n
+
+
 def test_create_with_everything(http):
     r = http.post("/api/sessions", json={"scene": "tiny", "sequence": "walk", "start": 2, "length": 3,
                                          "preset": "teaching", "overrides": {"rounds.strides": "20"},
