@@ -32,8 +32,25 @@ def test_bench_quick_json_schema(tmp_path, capsys):
     for c in res["configs"].values():
         for k in ("raw_cast_s", "update_s", "ratio"):
             assert _finite_pos(c[k]), (k, c[k])
-        assert c["ratio"] == pytest.approx(c["update_s"] / c["raw_cast_s"])
         assert c["rays"] == c["particles"] * ray_bundle(Intrinsics(1, 1, 0, 0, 640, 360), c["stride"]).n_rays
+        assert {"prepare", "raycast", "semantic", "depth", "ssim", "update_phase", "resample_phase"} <= set(c["stages_thread_s"])
+    # The paper's setup next to ours, and our schedule at the paper's image size (2.25x the rays).
+    pc = res["paper_comparison"]
+    assert pc["paper"]["s_per_frame"] == 2.9 and pc["paper"]["image"] == [960, 540] and pc["paper"]["patch_grid"] == [16, 9]
+    ours, big = pc["ours"], pc["ours_at_paper_image"]
+    assert ours["image"] == [640, 360] and big["image"] == [960, 540] and ours["patch_grid"] == big["patch_grid"] == [16, 9]
+    assert ours["particles"] == big["particles"] == [c["particles"] for c in res["configs"].values()]
+    assert ours["schedule_s"] == pytest.approx(res["schedule_20_8_4_s"])
+    for c in big["configs"].values():
+        assert c["rays"] == c["particles"] * ray_bundle(Intrinsics(1, 1, 0, 0, 960, 540), c["stride"]).n_rays
+    assert big["rays_per_particle"] == [1296, 8040, 32400]
+    assert _finite_pos(big["schedule_s"]) and _finite_pos(big["schedule_2500_every_stride_s"])
+    assert _finite_pos(res["encode_s"]) and ours["localize_particles_per_update"]
+    from sg2loc.observation import CASCADE_MIN_KEEP
+
+    for c in res["cascade"].values():  # the cascade's raw cast is its own rays (all fine below 64 particles)
+        full = c["particles"] * c["rays_per_particle"]
+        assert 0 < c["rays"] < full if c["particles"] > CASCADE_MIN_KEEP else c["rays"] == full
     assert _finite_pos(res["ssim_chunk_ms"]["numpy"]) and _finite_pos(res["ssim_chunk_ms"]["torch_cpu"])
     for k in ("teaching_updates_per_s", "localize_L10_s", "peak_mem_mb", "schedule_20_8_4_s",
               "schedule_20_8_4_cascade_s", "initial_update_s"):
@@ -53,6 +70,114 @@ def test_bench_quick_json_schema(tmp_path, capsys):
     assert all(_finite_pos(r["update_s"]) for r in res["scaling"]["particles"] + res["scaling"]["stride"])
     assert res["quick"] is True
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+# ---- the bench times the localizer's own update (no copy of it) -----------------------------
+
+@pytest.fixture(scope="module")
+def studio_bench():
+    from sg2loc.bench import Bench
+    from sg2loc.datasets.native import SampleRoot, default_root
+
+    return Bench(SampleRoot(default_root()), "studio")
+
+
+def _spy_steps(monkeypatch, delay_update: float = 0.0) -> list:
+    """Record the phase of every Localizer.step (sleeping ``delay_update`` s in update phases)."""
+    import time
+
+    from sg2loc.localizer import Localizer
+
+    phases, real = [], Localizer.step
+
+    def step(self, state):
+        phases.append(state.next_phase)
+        if state.next_phase == "update" and delay_update:
+            time.sleep(delay_update)
+        return real(self, state)
+
+    monkeypatch.setattr(Localizer, "step", step)
+    return phases
+
+
+def test_bench_update_is_localizer_step_with_fresh_preparation(studio_bench, monkeypatch):
+    import sg2loc.localizer as L
+    from sg2loc.bench import measure_config
+
+    phases = _spy_steps(monkeypatch)
+    prepared, real_prepare = [], L.prepare_frame
+
+    def prepare(emb, object_embeddings, bundle, *a, **k):
+        prepared.append(bundle.stride)
+        return real_prepare(emb, object_embeddings, bundle, *a, **k)
+
+    monkeypatch.setattr(L, "prepare_frame", prepare)
+    measure_config(studio_bench, 40, 8, "local", 2)
+    # One untimed update records the raw cast's rays; then the warm-up and 2 timed repeats,
+    # each an update and a resample step.
+    assert phases == ["update"] + ["update", "resample"] * 3
+    # Every update prepared the frame itself: no observation reused between repeats.
+    assert prepared == [8] * 4
+
+
+def test_bench_ratio_is_update_over_raw(studio_bench, monkeypatch):
+    """A delay inside Localizer.step lands in update_s and not in raw_cast_s."""
+    from sg2loc.bench import measure_config
+
+    _spy_steps(monkeypatch, delay_update=0.5)
+    res = measure_config(studio_bench, 60, 20, "global", 1)
+    assert res["update_s"] >= 0.5 and res["raw_cast_s"] < 0.5  # 35k rays: milliseconds
+    assert res["ratio"] == pytest.approx(res["update_s"] / res["raw_cast_s"]) and res["ratio"] > 1
+
+
+def test_bench_raw_cast_is_the_updates_rays_on_its_threads(studio_bench, monkeypatch):
+    import threading
+
+    from sg2loc.bench import measure_config
+
+    phases = _spy_steps(monkeypatch)
+    upd, raw = [], []  # (thread name, rays, ray origins)
+    real_chunk, real_scene = RayCaster.cast_chunk, RayCaster.embree_scene
+
+    def cast_chunk(self, world_from_cam, bundle, **kw):
+        T = np.asarray(world_from_cam, np.float32).reshape(-1, 4, 4)
+        upd.append((threading.current_thread().name, len(T) * bundle.n_rays, T[:, :3, 3].copy()))
+        return real_chunk(self, world_from_cam, bundle, **kw)
+
+    class CountingScene:  # what the raw cast runs: Embree alone
+        def __init__(self, scene):
+            self.scene = scene
+
+        def run(self, orig, dirs, **kw):
+            raw.append((threading.current_thread().name, len(orig), np.unique(orig, axis=0)))
+            return self.scene.run(orig, dirs, **kw)
+
+    monkeypatch.setattr(RayCaster, "cast_chunk", cast_chunk)
+    monkeypatch.setattr(RayCaster, "embree_scene", property(lambda self: CountingScene(real_scene.fget(self))))
+    res = measure_config(studio_bench, 150, 20, "global", 2)  # 150 particles: 3 chunks of <= 57
+    n_updates, n_raw = phases.count("update"), 1 + 2  # warm-up + repeats
+    assert res["rays"] == 150 * 576
+    assert sum(r for _, r, _ in upd) == n_updates * res["rays"] > 0
+    assert sum(r for _, r, _ in raw) == n_raw * res["rays"]
+    # The same poses ...
+    want = np.unique(np.concatenate([o for *_, o in upd]), axis=0)
+    assert np.array_equal(np.unique(np.concatenate([o for *_, o in raw]), axis=0), want)
+    # ... on the caster's worker threads, as the update casts.
+    pool = {name.rsplit("_", 1)[0] for name, *_ in upd}
+    assert len(pool) == 1 and "MainThread" not in pool
+    assert {name.rsplit("_", 1)[0] for name, *_ in raw} == pool
+
+
+@pytest.mark.parametrize("term,stage", [("lambda_depth", "depth"), ("lambda_rgb", "ssim")])
+def test_bench_stages_follow_the_config(studio_bench, term, stage):
+    """A term switched off leaves its stage empty: the bench runs the configured update."""
+    from sg2loc.bench import measure_config
+
+    on = measure_config(studio_bench, 40, 8, "local", 1)["stages_thread_s"]
+    off = measure_config(studio_bench, 40, 8, "local", 1,
+                         cfg=with_overrides(preset("paper"), {f"observation.{term}": "0"}))["stages_thread_s"]
+    assert on[stage] > 0 and on["prepare"] > 0
+    assert off.get(stage, 0.0) == 0.0 and off["raycast"] > 0 and off["semantic"] > 0
 
 
 @pytest.mark.parametrize("argv,msg", [(["bench", "--scene", "nowhere", "--quick"], "unknown scene"),
@@ -152,7 +277,7 @@ def _plain_ssim(x, hit, y, w):
     s = s.mean(-1)
     full = _box(hit.astype(np.float32)[..., None], w)[..., 0] > 1 - 1e-4
     n = full.sum((1, 2))
-    return np.where(n > 0, (s * full).sum((1, 2)) / np.maximum(n, 1), 0.0)
+    return np.clip(np.where(n > 0, (s * full).sum((1, 2)) / np.maximum(n, 1), 0.0), 0.0, 1.0)  # score in [0, 1]
 
 
 @pytest.mark.parametrize("C,w", [(3, 7), (1, 7), (1, 3)])
@@ -275,4 +400,4 @@ def test_localize_with_cascade_end_to_end(tiny_scene, tmp_path, monkeypatch):
     # ci: strides (20, 10); only the 4 updates of the stride-10 round are cascaded.
     assert [c[:2] for c in calls] == [(10, 20)] * 4
     assert [c[2] for c in calls] == res["particles_per_update"][4:]
-    assert res["position_error_m"] < 0.25
+    assert res["position_error_m"] < 0.15  # measured 0.092 m (ci preset, JPEG renders of the map)
