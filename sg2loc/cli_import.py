@@ -137,6 +137,8 @@ def add_import_parser(subparsers) -> None:
                    help="map geometry: annotated ply (colours from the textured refined mesh when present), low.obj")
     p.add_argument("--features", help="SceneGraphLoc files/ folder (Features2D, patch_anno, Features3D) to import")
     p.add_argument("--object-embeddings", choices=("simulated", "features3d", "patch-mean"), default="simulated",
-                   help="object embeddings: simulated (class+instance), Features3D means, or patch-feature means")
+                   help="object embeddings: simulated (class+instance), Features3D means, or patch-feature means "
+                        "(these two need the rescan/reference imported alongside: a scan's own frames never build "
+                        "the map its queries are scored on)")
     _common(p, "native")
     p.set_defaults(fn=cmd_import_3rscan)

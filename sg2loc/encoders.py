@@ -31,6 +31,8 @@ class PatchEmbeddings:
     valid: np.ndarray  #: (P,) bool; False = the encoder saw no object there (never matches)
     grid: tuple[int, int]  #: (cols, rows)
     true_ids: np.ndarray | None = None  #: (P,) int32 GT instance id per patch (display/eval only)
+    pred_index: np.ndarray | None = None  #: (P,) int32 the encoder's top map object index, -1 invalid (display)
+    confidence: np.ndarray | None = None  #: (P,) float32 the encoder's top object probability (display)
 
 
 class PatchEncoder(Protocol):
@@ -78,16 +80,40 @@ class SimulatedEncoder:
 
     It sees the query frame's own GT instance labels and the map's object embeddings, nothing
     else (no pose, no depth, no other frame).
+
+    ``seen``: the query scan's own scene graph when the map is another scan (a rescan pairing,
+    or a merged map). A correct patch then aims at the object *as the query's scan shows it*
+    (``seen``'s embedding, e.g. the rescan-perturbed one), not at the map's vector; the map
+    only matches it by similarity, as a real encoder's output would be (docs/scale.md).
+    Without ``seen`` (same scan) the map's own embeddings are the targets.
+
+    ``match_ids``: the frame's instance ids name map objects (a scan and its rescan share
+    them). Then an object absent from the map is confused with a random map object, and the
+    map object with the patch's id is never a wrong target. False for a merged map: the
+    encoder may know which object a patch shows but not which room holds it, so no map
+    object is singled out as the patch's own; every ``seen`` object is embedded, and wrong
+    patches draw among the same-class objects of every room.
     """
 
     def __init__(self, scene: SceneGraph, grid: tuple[int, int] = (16, 9),
-                 config: SimulatedEncoderConfig | None = None):
+                 config: SimulatedEncoderConfig | None = None, seen: SceneGraph | None = None,
+                 match_ids: bool = True):
         self.scene = scene
         self.grid = tuple(grid)
         self.config = config or SimulatedEncoderConfig()
         self._emb = scene.embeddings
         self._labels = np.array(scene.labels())
         self._index = scene.index_of_id
+        if seen is None and not match_ids:
+            raise ValueError("the simulated encoder needs the query's scene graph (seen) when the "
+                             "frame's ids do not name map objects")
+        if seen is not None and seen.embeddings.shape[1] != self._emb.shape[1]:
+            raise ValueError(f"query scene {seen.name!r} has {seen.embeddings.shape[1]}-D embeddings, "
+                             f"the map {scene.name!r} {self._emb.shape[1]}-D")
+        self.seen, self.match_ids = seen, bool(match_ids)
+        self._seen_emb = None if seen is None else seen.embeddings
+        self._seen_labels = None if seen is None else seen.labels()
+        self._seen_index = None if seen is None else seen.index_of_id
 
     def encode(self, frame, key: str) -> PatchEmbeddings:
         if frame.labels is None:
@@ -98,18 +124,27 @@ class SimulatedEncoder:
         P, D = len(ids), self._emb.shape[1]
         O = len(self._emb)
         valid = (ids > 0) & (share >= c.min_share)
-        target = np.full(P, -1, np.int64)
+        target = np.full(P, -1, np.int64)  # map object a wrong (or, without seen, correct) patch aims at
+        own = np.full(P, -1, np.int64)  # seen object a correct patch aims at (with seen)
         u_correct, u_same, u_pick, noise = rng.random(P), rng.random(P), rng.random(P), rng.normal(size=(P, D))
         for p in np.flatnonzero(valid):
-            true = self._index.get(int(ids[p]), -1)
-            if true >= 0 and u_correct[p] < c.accuracy:
-                target[p] = true
+            true = self._index.get(int(ids[p]), -1) if self.match_ids else -1
+            s = -1 if self.seen is None else self._seen_index.get(int(ids[p]), -1)
+            present = true >= 0 if self.match_ids else s >= 0
+            if present and u_correct[p] < c.accuracy:
+                if s >= 0:
+                    own[p] = s
+                else:
+                    target[p] = true
                 continue
             # A wrong object: same class if possible (or for objects absent from the map: a
             # map object of the class the encoder would confuse it with, when one exists).
             if true >= 0:
                 same = np.flatnonzero((self._labels == self._labels[true]) & (np.arange(O) != true))
                 others = np.flatnonzero(np.arange(O) != true)
+            elif present:  # a merged map: the same class in every room, none singled out
+                same = np.flatnonzero(self._labels == self._seen_labels[s])
+                others = np.arange(O)
             else:
                 same = np.array([], np.int64)
                 others = np.arange(O)
@@ -118,8 +153,11 @@ class SimulatedEncoder:
                 continue
             target[p] = pool[min(int(u_pick[p] * len(pool)), len(pool) - 1)]
         emb = np.zeros((P, D), np.float32)
-        v = target >= 0
-        e = self._emb[target[v]] + c.noise * noise[v] / np.sqrt(D)
+        v = (target >= 0) | (own >= 0)
+        aim = self._emb[np.maximum(target, 0)]
+        if self.seen is not None:
+            aim = np.where((own >= 0)[:, None], self._seen_emb[np.maximum(own, 0)], aim)
+        e = aim[v] + c.noise * noise[v] / np.sqrt(D)
         emb[v] = e / np.linalg.norm(e, axis=1, keepdims=True)
         return PatchEmbeddings(embeddings=emb, valid=v, grid=self.grid,
                                true_ids=np.where(valid, ids, 0).astype(np.int32))

@@ -7,16 +7,19 @@ final pose lies in the right room) and the pose accuracy, next to the two-stage 
 
 :func:`merge_scenes` translates room r by ``merged_from_room[r]`` (rooms in a row along +x,
 ``gap`` metres apart, floors at the first room's height), offsets its instance ids by
-``r * id_stride`` (so ids stay unique and the query labels of room r map onto its objects) and
+``r * id_stride`` (so ids stay unique; ``attributes["room_instance_id"]`` keeps the room's own) and
 records each object's room. A query window of room r gets ``map_from_query = merged_from_room[r]
-@ map_from_query`` (its GT shifted accordingly) and an encoder that offsets its labels the same
-way (:class:`RoomLabelEncoder`).
+@ map_from_query`` (its GT shifted accordingly). Its encoder (:func:`room_blind_encoder`) is
+never told the room: patches aim at the objects as the query's own scan shows them and
+similarity to every map object decides, so rooms that look alike can be confused
+(docs/scale.md).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import time
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -24,7 +27,7 @@ import numpy as np
 
 from .config import LocalizerConfig
 from .datasets.native import SampleRoot
-from .encoders import PatchEmbeddings, SimulatedEncoder, SimulatedEncoderConfig
+from .encoders import SimulatedEncoder, SimulatedEncoderConfig
 from .evaluate import Pairing, make_window, pairings, window_starts
 from .geometry import pose_errors
 from .localizer import Localizer, QueryWindow
@@ -109,19 +112,20 @@ def merge_scenes(graphs: list[SceneGraph], gap: float = 1.0, name: str | None = 
     return MergedEnvironment(graph, tuple(names), np.array(T_all), stride, np.array(room_of, np.int32), rmin, rmax)
 
 
-class RoomLabelEncoder:
-    """The simulated encoder of a merged map for the frames of room ``r``: the frame's GT
-    instance labels are offset by ``r * id_stride`` first, so they name the room's merged ids."""
+def room_blind_encoder(graph: SceneGraph, seen: SceneGraph, grid: tuple[int, int],
+                       config: SimulatedEncoderConfig) -> SimulatedEncoder:
+    """The simulated encoder of a query against a merged map ``graph`` (or one of its rooms).
 
-    def __init__(self, base: SimulatedEncoder, id_offset: int):
-        self.base, self.id_offset = base, int(id_offset)
-        self.grid = base.grid
+    It knows which object each patch shows (``seen``: the query scan's own scene graph, with
+    the frame's ids), not which room holds it: a correct patch aims at that object's embedding
+    as the query's scan has it, wrong patches at same-class objects of any room, and the
+    localizer's similarity to every map object decides (docs/scale.md)."""
+    return SimulatedEncoder(graph, tuple(grid), config, seen=seen, match_ids=False)
 
-    def encode(self, frame, key: str) -> PatchEmbeddings:
-        if frame.labels is None:
-            return self.base.encode(frame, key)
-        lab = np.where(frame.labels > 0, frame.labels + self.id_offset, 0).astype(np.int32)
-        return self.base.encode(dataclasses.replace(frame, labels=lab), key)
+
+def _tie_rng(seed: int, key: str) -> np.random.Generator:
+    """Seeded per query: retrieval ties go to a random room, not the first one listed."""
+    return np.random.default_rng([seed, zlib.crc32(key.encode()), 81])
 
 
 # ------------------------------------------------------------------------------------------
@@ -139,14 +143,15 @@ def evaluate_merged(root: SampleRoot, cfg: LocalizerConfig, query_scenes: list[s
     maps = [p.map_scene for p in prs]
     env = merge_scenes([root.scene_graph(m) for m in maps], gap=gap)
     enc_cfg = encoder_cfg or SimulatedEncoderConfig(seed=cfg.seed)
-    base = SimulatedEncoder(env.graph, tuple(cfg.patch_grid), enc_cfg)
+    grid = tuple(cfg.patch_grid)
     db = RetrievalDatabase.from_graphs({m: root.scene_graph(m) for m in maps})
-    qenc = QueryEncoder(tuple(cfg.patch_grid), enc_cfg, view_noise)
+    qenc = QueryEncoder(grid, enc_cfg, view_noise)
     room_graphs = [env.room_graph(r) for r in range(len(maps))]
-    room_encoders = [SimulatedEncoder(g, tuple(cfg.patch_grid), enc_cfg) for g in room_graphs]
     rows = []
     for pr in prs:
-        r = env.room_index(pr.map_scene)
+        seen = root.scene_graph(pr.query_scene)
+        merged_enc = room_blind_encoder(env.graph, seen, grid, enc_cfg)
+        room_encs = [room_blind_encoder(g, seen, grid, enc_cfg) for g in room_graphs]
         for seq in root.scenes[pr.query_scene].sequences:
             n = len(root.sequence(pr.query_scene, seq))
             for start in window_starts(n, length, windows_per_sequence):
@@ -156,17 +161,17 @@ def evaluate_merged(root: SampleRoot, cfg: LocalizerConfig, query_scenes: list[s
                 gt = win.gt(length - 1)
                 q = QuerySequence(root, pr.query_scene, seq, pr.map_scene)
                 patches = [qenc.encode(q, k) for k in range(start, start + length)]
-                sgl1 = int(ranking(db.frame_scores(patches[0]))[0])
-                seq_sgl = int(ranking(db.sequence_scores(patches))[0])
+                tie = _tie_rng(cfg.seed, f"{pr.query_scene}/{seq}/{start}/{length}")
+                sgl1 = int(ranking(db.frame_scores(patches[0]), tie)[0])
+                seq_sgl = int(ranking(db.sequence_scores(patches), tie)[0])
                 t0 = time.perf_counter()
-                done = Localizer(env.graph, win, RoomLabelEncoder(base, r * env.id_stride), cfg).localize(seed=cfg.seed)
+                done = Localizer(env.graph, win, merged_enc, cfg).localize(seed=cfg.seed)
                 t_merged = time.perf_counter() - t0
                 pe, re = pose_errors(done.mle_pose, gt)
                 found = env.room_at(np.asarray(done.mle_pose)[:2, 3])
                 # two-stage: SG2Loc in the retrieved room (a wrong room gives whatever pose it gives)
                 t0 = time.perf_counter()
-                enc2 = RoomLabelEncoder(room_encoders[seq_sgl], r * env.id_stride)
-                done2 = Localizer(room_graphs[seq_sgl], win, enc2, cfg).localize(seed=cfg.seed)
+                done2 = Localizer(room_graphs[seq_sgl], win, room_encs[seq_sgl], cfg).localize(seed=cfg.seed)
                 t_two = time.perf_counter() - t0
                 pe2, re2 = pose_errors(done2.mle_pose, gt)
                 rows.append({"query": f"{pr.query_scene}/{seq}", "start": start, "room": pr.map_scene,

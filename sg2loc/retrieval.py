@@ -16,6 +16,9 @@ window the correct scene is ranked among a candidate set of 10 or 50 scenes (its
 randomly drawn others, seeded per query), R^t@1/3/5 is the fraction of windows whose scene is
 among the top 1/3/5, time is the scoring time per query (all of its frames against the
 candidate set; encoding excluded), storage is the database's stored object embeddings.
+Ties (equal scores, e.g. frames with no embedded patch, or two scenes with the same objects)
+are broken at random, seeded per query: the correct scene is listed first among the
+candidates and must not win them by its position.
 
 The database holds the *reference* scenes of one or more native roots (scenes that are not a
 rescan); a query sequence's correct scene is the scene it was captured in, or for a rescan the
@@ -90,9 +93,15 @@ class RetrievalDatabase:
         return total
 
 
-def ranking(scores: np.ndarray) -> np.ndarray:
-    """Scene indices, best first (ties: lower index first)."""
-    return np.argsort(-np.asarray(scores, np.float64), kind="stable")
+def ranking(scores: np.ndarray, rng: np.random.Generator | None = None) -> np.ndarray:
+    """Scene indices, best first. Equal scores come in a random order drawn from ``rng``
+    (evaluation: the correct scene is listed first, so "lower index first" would count every
+    tie as a hit); without ``rng`` ties keep index order (display only)."""
+    s = np.asarray(scores, np.float64)
+    if rng is None:
+        return np.argsort(-s, kind="stable")
+    perm = rng.permutation(len(s))
+    return perm[np.argsort(-s[perm], kind="stable")]
 
 
 # ------------------------------------------------------------------------------------------
@@ -249,9 +258,10 @@ def evaluate_retrieval(db: RetrievalDatabase, queries: list[QuerySequence], leng
                     cand = candidate_indices(len(db), index[q.target], K, qkey, seed)
                     sub = db.subset(cand)
                     frames = [enc.encode(q, k) for k in range(start, start + L)]
+                    tie = np.random.default_rng([seed, zlib.crc32(qkey.encode()), K, 79])
                     t0 = time.perf_counter()
                     scores = sub.sequence_scores(frames)
-                    order = ranking(scores)
+                    order = ranking(scores, tie)
                     secs += time.perf_counter() - t0
                     ranks.append(int(np.flatnonzero(order == 0)[0]))  # the target is candidate 0
             r = np.asarray(ranks)

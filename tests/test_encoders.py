@@ -94,3 +94,94 @@ def test_same_class_confusion(tiny_scene):
     assert walls
     for p in walls:
         assert labels[pred[p]] == "wall" and tiny_scene.instance_ids[pred[p]] != e.true_ids[p]
+
+
+# ------------------------------------------------------------------------------------------
+# Cross-temporal queries: the encoder aims at the objects as the query's scan shows them
+
+
+def _sample_rescan():
+    from sg2loc.datasets.native import SampleRoot, default_root
+    from sg2loc.evaluate import pairings
+
+    root = SampleRoot(default_root())
+    pr = pairings(root, ["studio_rescan"])[0]
+    return root, pr, root.scene_graph("studio"), root.scene_graph("studio_rescan")
+
+
+def test_rescan_patches_aim_at_the_rescans_embeddings():
+    """A perfect encoder's patch of an object both scans hold is the rescan's (perturbed)
+    vector, not the map's; an object the map lacks still goes to some map object."""
+    root, pr, studio, rescan = _sample_rescan()
+    f = root.sequence("studio_rescan", "seq0").frame(0)
+    perfect = SimulatedEncoderConfig(accuracy=1.0, noise=0.0)
+    e = SimulatedEncoder(studio, (16, 9), perfect, seen=rescan).encode(f, "k")
+    v = np.flatnonzero(e.valid)
+    in_map = np.array([int(i) in studio.index_of_id for i in e.true_ids[v]])
+    assert in_map.any() and (~in_map).any()  # the rescan's new objects (38, 39, 40) are in view
+    shared = v[in_map]
+    want = rescan.embeddings[[rescan.index_of_id[int(i)] for i in e.true_ids[shared]]]
+    np.testing.assert_allclose(e.embeddings[shared], want, atol=1e-6)
+    cos_map = np.sum(e.embeddings[shared] * studio.embeddings[[studio.index_of_id[int(i)] for i in e.true_ids[shared]]], 1)
+    assert np.all(cos_map < 0.98)  # 0.97: the map holds another scan's vector
+    absent = v[~in_map]
+    sims = e.embeddings[absent] @ studio.embeddings.T
+    np.testing.assert_allclose(sims.max(1), 1.0, atol=1e-5)  # exactly some map object (a confusion)
+    # same scan: passing the map as its own view changes nothing, bit for bit
+    cfg = SimulatedEncoderConfig(seed=4)
+    a = SimulatedEncoder(studio, (16, 9), cfg).encode(f, "k2")
+    b = SimulatedEncoder(studio, (16, 9), cfg, seen=studio).encode(f, "k2")
+    assert np.array_equal(a.embeddings, b.embeddings) and np.array_equal(a.valid, b.valid)
+    with pytest.raises(ValueError, match="needs the query's scene graph"):
+        SimulatedEncoder(studio, (16, 9), cfg, match_ids=False)
+
+
+def _captured_encoder(monkeypatch, module):
+    """Replace ``module.Localizer`` by one that records the encoder it is given and stops."""
+    got = {}
+
+    class Stop(Exception):
+        pass
+
+    class Capture:
+        def __init__(self, scene, window, encoder, cfg):
+            got.update(scene=scene, window=window, encoder=encoder)
+            raise Stop
+
+    monkeypatch.setattr(module, "Localizer", Capture)
+    return got, Stop
+
+
+def test_evaluation_and_cli_give_a_rescan_query_its_own_objects(monkeypatch):
+    """run_window (every engine) and `sg2loc localize` build the rescan query's encoder with
+    the rescan's own scene graph; a same-scan window keeps the plain map encoder."""
+    import sg2loc.evaluate as ev
+    import sg2loc.localizer as lz
+    from sg2loc.cli import main
+    from sg2loc.config import preset
+
+    root, pr, studio, rescan = _sample_rescan()
+    cfg = preset("ci")
+    enc_cfg = SimulatedEncoderConfig(seed=cfg.seed)
+    got, Stop = _captured_encoder(monkeypatch, ev)
+    with pytest.raises(Stop):
+        ev.run_window(root, ev.WindowTask(pr, "seq0", 0, 2), cfg, encoder_cfg=enc_cfg)
+    w = got["window"]
+    want = SimulatedEncoder(studio, tuple(cfg.patch_grid), enc_cfg, seen=rescan).encode(w.frames[0], w.keys[0])
+    old = SimulatedEncoder(studio, tuple(cfg.patch_grid), enc_cfg).encode(w.frames[0], w.keys[0])
+    out = got["encoder"].encode(w.frames[0], w.keys[0])
+    assert np.array_equal(out.embeddings, want.embeddings) and not np.array_equal(out.embeddings, old.embeddings)
+    own = ev.pairings(root, ["office"])[0]
+    with pytest.raises(Stop):
+        ev.run_window(root, ev.WindowTask(own, "seq0", 0, 2), cfg, encoder_cfg=enc_cfg)
+    assert got["encoder"].seen is None
+
+    got, Stop = _captured_encoder(monkeypatch, lz)
+    with pytest.raises(Stop):
+        main(["localize", "--scene", "studio_rescan", "--length", "2", "--preset", "ci"])
+    w = got["window"]
+    want = SimulatedEncoder(studio, tuple(cfg.patch_grid), enc_cfg, seen=rescan).encode(w.frames[1], w.keys[1])
+    assert np.array_equal(got["encoder"].encode(w.frames[1], w.keys[1]).embeddings, want.embeddings)
+    with pytest.raises(Stop):
+        main(["localize", "--scene", "studio_rescan", "--own-map", "--length", "2", "--preset", "ci"])
+    assert got["encoder"].seen is None

@@ -15,7 +15,7 @@ from sg2loc.datasets import sgloc as G
 from sg2loc.datasets.native import SampleRoot
 from sg2loc.encoders import patch_majority
 
-from test_import_scan3r import REF, make_3rscan
+from test_import_scan3r import REF, RES, make_3rscan
 
 D = 1536
 
@@ -148,53 +148,78 @@ def test_unreadable_pickle_is_one_line(tmp_path):
         G.load_patch_features(tmp_path, "s", "3rscan")
 
 
-def _import_with_features(tmp_path):
-    """A 3RScan fixture with SceneGraphLoc features made from the frames' GT objects
-    (prototype + noise, stored in the rotated order), imported with patch-mean embeddings."""
-    root = make_3rscan(tmp_path / "src", n=5)
-    sd = root / "scenes" / REF
+def _scan_features(sd, protos, rng, Dm):
+    """SceneGraphLoc-like features of one fixture scan's frames: each patch = its GT object's
+    prototype + noise (the same prototypes in every scan), stored in the rotated order."""
     geom = R3.load_geometry(sd)
     proj = I.LabelProjector(geom.xyz, geom.faces, geom.instance, threads=1)
-    rng = np.random.default_rng(5)
-    Dm = 96
-    protos = {int(i): unit(rng.normal(size=Dm)) for i in [0] + np.unique(geom.instance).tolist()}
+    K = R3.info_intrinsics(R3.read_info(sd / "sequence" / "_info.txt"))
     feats, annos = {}, {}
     for k in range(5):
         fid = f"{k:06d}"
         P = I.read_matrix(sd / "sequence" / f"frame-{fid}.pose.txt")
         if not np.all(np.isfinite(P)):
             continue
-        lab = proj.render(P, R3.info_intrinsics(R3.read_info(sd / "sequence" / "_info.txt")))
-        ids, _ = patch_majority(lab, (16, 9))
+        ids, _ = patch_majority(proj.render(P, K), (16, 9))
         land = np.stack([protos[int(i)] + 0.3 * unit(rng.normal(size=Dm)) for i in ids]).reshape(9, 16, Dm)
         feats[fid] = rotated(land)
         annos[fid] = ids.reshape(9, 16)
-    write_files(root / "files", REF, feats, annos)
+    proj.close()
+    return feats, annos
+
+
+def _import_with_features(tmp_path, rescans=True):
+    """A 3RScan fixture (reference + rescan) with SceneGraphLoc features made from the frames'
+    GT objects, imported with patch-mean embeddings: each scan's map embeddings come from its
+    own frames, and its queries are evaluated against the *other* scan's map."""
+    root = make_3rscan(tmp_path / "src", n=5)
+    rng = np.random.default_rng(5)
+    Dm = 96
+    ids = np.unique(R3.load_geometry(root / "scenes" / REF).instance).tolist()
+    protos = {int(i): unit(rng.normal(size=Dm)) for i in [0] + ids}
+    for scan in (REF, RES):
+        feats, annos = _scan_features(root / "scenes" / scan, protos, rng, Dm)
+        write_files(root / "files", scan, feats, annos)
     out = tmp_path / "native"
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        R3.import_3rscan(root, out, scans=[REF], rescans=False, features=root / "files",
+        R3.import_3rscan(root, out, scans=[REF], rescans=rescans, features=root / "files",
                          object_embeddings="patch-mean", min_frames=3)
     return out, Dm
 
 
+def test_patch_mean_refuses_a_scan_evaluated_against_its_own_map(tmp_path):
+    """Without its rescan, the reference's queries would be localised against the map whose
+    embeddings were averaged from those very query patches: the import refuses, in one line."""
+    with pytest.raises(I.DatasetError, match="own frames, which are also its queries") as e:
+        _import_with_features(tmp_path, rescans=False)
+    assert "\n" not in str(e.value) and REF in str(e.value)
+    assert R3.own_map_scans([REF, RES], {RES: {"reference": REF, "reference_from_scan": np.eye(4)}}) == []
+    assert R3.own_map_scans([REF], {RES: {"reference": REF, "reference_from_scan": np.eye(4)}}) == [REF]
+    assert R3.own_map_scans([RES], {RES: {"reference": REF, "reference_from_scan": np.eye(4)}}) == [RES]
+
+
 def test_import_3rscan_with_features_end_to_end(tmp_path):
-    """After import, the precomputed encoder's top-1 object per patch is the patch's GT
-    object, i.e. features, annotations, map embeddings and keys line up."""
+    """After import, the precomputed encoder's top-1 object per patch (rescan queries against
+    the reference's map, as evaluated) is the patch's GT object, i.e. features, annotations,
+    map embeddings and keys line up."""
     out, Dm = _import_with_features(tmp_path)
     r = SampleRoot(out)
     sg = r.scene_graph(REF)
     assert sg.embeddings.shape[1] == Dm and "patch features" in sg.meta["embeddings"]
-    seq = r.scenes[REF].sequences[0]
+    assert r.scenes[RES].rescan_of == REF
+    seq = r.scenes[RES].sequences[0]
     enc = G.native_encoder(out)
-    s = r.sequence(REF, seq)
+    s = r.sequence(RES, seq)
+    # only objects the reference's own frames saw have a patch-mean embedding (the others are 0)
+    seen = {int(i) for i, e in zip(sg.instance_ids, sg.embeddings) if np.linalg.norm(e) > 0}
     hits = total = 0
     for k in range(len(s)):
         f = s.frame(k)
-        e = enc.encode(f, f"{REF}/{seq}/{f.frame_id}")
+        e = enc.encode(f, f"{RES}/{seq}/{f.frame_id}")
         ids, share = patch_majority(f.labels, (16, 9))
         top = sg.instance_ids[np.argmax(e.embeddings @ sg.embeddings.T, axis=1)]
-        m = (ids > 0) & (share > 0.8)
+        m = (ids > 0) & (share > 0.8) & np.isin(ids, list(seen))
         hits += int(np.sum(top[m] == ids[m]))
         total += int(m.sum())
     assert total > 100 and hits / total > 0.9
@@ -206,7 +231,11 @@ def test_eval_with_precomputed_features_and_grid_hint(tmp_path, capsys):
     --set grid that contradicts the stored features is a one-line error."""
     from sg2loc.cli import main
 
+    from sg2loc.evaluate import pairings
+
     out, _ = _import_with_features(tmp_path)
+    # every scan's queries meet the other scan's map, never the one built from their own patches
+    assert sorted((p.query_scene, p.map_scene) for p in pairings(SampleRoot(out))) == sorted([(REF, RES), (RES, REF)])
     common = ["eval", "--dataset", str(out), "--lengths", "3", "--preset", "ci", "--quiet",
               "--set", "refine.enabled=false"]
     assert main(common + ["--encoder", "precomputed", "--out", str(tmp_path / "pre")]) == 0

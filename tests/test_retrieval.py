@@ -58,6 +58,33 @@ def test_ranking_is_descending_and_stable():
     np.testing.assert_array_equal(ranking(np.array([0.2, 0.9, 0.2, 0.5])), [1, 3, 0, 2])
 
 
+def test_ranking_breaks_ties_at_random_with_a_generator():
+    s = np.array([0.2, 0.9, 0.2, 0.5, 0.9])
+    firsts = [int(ranking(s, np.random.default_rng(k))[0]) for k in range(200)]
+    assert set(firsts) == {1, 4} and 70 < firsts.count(1) < 130  # either of the two best, ~half each
+    for k in range(5):
+        order = ranking(s, np.random.default_rng(k))
+        assert sorted(order[:2]) == [1, 4] and order[2] == 3 and sorted(order[3:]) == [0, 2]
+    np.testing.assert_array_equal(ranking(s, np.random.default_rng(3)), ranking(s, np.random.default_rng(3)))
+
+
+def test_a_tie_with_the_correct_scene_is_not_a_hit(rooms):
+    """Every room has an identical twin in the database (the same object embeddings): the
+    correct scene ties with its twin on every window, and listing it first as candidate 0 must
+    not win the tie (the old "lower index first" scored R@1 = 1 here)."""
+    root = SampleRoot(rooms)
+    graphs = {}
+    for k in range(N_ROOMS):
+        g = root.scene_graph(f"room_{k:03d}")
+        graphs[g.name], graphs[g.name + "_twin"] = g, g
+    db = RetrievalDatabase.from_graphs(graphs)
+    _, queries = database_from_roots([root])
+    res = evaluate_retrieval(db, queries, [1], [len(db)], view_noise=0.0)["candidates"][str(len(db))]["1"]
+    assert res["queries"] == 10 * N_ROOMS
+    assert res["r3"] == 1.0  # the plain encoder puts the room and its twin on top ...
+    assert 0.3 < res["r1"] < 0.7  # ... in a random order
+
+
 def test_candidates_hold_the_target_first_and_are_seeded():
     c = candidate_indices(53, 17, 10, "q/seq0/0/5", seed=0)
     assert len(c) == 10 and c[0] == 17 and len(set(c.tolist())) == 10

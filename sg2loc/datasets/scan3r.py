@@ -309,6 +309,18 @@ def load_frames(scan_dir: Path, step: int = 1, max_frames: int | None = None):
 LICENSE_NOTE = "3RScan / 3DSSG data (research licence of the dataset terms; do not redistribute)"
 
 
+def own_map_scans(todo: list[str], transforms: dict) -> list[str]:
+    """The scans of ``todo`` whose queries would be localised against their own map: those
+    imported with neither their reference nor one of their rescans (``evaluate.pairings`` pairs
+    a rescan with its reference and a reference with a rescan)."""
+    paired: set[str] = set()
+    for s in todo:
+        tr = transforms.get(s)
+        if tr and tr["reference"] in todo and tr["reference_from_scan"] is not None:
+            paired |= {s, tr["reference"]}
+    return [s for s in todo if s not in paired]
+
+
 def import_3rscan(src: str | Path, out: str | Path, *, scans: list[str] | None = None,
                   meta: str | Path | None = None, rescans: bool = True, mesh: str = "auto",
                   features: str | Path | None = None, object_embeddings: str = "simulated",
@@ -336,6 +348,14 @@ def import_3rscan(src: str | Path, out: str | Path, *, scans: list[str] | None =
             for r in transforms[s]["rescans"]:
                 if (lay.scans_dir / r).is_dir() and r not in todo:
                     todo.append(r)
+    if object_embeddings != "simulated":
+        # patch-mean / features3d average this scan's own frames, which are also its queries:
+        # scored against that map, a query would be matched with itself (docs/datasets.md).
+        alone = own_map_scans(todo, transforms)
+        if alone:
+            raise DatasetError(f"{alone[0]}: --object-embeddings {object_embeddings} builds the map from the scan's "
+                               "own frames, which are also its queries, and no rescan/reference is imported with it "
+                               "to evaluate them against instead; import it with its rescans or use simulated")
     summary = {"scenes": [], "sequences": {}, "objects": {}, "frames": 0, "skipped_invalid_pose": [],
                "storage_bytes": {}}
     entries = []
