@@ -73,6 +73,35 @@ class SimulatedEncoderConfig:
     as background (no object)."""
     seed: int = 0
     """Seed; combined with the frame key so every frame's output is reproducible."""
+    errors: str = "independent"
+    """"independent": each patch is right or wrong on its own draw. "structured": errors come
+    as the learned encoder's do on real frames (docs/learned-encoder.md, "Structured simulated
+    errors"): a confused object gives one contiguous region of its patches to one look-alike
+    object (confident, ``noise``, when a look-alike: same class or most similar embedding);
+    the rest are scattered errors. The patch accuracy is ``accuracy`` in expectation either
+    way."""
+    region_share: float = 0.9
+    """Structured only: of the wrong patches, the share inside confused-object regions."""
+    region_coverage: float = 0.9
+    """Structured only: share of a confused object's patches its region covers (a band of
+    the object's patches along a random image direction)."""
+    lookalike_share: float = 0.1
+    """Structured only: a confused object whose class has no other map object (or that is
+    not given a same-class confusion) goes to its most similar map embedding with this
+    probability, else to a random map object."""
+    unsure_noise: float = 0.45
+    """Structured only: embedding noise of the wrong patches aimed at a random (not
+    look-alike) object: the learned encoder is less sure of those than of the rest."""
+
+    def __post_init__(self):
+        if self.errors not in ("independent", "structured"):
+            raise ValueError(f"encoder errors must be 'independent' or 'structured', got {self.errors!r}")
+        for k in ("region_share", "region_coverage", "lookalike_share"):
+            v = getattr(self, k)
+            if not 0.0 <= v <= 1.0 or (k == "region_coverage" and v == 0.0):
+                raise ValueError(f"encoder {k} must be in {'(0, 1]' if k == 'region_coverage' else '[0, 1]'}, got {v!r}")
+        if not self.unsure_noise >= 0.0:
+            raise ValueError(f"encoder unsure_noise must be >= 0, got {self.unsure_noise!r}")
 
 
 class SimulatedEncoder:
@@ -126,6 +155,8 @@ class SimulatedEncoder:
         valid = (ids > 0) & (share >= c.min_share)
         target = np.full(P, -1, np.int64)  # map object a wrong (or, without seen, correct) patch aims at
         own = np.full(P, -1, np.int64)  # seen object a correct patch aims at (with seen)
+        if c.errors == "structured":
+            return self._encode_structured(ids, valid, rng)
         u_correct, u_same, u_pick, noise = rng.random(P), rng.random(P), rng.random(P), rng.normal(size=(P, D))
         for p in np.flatnonzero(valid):
             true = self._index.get(int(ids[p]), -1) if self.match_ids else -1
@@ -158,6 +189,95 @@ class SimulatedEncoder:
         if self.seen is not None:
             aim = np.where((own >= 0)[:, None], self._seen_emb[np.maximum(own, 0)], aim)
         e = aim[v] + c.noise * noise[v] / np.sqrt(D)
+        emb[v] = e / np.linalg.norm(e, axis=1, keepdims=True)
+        return PatchEmbeddings(embeddings=emb, valid=v, grid=self.grid,
+                               true_ids=np.where(valid, ids, 0).astype(np.int32))
+
+    def _wrong_pools(self, pid: int):
+        """(map index of the patch's own object or -1, seen index or -1, present, same-class
+        pool, other pool) for instance id ``pid``, by the independent mode's rules."""
+        O = len(self._emb)
+        true = self._index.get(pid, -1) if self.match_ids else -1
+        s = -1 if self.seen is None else self._seen_index.get(pid, -1)
+        present = true >= 0 if self.match_ids else s >= 0
+        if true >= 0:
+            same = np.flatnonzero((self._labels == self._labels[true]) & (np.arange(O) != true))
+            others = np.flatnonzero(np.arange(O) != true)
+        elif present:
+            same = np.flatnonzero(self._labels == self._seen_labels[s])
+            others = np.arange(O)
+        else:
+            same = np.array([], np.int64)
+            others = np.arange(O)
+        return true, s, present, same, others
+
+    def _encode_structured(self, ids: np.ndarray, valid: np.ndarray, rng: np.random.Generator) -> PatchEmbeddings:
+        """errors="structured" (see SimulatedEncoderConfig.errors).
+
+        Per object in view: confused with probability q, then a band covering
+        ``region_coverage`` of its patches (ordered along a random direction) aims at one
+        wrong object; otherwise each patch is wrong with probability r. q and r are set so a
+        patch is wrong with probability 1 - accuracy and ``region_share`` of the errors are in
+        regions. Objects absent from the map are wholly one region (as the independent mode,
+        every patch of theirs is wrong).
+        """
+        c = self.config
+        P, D = len(ids), self._emb.shape[1]
+        cols, rows = self.grid
+        err = 1.0 - c.accuracy
+        q = min(1.0, err * c.region_share / c.region_coverage)
+        cover = err * c.region_share / q if q > 0 else 0.0
+        rest = err - q * cover  # error mass left for scattered patches
+        r = rest / (1.0 - q * cover) if q * cover < 1.0 else 0.0
+        target = np.full(P, -1, np.int64)
+        own = np.full(P, -1, np.int64)
+        noisy = np.zeros(P, bool)  # wrong, aimed at no look-alike: unsure_noise
+        xy = np.stack([np.arange(P) % cols, np.arange(P) // cols], 1).astype(np.float64)
+        for pid in np.unique(ids[valid]):
+            m = np.flatnonzero(valid & (ids == pid))
+            true, s, present, same, others = self._wrong_pools(int(pid))
+            u_conf, u_same, u_look, u_pick, u_band = rng.random(5)
+            ang = rng.random() * 2 * np.pi
+            u_patch, u_spick, u_ssame = rng.random(len(m)), rng.random(len(m)), rng.random(len(m))
+            region = np.zeros(len(m), bool)
+            if not present:
+                region[:] = True
+            elif u_conf < q:
+                # the band: patches ranked along a random direction, a random start, cyclic
+                rank = np.argsort(np.argsort(xy[m] @ np.array([np.cos(ang), np.sin(ang)]), kind="stable"))
+                pos = (rank + u_band * len(m)) % len(m)
+                region = pos < cover * len(m)
+            scattered = ~region & (u_patch < r) if present else np.zeros(len(m), bool)
+            if region.any() and len(others):
+                ref = self._emb[true] if true >= 0 else (self._seen_emb[s] if s >= 0 else None)
+                if len(same) and u_same < c.same_class_share:
+                    t = same[min(int(u_pick * len(same)), len(same) - 1)]
+                elif ref is not None and u_look < c.lookalike_share:
+                    t = others[int(np.argmax(self._emb[others] @ ref))]
+                else:  # a random object (absent objects resemble nothing): unsure
+                    t = others[min(int(u_pick * len(others)), len(others) - 1)]
+                    noisy[m[region]] = True
+                target[m[region]] = t
+            for j in np.flatnonzero(scattered):
+                look = len(same) and u_ssame[j] < c.same_class_share
+                pool = same if look else others
+                if len(pool):
+                    target[m[j]] = pool[min(int(u_spick[j] * len(pool)), len(pool) - 1)]
+                    noisy[m[j]] = not look
+            ok = m[~region & ~scattered]
+            if present:
+                if s >= 0:
+                    own[ok] = s
+                else:
+                    target[ok] = true
+        noise = rng.normal(size=(P, D))
+        emb = np.zeros((P, D), np.float32)
+        v = (target >= 0) | (own >= 0)
+        aim = self._emb[np.maximum(target, 0)]
+        if self.seen is not None:
+            aim = np.where((own >= 0)[:, None], self._seen_emb[np.maximum(own, 0)], aim)
+        sigma = np.where(noisy, c.unsure_noise, c.noise)[:, None]
+        e = aim[v] + sigma[v] * noise[v] / np.sqrt(D)
         emb[v] = e / np.linalg.norm(e, axis=1, keepdims=True)
         return PatchEmbeddings(embeddings=emb, valid=v, grid=self.grid,
                                true_ids=np.where(valid, ids, 0).astype(np.int32))

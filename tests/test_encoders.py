@@ -185,3 +185,127 @@ def test_evaluation_and_cli_give_a_rescan_query_its_own_objects(monkeypatch):
     with pytest.raises(Stop):
         main(["localize", "--scene", "studio_rescan", "--own-map", "--length", "2", "--preset", "ci"])
     assert got["encoder"].seen is None
+
+
+# ------------------------------------------------------------------------------------------
+# errors="structured": regions of one look-alike object, as the learned encoder's errors
+
+
+def _old_independent_encode(enc, frame, key):
+    """A frozen copy of the independent mode's algorithm before errors="structured" existed."""
+    import zlib
+    from sg2loc.encoders import patch_majority
+    c = enc.config
+    rng = np.random.default_rng([c.seed, zlib.crc32(key.encode())])
+    ids, share = patch_majority(frame.labels, enc.grid)
+    P, D = len(ids), enc._emb.shape[1]
+    O = len(enc._emb)
+    valid = (ids > 0) & (share >= c.min_share)
+    target, own = np.full(P, -1, np.int64), np.full(P, -1, np.int64)
+    u_correct, u_same, u_pick, noise = rng.random(P), rng.random(P), rng.random(P), rng.normal(size=(P, D))
+    for p in np.flatnonzero(valid):
+        true = enc._index.get(int(ids[p]), -1) if enc.match_ids else -1
+        s = -1 if enc.seen is None else enc._seen_index.get(int(ids[p]), -1)
+        present = true >= 0 if enc.match_ids else s >= 0
+        if present and u_correct[p] < c.accuracy:
+            if s >= 0:
+                own[p] = s
+            else:
+                target[p] = true
+            continue
+        if true >= 0:
+            same = np.flatnonzero((enc._labels == enc._labels[true]) & (np.arange(O) != true))
+            others = np.flatnonzero(np.arange(O) != true)
+        elif present:
+            same = np.flatnonzero(enc._labels == enc._seen_labels[s])
+            others = np.arange(O)
+        else:
+            same, others = np.array([], np.int64), np.arange(O)
+        pool = same if (len(same) and u_same[p] < c.same_class_share) else others
+        if len(pool) == 0:
+            continue
+        target[p] = pool[min(int(u_pick[p] * len(pool)), len(pool) - 1)]
+    emb = np.zeros((P, D), np.float32)
+    v = (target >= 0) | (own >= 0)
+    aim = enc._emb[np.maximum(target, 0)]
+    if enc.seen is not None:
+        aim = np.where((own >= 0)[:, None], enc._seen_emb[np.maximum(own, 0)], aim)
+    e = aim[v] + c.noise * noise[v] / np.sqrt(D)
+    emb[v] = e / np.linalg.norm(e, axis=1, keepdims=True)
+    return emb, v, np.where(valid, ids, 0).astype(np.int32)
+
+
+def test_default_error_mode_is_bit_identical_to_the_old_algorithm():
+    root, pr, studio, rescan = _sample_rescan()
+    seq = root.sequence("studio_rescan", "seq0")
+    assert SimulatedEncoderConfig().errors == "independent"
+    for cfg in (SimulatedEncoderConfig(), SimulatedEncoderConfig(accuracy=0.3, same_class_share=0.9, noise=0.5, seed=2)):
+        for enc in (SimulatedEncoder(studio, (16, 9), cfg), SimulatedEncoder(studio, (16, 9), cfg, seen=rescan),
+                    SimulatedEncoder(studio, (16, 9), cfg, seen=rescan, match_ids=False)):
+            for k in (0, 9):
+                got = enc.encode(seq.frame(k), f"q/{k}")
+                emb, v, ids = _old_independent_encode(enc, seq.frame(k), f"q/{k}")
+                assert np.array_equal(got.embeddings, emb) and np.array_equal(got.valid, v)
+                assert np.array_equal(got.true_ids, ids) and got.confidence is None
+
+
+def _error_structure(scene, cfg, frames, n_keys):
+    """-> (accuracy, marginal error, P(4-neighbour wrong | wrong), P(same wrong object | both wrong))."""
+    idx = scene.index_of_id
+    wrong_n = lab_n = pw = pww = same = 0
+    for f in frames:
+        enc = SimulatedEncoder(scene, (16, 9), cfg)
+        for key in range(n_keys):
+            e = enc.encode(f, f"k{key}")
+            if key == 0:
+                gt = np.array([idx.get(int(i), -1) if i else -1 for i in e.true_ids])
+            gt = np.where(e.valid, gt, -1)
+            pred = np.where(e.valid, (e.embeddings @ scene.embeddings.T).argmax(1), -1)
+            lab, wrong = gt >= 0, (gt >= 0) & (pred != gt)
+            lab_n, wrong_n = lab_n + lab.sum(), wrong_n + wrong.sum()
+            L, W, Pr = lab.reshape(9, 16), wrong.reshape(9, 16), pred.reshape(9, 16)
+            for a, b in ((np.s_[:, :-1], np.s_[:, 1:]), (np.s_[:-1, :], np.s_[1:, :])):
+                for x, y in ((a, b), (b, a)):
+                    both = L[x] & L[y] & W[x]
+                    pw, pww = pw + both.sum(), pww + (both & W[y]).sum()
+                    same += (both & W[y] & (Pr[x] == Pr[y])).sum()
+    return 1 - wrong_n / lab_n, wrong_n / lab_n, pww / pw, same / max(pww, 1)
+
+
+def test_structured_errors_keep_the_accuracy_and_come_in_regions(tiny_scene):
+    frames = tiny_window(tiny_scene, 2).frames
+    for acc in (0.3, 0.75):
+        s_acc, s_err, s_nb, s_same = _error_structure(
+            tiny_scene, SimulatedEncoderConfig(accuracy=acc, noise=0.0, errors="structured", seed=1), frames, 60)
+        i_acc, i_err, i_nb, i_same = _error_structure(
+            tiny_scene, SimulatedEncoderConfig(accuracy=acc, noise=0.0, seed=1), frames, 60)
+        assert abs(s_acc - acc) < 0.04 and abs(i_acc - acc) < 0.04
+        # a wrong patch's neighbour is wrong far more often than any patch, and on the same
+        # wrong object; the independent mode's neighbours are wrong at the marginal rate
+        assert s_nb > s_err + 0.25 * (1 - s_err) and s_same > 0.7
+        assert abs(i_nb - i_err) < 0.04 and i_same < 0.5
+
+
+def test_structured_look_alike_mistakes_are_confident(tiny_scene):
+    """Wrong regions aimed at a same-class object carry ``noise``; random ones ``unsure_noise``."""
+    f = tiny_window(tiny_scene, 1).frames[0]
+    labels = np.array(tiny_scene.labels())
+    cfg = SimulatedEncoderConfig(accuracy=0.0, same_class_share=1.0, noise=0.0, unsure_noise=1.0, errors="structured")
+    e = SimulatedEncoder(tiny_scene, (16, 9), cfg).encode(f, "w")
+    cos = e.embeddings @ tiny_scene.embeddings.T
+    pred = cos.argmax(1)
+    walls = [p for p in np.flatnonzero(e.valid) if labels[tiny_scene.index_of_id[int(e.true_ids[p])]] == "wall"]
+    assert walls
+    for p in walls:  # another wall, exactly its embedding (confident)
+        assert labels[pred[p]] == "wall" and tiny_scene.instance_ids[pred[p]] != e.true_ids[p]
+        assert cos[p, pred[p]] > 1 - 1e-5
+    lone = [p for p in np.flatnonzero(e.valid) if (labels == labels[tiny_scene.index_of_id[int(e.true_ids[p])]]).sum() == 1]
+    if lone:  # a class with one object: a random wrong object, a noisy embedding
+        assert np.median(cos[lone].max(1)) < 0.9
+
+
+@pytest.mark.parametrize("bad", [dict(errors="blobs"), dict(region_share=1.5), dict(region_coverage=0.0),
+                                 dict(lookalike_share=-0.1), dict(unsure_noise=-1.0)])
+def test_structured_config_rejects_bad_values(bad):
+    with pytest.raises(ValueError, match="encoder "):
+        SimulatedEncoderConfig(**bad)
