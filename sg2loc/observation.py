@@ -8,7 +8,7 @@ Scores (paper Sec. 3.3-3.4):
 - semantic s   = (1/P) Σ_p (1 + cos(ê_p, e_pred(p))) · [pred(p) == raycast(p)]  in [0, 2]
 - depth   s_d  = 1 - mean_r |Z_render(r) - Z_query(r)|  over rays with valid query depth
   ("reference" mode: 2 (1 - min(mean clip(|.|, cap), cap) / cap), in [0, 2])
-- colour  s_i  = rgb_scale · SSIM(render, query), misses excluded
+- colour  s_i  = rgb_scale · clip(SSIM(render, query), 0, 1), misses excluded
 - L = exp(-(s_max - (λ0 s + λ1 s_d + λ2 s_i))² / 2σ²), kept as a log-likelihood.
 """
 
@@ -214,7 +214,9 @@ def depth_score(ranges: np.ndarray, obs: FrameObservation, cfg: ObservationConfi
 
 
 def ssim_score(render: np.ndarray, hit: np.ndarray, obs: FrameObservation, window: int) -> np.ndarray:
-    """Mean SSIM (N,) of renders (N, rows, cols, C) against the query, misses excluded.
+    """Mean SSIM (N,) of renders (N, rows, cols, C) against the query, misses excluded,
+    clipped to [0, 1] (paper Sec. 3.4: the colour score lies in [0, 1]; an anti-correlated
+    render scores 0, not a negative value).
 
     Box window, valid region (windows touching a miss or the border are left out), sample
     variance correction w²/(w²-1), C1 = 0.01², C2 = 0.03²; channel mean. Images are stacked
@@ -260,7 +262,8 @@ def ssim_score(render: np.ndarray, hit: np.ndarray, obs: FrameObservation, windo
     else:
         ssim = ssim.mean(-1)
     n = full.sum((1, 2))
-    return np.where(n > 0, (ssim * full).sum((1, 2)) / np.maximum(n, 1), 0.0).astype(np.float32)
+    mean = np.where(n > 0, (ssim * full).sum((1, 2)) / np.maximum(n, 1), 0.0)
+    return np.clip(mean, 0.0, 1.0).astype(np.float32)
 
 
 def torch_device():
@@ -274,7 +277,8 @@ def ssim_score_torch(render: np.ndarray, hit: np.ndarray, obs: FrameObservation,
                      device=None) -> np.ndarray:
     """:func:`ssim_score` in torch (``observation.backend = "torch"``): box means by
     ``avg_pool2d`` (stride 1, no padding = the valid region), the mask by a min-pool of the
-    hit mask. On ``device`` (default :func:`torch_device`); same values up to rounding."""
+    hit mask, the mean clipped to [0, 1]. On ``device`` (default :func:`torch_device`); same
+    values up to rounding."""
     import torch
     import torch.nn.functional as F
 
@@ -299,7 +303,7 @@ def ssim_score_torch(render: np.ndarray, hit: np.ndarray, obs: FrameObservation,
     full = (-F.max_pool2d(-h, window, stride=1))[:, 0] > 0.5  # no miss in the window
     n = full.sum((1, 2))
     s = torch.where(n > 0, (ssim * full).sum((1, 2)) / n.clamp(min=1), torch.zeros_like(n, dtype=ssim.dtype))
-    return s.float().cpu().numpy()
+    return s.clamp(0.0, 1.0).float().cpu().numpy()
 
 
 def s_max_of(cfg: ObservationConfig, has_depth: bool) -> float:

@@ -1,10 +1,12 @@
 """PnP refinement of the filter pose (paper Sec. 3.6).
 
-For each refined frame: render ``n_views`` views of the coarse map (the MLE view and yaw pans
-spread over ±45°, levelled by the known gravity), match each with the query image, lift the
-render keypoints to 3D with the rendered ray ranges (a ray-mesh intersection per pixel,
-vectorised), pool the 2D-3D matches of all views and solve RANSAC PnP with pycolmap. The
-frame with the most inliers wins; its pose is carried to the last frame with the odometry.
+For each refined frame: render ``n_views`` views of the coarse map (the MLE view and distinct
+non-zero yaw pans spread over ±45°, :func:`view_pans`, levelled by the known gravity), match
+each with the query image, lift the render keypoints to 3D with the rendered ray ranges (a
+ray-mesh intersection per pixel, vectorised), pool the 2D-3D matches of all views and solve
+RANSAC PnP with pycolmap. Of the frames whose refined pose is accepted (below), the one with
+the most inliers wins; its pose is carried to the last frame with the odometry. No accepted
+frame: the filter pose is kept.
 
 Matcher: RoMa v2 weights cannot be downloaded here, so OpenCV SIFT with a ratio test stands in
 (spec §10). The coarse map has only flat per-vertex colours, so matches are scarce; a refined
@@ -33,6 +35,21 @@ class FrameRefinement:
     matches: int
     accepted: bool
     reason: str
+
+
+def view_pans(n_views: int, yaw_range_deg: float) -> list[float]:
+    """Yaw offsets (deg) of the rendered views: 0 (the MLE view) first, then ``n_views - 1``
+    distinct non-zero pans reaching ±yaw_range_deg, evenly spaced on each side (the extra one
+    of an odd count on the negative side). Paper Sec. 3.6: the MLE view and five others within
+    ±45°, e.g. [0, -45, -30, -15, 22.5, 45]. A pan of 0 would render the MLE view again and
+    count its matches twice."""
+    if n_views < 1:
+        raise ValueError(f"n_views must be >= 1, got {n_views}")
+    n = n_views - 1
+    neg, pos = (n + 1) // 2, n // 2
+    r = float(yaw_range_deg)
+    return ([0.0] + [-r * k / neg for k in range(neg, 0, -1)]
+            + [r * k / pos for k in range(1, pos + 1)])
 
 
 def render_view(caster: RayCaster, world_from_cam: np.ndarray, intr: Intrinsics):
@@ -89,8 +106,7 @@ def refine_frame(caster: RayCaster, query_rgb: np.ndarray, intr: Intrinsics,
     q = query_rgb if ri.width == query_rgb.shape[1] else cv2.resize(query_rgb, (ri.width, ri.height), interpolation=cv2.INTER_AREA)
     qg = cv2.cvtColor(np.ascontiguousarray(q), cv2.COLOR_RGB2GRAY)
     xyz, yaw, tilt = state_from_pose(T0)
-    pans = [0.0] + (list(np.linspace(-cfg.yaw_range_deg, cfg.yaw_range_deg, cfg.n_views - 1))
-                    if cfg.n_views > 1 else [])
+    pans = view_pans(cfg.n_views, cfg.yaw_range_deg)
     sift = _sift(cfg.max_features)
     query_features = sift.detectAndCompute(qg, None)  # once per frame, not once per view
     p2, p3 = [], []
@@ -133,7 +149,7 @@ def refine_frame(caster: RayCaster, query_rgb: np.ndarray, intr: Intrinsics,
 
 def refine_window(loc, state):
     """Refine the localizer's final MLE over its window (paper: every frame, MLE carried back
-    through the odometry; keep the frame with most inliers). -> RefineSummary."""
+    through the odometry; keep the accepted frame with the most inliers). -> RefineSummary."""
     from .localizer import RefineSummary
 
     cfg = loc.config.refine

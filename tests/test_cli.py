@@ -38,7 +38,7 @@ def test_localize_record_and_json(root, tmp_path, capsys):
                "--preset", "ci", "--set", "refine.enabled=false", "--record", str(rec), "--json", str(js)])
     assert rc == 0
     res = json.loads(js.read_text())
-    assert res["position_error_m"] < 0.3
+    assert res["position_error_m"] < 0.15  # measured 0.083 m (ci preset, JPEG renders of the map)
     snaps, meta = read_recording(rec)
     assert snaps[-1].phase == "done" and meta["result"]["length"] == 4
     assert np.allclose(snaps[-1].mle_pose, res["final_pose"])

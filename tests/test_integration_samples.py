@@ -26,6 +26,7 @@ def test_localizes_a_short_cross_temporal_sample_sequence():
                                            "resample.min_particles": "300"})
     done = Localizer(scene, win, SimulatedEncoder(scene), cfg).localize(seed=0)
     pe, re = pose_errors(done.mle_pose, win.gt(5))
-    assert pe < 0.25 and re < 5.0, (pe, re)
+    # Measured: the filter pose 0.083 m, 1.04°; 0.005 m, 0.20° after the depth refinement.
+    assert pe < 0.15 and re < 2.0, (pe, re)
     # The first update saw the whole floor; the filter then ran on the KLD minimum.
     assert done.state.round_particles[0] > 2000 and min(done.state.round_particles) >= 300

@@ -36,7 +36,7 @@ def test_localizes_the_tiny_room(setup):
     scene, win, enc, cfg = setup
     done = Localizer(scene, win, enc, cfg).localize(seed=0)
     pe, re = pose_errors(done.mle_pose, win.gt(len(win) - 1))
-    assert pe < 0.3 and re < 10, (pe, re)
+    assert pe < 0.05 and re < 2.5, (pe, re)  # measured 0.023 m, 1.41° (ci preset, exact renders)
 
 
 def test_step_is_pure_and_resumable(setup):
