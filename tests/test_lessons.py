@@ -61,10 +61,11 @@ def test_lesson_low_encoder_accuracy_keeps_several_modes_in_the_office(root):
     ups_c, _, _ = round_one(root, "ambiguity", contrast=True)
     modes = [len(weight_modes(u.state.particles)) for u in ups]
     modes_c = [len(weight_modes(u.state.particles)) for u in ups_c]
-    # Frames 2-4: several separated clusters at accuracy 0.3, one at 0.9.
-    assert all(m >= 2 for m in modes[1:4]), modes
+    # Frames 1-3: several separated clusters at accuracy 0.3, one at 0.9 from frame 2 on (with
+    # SSIM clipped to [0, 1], as the paper defines it, the clusters merge one frame earlier).
+    assert all(m >= 2 for m in modes[0:3]), modes
     assert all(m == 1 for m in modes_c[1:4]), modes_c
-    assert sum(modes) >= sum(modes_c) + 5, (modes, modes_c)
+    assert sum(modes) >= sum(modes_c) + 3, (modes, modes_c)  # measured 13 vs 10
 
 
 def test_lesson_symmetric_room_has_two_twin_modes_until_the_tie_breaks(root):

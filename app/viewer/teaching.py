@@ -166,7 +166,7 @@ LESSONS = (
            "encoder accuracy 0.9 instead of 0.3",
            "The office has four identical desks and chairs. At encoder accuracy 0.3, every wrong patch "
            "names another object *of the same class*, so the patch labels fit several desks almost equally "
-           "well: the weights keep **two or three separated clusters** (teaching mode counts them) for four "
+           "well: the weights keep **two or three separated clusters** (teaching mode counts them) for three "
            "frames before one wins. Start an A/B compare on \"encoder accuracy\" with 0.9 (or raise it in "
            "the Encoder panel and re-run from the start): there the clusters merge into one after the "
            "first frame."),
