@@ -22,12 +22,13 @@ from sg2loc.visualize import depth_image, label_image
 
 from sg2loc.scene import SceneFormatError
 
-from .session import SessionError, SessionSpec, flatten_config, snapshot_summary
+from .session import SessionError, SessionSpec, flatten_config, predicted_confidence, snapshot_summary
 from .thumbnails import png_bytes
 
 log = logging.getLogger("sg2loc.app")
 
-IMAGE_KINDS = ("query", "depth", "predicted_labels", "rendered_labels_mle", "rendered_labels_gt")
+IMAGE_KINDS = ("query", "depth", "predicted_labels", "predicted_confidence", "rendered_labels_mle",
+               "rendered_labels_gt")
 STEP_TIMEOUT_S = 600.0
 
 # Limits on every field of every request: strings, lists and maps are bounded, numbers
@@ -73,6 +74,10 @@ class SceneDetail(SceneSummary):
 
 class EncoderSettings(BaseModel):
     model_config = ConfigDict(extra="forbid")
+    kind: Literal["simulated", "learned", "precomputed"] | None = Field(
+        None, description="simulated (from GT labels), learned (the map's trained encoder; trained in the "
+                          "background first when not shipped or cached: see encoder_training in the state), "
+                          "or precomputed (stored features, where the scene has them)")
     accuracy: float | None = Field(None, ge=0, le=1, description="P(a patch points to its true object)")
     same_class_share: float | None = Field(None, ge=0, le=1, description="share of wrong patches on the same class")
     noise: float | None = Field(None, ge=0, le=5, description="embedding noise std. dev.")
@@ -154,6 +159,13 @@ class SessionState(BaseModel):
     rot_error: float | None = Field(None, description="degrees")
     kld_bins: int | None = None
     timings: dict[str, float] = Field(default_factory=dict, description="seconds per stage")
+    encoder: str = Field("simulated", description="the encoder kind in use")
+    encoder_wanted: str = Field("simulated", description="the kind asked for (learned: maybe still training)")
+    encoder_kinds: list[str] = Field(default_factory=list, description="the kinds this window can use")
+    encoder_training: dict | None = Field(None, description="{map, stage (render | train), done, total} while the "
+                                                            "learned encoder trains")
+    encoder_source: dict | None = Field(None, description="the learned encoder's file: map, key, source "
+                                                          "(shipped | cache | trained), path, held_out_accuracy")
 
 
 class Particles(BaseModel):
@@ -183,6 +195,8 @@ class SnapshotOut(BaseModel):
     timings: dict[str, float]
     box: dict | None = Field(None, description="search cube {centre, edge} on reinit")
     predicted_labels: list[list[int]] | None
+    predicted_confidence: list[list[float]] | None = Field(
+        None, description="the encoder's top object probability per patch (the learned encoder; else null)")
     rendered_labels_mle: list[list[int]] | None
     rendered_labels_gt: list[list[int]] | None
     particles: Particles
@@ -192,7 +206,11 @@ class ConfigOut(BaseModel):
     preset: str
     overrides: dict[str, Any]
     config: dict[str, Any]
-    encoder: dict[str, float]
+    encoder: dict[str, float] = Field(description="the simulated encoder's settings")
+    encoder_kind: str = Field("simulated", description="the encoder in use")
+    encoder_wanted: str = Field("simulated", description="the encoder asked for (learned: maybe still training)")
+    encoder_kinds: list[str] = Field(default_factory=list)
+    encoder_training: dict | None = None
     log: list[dict]
 
 
@@ -298,11 +316,14 @@ def build_router(explorer) -> APIRouter:
         s = explorer.sessions.get(sid)
         snap = s.snapshot(k)
         index = k if k >= 0 else s.n_snapshots + k
-        return snapshot_out(snap, index, particles)
+        out = snapshot_out(snap, index, particles)
+        conf = predicted_confidence(s, snap)
+        out["predicted_confidence"] = None if conf is None else np.round(conf, 4).tolist()
+        return out
 
     @r.get("/sessions/{sid}/images/{kind}.png", response_class=Response,
            responses={200: {"content": {"image/png": {}}}},
-           summary="query | depth | predicted_labels | rendered_labels_mle | rendered_labels_gt")
+           summary="query | depth | predicted_labels | predicted_confidence | rendered_labels_mle | rendered_labels_gt")
     def image(sid: SessionId, kind: str = Path(max_length=40),
               k: int | None = Query(None, ge=-1_000_000, le=1_000_000, description="snapshot (default latest)")):
         s = explorer.sessions.get(sid)
@@ -340,6 +361,8 @@ async def _wait(fut, timeout: float, what: str):
 def config_out(s) -> dict:
     return {"preset": s.spec.preset, "overrides": s.overrides(), "config": flatten_config(s.config),
             "encoder": {k: float(getattr(s.encoder_config, k)) for k in ("accuracy", "same_class_share", "noise")},
+            "encoder_kind": s.encoder_kind, "encoder_wanted": s.encoder_wanted, "encoder_kinds": s.encoder_kinds(),
+            "encoder_training": s.encoder_training,
             "log": [{k: v for k, v in e.items()} for e in s.log[-200:]]}
 
 
@@ -361,6 +384,15 @@ def snapshot_out(snap, index: int, n_particles: int) -> dict:
     return d
 
 
+def confidence_image(conf: np.ndarray, width: int = 320) -> np.ndarray:
+    """(rows, cols) probabilities -> an RGB image (viridis: dark = 0, yellow = 1), ``width`` px wide."""
+    g = (np.clip(np.asarray(conf, np.float32), 0, 1) * 255).astype(np.uint8)
+    img = cv2.applyColorMap(g, cv2.COLORMAP_VIRIDIS)[:, :, ::-1]
+    scale = max(1, width // max(img.shape[1], 1))
+    return np.ascontiguousarray(cv2.resize(img, (img.shape[1] * scale, img.shape[0] * scale),
+                                           interpolation=cv2.INTER_NEAREST))
+
+
 def session_image(s, snap, kind: str) -> np.ndarray:
     """(H, W, 3) uint8 RGB image of one kind for a snapshot of a session."""
     f = s.window.frames[int(snap.frame)]
@@ -369,6 +401,12 @@ def session_image(s, snap, kind: str) -> np.ndarray:
     if kind == "depth":
         d = f.depth if f.depth is not None else np.zeros(f.rgb.shape[:2], np.float32)
         return depth_image(d)
+    if kind == "predicted_confidence":
+        conf = predicted_confidence(s, snap)
+        if conf is None:
+            raise SessionError(f"snapshot {snap.step} has no encoder confidence (only the learned encoder gives one)",
+                               404)
+        return confidence_image(conf)
     ids = {"predicted_labels": snap.predicted_labels, "rendered_labels_mle": snap.rendered_labels_mle,
            "rendered_labels_gt": snap.rendered_labels_gt}[kind]
     if ids is None:

@@ -17,6 +17,9 @@ def add_parser(subparsers) -> None:
                    help="close API sessions idle this many seconds (default 900; 0 = never)")
     s.add_argument("--max-workers", type=int, default=None,
                    help="filter steps running at once over all sessions (default min(4, CPUs))")
+    s.add_argument("--encoder-preset", default="default", metavar="NAME",
+                   help="config preset of the learned encoder the encoder picker trains when a map has none "
+                        "shipped or cached: default, or tiny (seconds)")
     s.set_defaults(fn=cmd_serve)
 
 
@@ -27,10 +30,21 @@ def cmd_serve(args) -> int:
 
     _scene_folder(args)
     import os
+    import sys
 
+    from sg2loc.encoder_choice import learned_config
+
+    from .session import LearnedOptions
+
+    try:
+        # the default: no torch import at start-up (it comes with the first learned encoder)
+        lcfg = None if args.encoder_preset == "default" else learned_config(args.encoder_preset)
+    except ValueError as e:
+        print(f"sg2loc: error: {e}", file=sys.stderr)
+        return 2
     return serve(host=args.host, port=args.port, scene=args.scene, root=args.root,
                  token=args.token or os.environ.get("SG2LOC_TOKEN") or None, max_sessions=args.max_sessions,
-                 idle_timeout_s=args.idle_timeout, max_workers=args.max_workers)
+                 idle_timeout_s=args.idle_timeout, max_workers=args.max_workers, learned=LearnedOptions(lcfg))
 
 
 def add_replay_parser(subparsers) -> None:

@@ -8,7 +8,9 @@ branch picker with two branches), inspector (GT scored lower than a wrong winner
 (A/B with both error curves), kidnap (teleport + gizmo), teaching (the explanation text),
 lesson_depletion / lesson_ambiguity / lesson_symmetry, recordings (the Save/Export folder),
 landing_recordings (the landing page's recordings list), replay (a recording opened from the
-landing page's upload), export_gif_frame (one frame of the server-side GIF). Each shot is
+landing page's upload), export_gif_frame (one frame of the server-side GIF), learned_encoder
+(the encoder picker on "learned": its predictions and confidence; the map's shipped or cached
+weights, else trained first, minutes). Each shot is
 driven through the UI (buttons, sliders, dropdowns, the landing page's file upload); Python
 waits on the session's state and places this client's camera (closer to the room or to the
 particles). Prints one line per screenshot.
@@ -26,7 +28,7 @@ from pathlib import Path
 from .bench import ARGS, _wait, wait_viewer_ready
 
 SHOTS = ("timeline", "branches", "inspector", "compare", "kidnap", "teaching", "lessons", "recordings",
-         "landing", "export")
+         "landing", "export", "learned")
 
 
 def small_png(path: Path) -> None:
@@ -330,6 +332,20 @@ def main(argv=None) -> int:
                         d.top("Plots")  # the plots, then the lesson's text
                         d.shot(f"lesson_{key}")
                     d.height(1100)
+
+            if "learned" in only:
+                d.open("?scene=studio_rescan&sequence=seq0&length=8")
+                d.folder("Encoder", True)
+                d.choose("encoder", "learned")
+                wait(lambda: d.session.encoder_kind == "learned", 3600,
+                     "the learned encoder (trained first when the map ships none and none is cached)")
+                d.run_to(lambda: d.session.latest().frame >= 3 and d.session.latest().phase == "update")
+                for f in ("Run", "Timeline", "Plots", "Query"):
+                    d.folder(f, False)
+                d.top()
+                src = d.session.encoder_source or {}
+                print(f"  learned encoder: {src.get('source')} {src.get('path')} held-out {src.get('held_out_accuracy')}")
+                d.shot("learned_encoder")
 
             rec_bytes = None
             if "recordings" in only or "landing" in only or "export" in only:

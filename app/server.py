@@ -39,7 +39,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from sg2loc.datasets.native import SampleRoot, default_root
 from sg2loc.scene import SceneFormatError
 
-from .session import DEFAULT_PRESET, SessionError, SessionManager, SessionSpec
+from .session import DEFAULT_PRESET, LearnedOptions, SessionError, SessionManager, SessionSpec
 
 log = logging.getLogger("sg2loc.app")
 
@@ -85,7 +85,8 @@ class Explorer:
 
     def __init__(self, root: str | Path | None = None, scene: str | None = None, max_sessions: int = 4,
                  default_preset: str = DEFAULT_PRESET, render_profile: str = "lite",
-                 idle_timeout_s: float | None = 900.0, max_workers: int | None = None):
+                 idle_timeout_s: float | None = 900.0, max_workers: int | None = None,
+                 learned: LearnedOptions | None = None):
         self.root = SampleRoot(root or os.environ.get("SG2LOC_SCENES") or default_root())
         if not self.root.scenes:
             raise SceneFormatError(f"{self.root.root}: no scenes found (build them with `sg2loc samples build`)")
@@ -96,7 +97,7 @@ class Explorer:
         self.default_preset = default_preset
         self.render_profile = render_profile
         self.sessions = SessionManager(self.root, max_sessions, idle_timeout_s=idle_timeout_s,
-                                       max_workers=max_workers)
+                                       max_workers=max_workers, learned=learned)
         self.viser = None
         self.viewers: dict[int, object] = {}
         self._viewer_lock = threading.Lock()
@@ -595,7 +596,8 @@ def _port_free(host: str, port: int) -> bool:
 
 def serve(host: str = "127.0.0.1", port: int = 8000, scene: str | None = None, root: str | None = None,
           max_sessions: int = 4, token: str | None = None, idle_timeout_s: float | None = 900.0,
-          max_workers: int | None = None, max_body_bytes: int = MAX_BODY_BYTES, recording: str | None = None) -> int:
+          max_workers: int | None = None, max_body_bytes: int = MAX_BODY_BYTES, recording: str | None = None,
+          learned: LearnedOptions | None = None) -> int:
     """Run the explorer until interrupted; the exit code (2 on a bad argument). ``recording``:
     a recording file to open (`sg2loc replay FILE`); its viewer link is printed."""
     import uvicorn
@@ -608,7 +610,7 @@ def serve(host: str = "127.0.0.1", port: int = 8000, scene: str | None = None, r
         return 2
     try:
         explorer = Explorer(root=root, scene=scene, max_sessions=max_sessions, idle_timeout_s=idle_timeout_s,
-                            max_workers=max_workers)
+                            max_workers=max_workers, learned=learned)
     except (SceneFormatError, SessionError, ValueError) as e:
         print(f"sg2loc: error: {e}", file=sys.stderr)
         return 2

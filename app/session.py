@@ -6,7 +6,12 @@ re-opening on another scene or window, and parameter changes. A parameter change
 between two steps, so it takes effect from the next step, and it is logged in the history.
 
 Callers (viewer callbacks, REST handlers) never block the worker: they enqueue a command and,
-if they want the outcome, wait on the returned future. Listeners (the viewer) are called on
+if they want the outcome, wait on the returned future.
+
+The patch encoder is one of ``sg2loc.encoder_choice.ENCODER_KINDS``: simulated (default),
+learned (the map's shipped or cached weights; when there are none, they are trained on a
+background thread while the filter keeps its current encoder, with "encoder" events reporting
+progress, and swapped in between two steps when ready), or precomputed (stored features). Listeners (the viewer) are called on
 the worker thread after every step and every event; they must not call back into the session
 synchronously (they may enqueue).
 
@@ -30,8 +35,9 @@ import numpy as np
 
 from sg2loc.config import ConfigError, LocalizerConfig, preset as make_preset, with_overrides
 from sg2loc.datasets.native import SampleRoot
+from sg2loc.encoder_choice import ENCODER_KINDS
 from sg2loc.encoders import SimulatedEncoder, SimulatedEncoderConfig
-from sg2loc.evaluate import Pairing, make_window, pairings
+from sg2loc.evaluate import Pairing, make_window, pairings, seen_graph
 from sg2loc.filter import init_box, init_uniform
 from sg2loc.localizer import Localizer, QueryWindow, Snapshot, check_strides
 from sg2loc.scene import SceneFormatError
@@ -95,7 +101,15 @@ class SessionSpec:
     preset: str = DEFAULT_PRESET
     overrides: dict = field(default_factory=dict)
     seed: int | None = None
-    encoder: dict = field(default_factory=dict)  #: accuracy, same_class_share, noise
+    encoder: dict = field(default_factory=dict)  #: kind (ENCODER_KINDS), accuracy, same_class_share, noise
+
+
+@dataclass(frozen=True)
+class LearnedOptions:
+    """How sessions get learned encoders (the server's ``--encoder-preset``; tests: a fast config)."""
+
+    config: Any = None  #: a sg2loc.learned.LearnedEncoderConfig; None: its default
+    cache_dir: str | None = None  #: None: sg2loc.learned.default_cache_dir()
 
 
 def _plain(v: Any) -> Any:
@@ -125,8 +139,11 @@ class Session:
     """A steppable localization with a worker thread. Thread-safe public methods."""
 
     def __init__(self, root: SampleRoot, spec: SessionSpec, kind: str = "api", sid: str | None = None,
-                 recording: tuple[list, dict] | None = None, slots=None):
+                 recording: tuple[list, dict] | None = None, slots=None, learned: LearnedOptions | None = None):
         self.id = sid or secrets.token_hex(4)
+        self.learned = learned or LearnedOptions()
+        self.encoder_training: dict | None = None  #: {map, stage, done, total} while the learned one trains
+        self._trainer: threading.Thread | None = None
         self.step_slots = slots if slots is not None else contextlib.nullcontext()  #: global worker limit
         self.kind = kind
         self.root = root
@@ -155,6 +172,7 @@ class Session:
             self.replayed = {"snapshots": len(recording[0]), "branches": len(self.branches)}
         self._worker = threading.Thread(target=self._run, name=f"session-{self.id}", daemon=True)
         self._worker.start()
+        self._ensure_learned()
         try:
             if recording is None:
                 self.submit(self._do_step_once).result()  # the init phase: particles exist from the start
@@ -188,10 +206,15 @@ class Session:
             raise SessionError(f"{spec.scene}/{sequence} has {n} frames; cannot take {length} from frame {start}")
         cfg = self._make_config(spec.preset, spec.overrides, spec.seed)
         enc_cfg = self._make_encoder_config(spec.encoder, cfg.seed)
+        enc_kind = self._check_kind((spec.encoder or {}).get("kind"), spec.scene, sequence)
+        if enc_kind == "precomputed":
+            cfg = self._make_config(spec.preset, {**(spec.overrides or {}), "patch_grid": self._features_grid(
+                spec.scene, sequence)}, spec.seed)
         try:
             pairing: Pairing = pairings(root, [spec.scene])[0]
             window = make_window(root, pairing, sequence, start, length)
             graph = root.scene_graph(pairing.map_scene)
+            query_graph = seen_graph(root, pairing)  # a rescan: the objects as the query saw them
         except (SceneFormatError, ValueError, IndexError, OSError) as e:
             raise SessionError(f"cannot open {spec.scene}/{sequence}: {e}", 400) from None
         self.spec = replace(spec, sequence=sequence, start=start, length=length,
@@ -199,14 +222,141 @@ class Session:
         self.pairing = pairing
         self.window = window
         self.graph = graph
+        self.query_graph = query_graph
         self.config = cfg
         self.encoder_config = enc_cfg
         try:
             check_strides(cfg, window.intrinsics)
         except ValueError as e:
             raise SessionError(str(e), 400) from None
-        self.encoder = SimulatedEncoder(graph, tuple(cfg.patch_grid), enc_cfg)
+        self.encoder_wanted = enc_kind  #: the kind asked for (learned: maybe still training)
+        self.encoder, self.encoder_kind = self._encoder_or_fallback(enc_kind, cfg, enc_cfg)
         self.loc = Localizer(graph, window, self.encoder, cfg)
+
+    # ---- encoders ------------------------------------------------------------------------
+    def _features_path(self, scene: str, sequence: str):
+        return self.root.root / scene / "sequences" / sequence / "features.npz"
+
+    def encoder_kinds(self) -> list[str]:
+        """The encoder kinds this session's window can use (precomputed: where features.npz is)."""
+        have = self._features_path(self.spec.scene, self.spec.sequence).is_file()
+        return [k for k in ENCODER_KINDS if k != "precomputed" or have]
+
+    def _check_kind(self, kind: str | None, scene: str, sequence: str) -> str:
+        kind = kind or "simulated"
+        if kind not in ENCODER_KINDS:
+            raise SessionError(f"unknown encoder kind {kind!r} (choose from {', '.join(ENCODER_KINDS)})")
+        if kind == "precomputed" and not self._features_path(scene, sequence).is_file():
+            raise SessionError(f"{scene}/{sequence} has no stored patch features (features.npz, from "
+                               "`sg2loc import --features`): choose the simulated or learned encoder")
+        return kind
+
+    def _features_grid(self, scene: str, sequence: str) -> str:
+        from sg2loc.datasets.sgloc import read_native_features
+
+        try:
+            _, g = read_native_features(self._features_path(scene, sequence).parent)
+        except Exception as e:  # noqa: BLE001 - a broken features file is the user's to fix
+            raise SessionError(f"{scene}/{sequence}: cannot read features.npz ({e})") from None
+        return f"{g[0]},{g[1]}"
+
+    def _learned_args(self, cfg: LocalizerConfig) -> tuple:
+        return (self.graph, self.root.root / self.pairing.map_scene / "map", tuple(cfg.patch_grid),
+                self.window.intrinsics)
+
+    def learned_ready(self, cfg: LocalizerConfig | None = None) -> bool:
+        """Whether this map's learned encoder (for ``cfg``'s grid) is on disk: shipped or cached."""
+        from sg2loc.encoder_choice import locate_learned
+        from sg2loc.learned import LearnedEncoderConfig
+
+        graph, folder, grid, cam = self._learned_args(cfg or self.config)
+        try:
+            _, _, source = locate_learned(graph, folder, grid, cam, self.learned.config or LearnedEncoderConfig(),
+                                          self.learned.cache_dir)
+        except ValueError as e:
+            raise SessionError(f"learned encoder: {e}") from None
+        return source != "trained"
+
+    def _encoder_or_fallback(self, kind: str, cfg: LocalizerConfig, enc_cfg: SimulatedEncoderConfig):
+        """(encoder, the kind it is) for ``kind``: the learned one when it is on disk, else the
+        simulated one until training (_ensure_learned) has made it."""
+        self.encoder_source = None
+        if kind == "precomputed":
+            from sg2loc.datasets.sgloc import native_encoder
+
+            try:
+                return native_encoder(self.root.root, [self.pairing.query_scene]), kind
+            except Exception as e:  # noqa: BLE001
+                raise SessionError(f"cannot read the stored features: {e}") from None
+        if kind == "learned" and self.learned_ready(cfg):
+            from sg2loc.encoder_choice import LearnedEncoderFactory
+
+            graph, _, grid, cam = self._learned_args(cfg)
+            try:
+                enc, src = LearnedEncoderFactory(self.learned.config, self.learned.cache_dir).get(
+                    self.root, self.pairing.map_scene, grid, cam, graph)
+            except ValueError as e:  # a file for another map or version
+                raise SessionError(f"learned encoder: {e}") from None
+            self.encoder_source = src.as_dict()
+            return enc, kind
+        return SimulatedEncoder(self.graph, tuple(cfg.patch_grid), enc_cfg, seen=self.query_graph), "simulated"
+
+    def _ensure_learned(self) -> None:
+        """Train the learned encoder on a background thread when it is wanted but not on disk;
+        the filter keeps its encoder meanwhile and the new one is applied between two steps."""
+        if self.encoder_wanted != "learned" or self.encoder_kind == "learned" or self._closed.is_set():
+            return
+        with self._lock:
+            if self._trainer is not None and self._trainer.is_alive():
+                return  # when it ends, _learned_done looks again at what is wanted then
+            args = self._learned_args(self.config)
+            self.encoder_training = {"map": self.pairing.map_scene, "stage": "render", "done": 0, "total": 0}
+            self._trainer = threading.Thread(target=self._train_learned, args=args, daemon=True,
+                                             name=f"train-encoder-{self.id}")
+            self._trainer.start()
+        self._log("encoder_training", map=self.pairing.map_scene)
+        self._emit("encoder", training=dict(self.encoder_training))
+
+    def _train_learned(self, graph, folder, grid, cam) -> None:
+        from sg2loc.encoder_choice import learned_encoder
+
+        last = [0.0]
+        name = graph.name
+
+        def progress(stage: str, done: int, total: int) -> None:
+            with self._lock:
+                self.encoder_training = {"map": name, "stage": stage, "done": int(done), "total": int(total)}
+            now = time.monotonic()
+            if now - last[0] >= 0.25 or done >= total:
+                last[0] = now
+                self._emit("encoder", training=dict(self.encoder_training))
+
+        err = None
+        try:
+            learned_encoder(graph, folder, grid, cam, self.learned.config, self.learned.cache_dir, progress)
+        except Exception as e:  # noqa: BLE001 - reported to the session, the server goes on
+            log.exception("session %s: training the learned encoder failed", self.id)
+            err = f"{type(e).__name__}: {e}".split("\n")[0]
+        with self._lock:
+            self.encoder_training = None
+        try:
+            self.submit(lambda: self._learned_done(err))
+        except SessionError:
+            pass  # closed meanwhile; the weights are in the cache for the next session
+
+    def _learned_done(self, err: str | None) -> bool:
+        """(worker) Training ended: swap the learned encoder in if it is still wanted."""
+        if err is not None:
+            if self.encoder_wanted == "learned" and self.encoder_kind != "learned":
+                self.encoder_wanted = self.encoder_kind
+            self._log("error", message=f"learned encoder: {err}")
+            self._emit("error", message=f"learned encoder: {err}")
+            self._emit("encoder", training=None)
+            return False
+        if self.encoder_wanted == "learned" and self.encoder_kind != "learned":
+            self._apply_config(self.config, None, source="encoder", kind="learned")
+        self._emit("encoder", training=self.encoder_training)
+        return True
 
     @staticmethod
     def _make_config(preset_name: str, overrides: dict | None, seed: int | None) -> LocalizerConfig:
@@ -223,7 +373,7 @@ class Session:
 
     @staticmethod
     def _make_encoder_config(encoder: dict | None, seed: int) -> SimulatedEncoderConfig:
-        enc = dict(encoder or {})
+        enc = {k: v for k, v in (encoder or {}).items() if k != "kind"}  # the kind: _check_kind
         bad = sorted(set(enc) - set(ENCODER_FIELDS))
         if bad:
             raise SessionError(f"unknown encoder setting {bad[0]!r} (known: {', '.join(ENCODER_FIELDS)})")
@@ -288,6 +438,9 @@ class Session:
             "preset": self.spec.preset, "seed": self.seed, "snapshots": self.n_snapshots,
             "playing": self.playing, "busy": self.busy, "next_phase": st.next_phase,
             "done": bool(s is not None and s.done), "last_error": self.last_error,
+            "encoder": self.encoder_kind, "encoder_wanted": self.encoder_wanted,
+            "encoder_kinds": self.encoder_kinds(), "encoder_training": self.encoder_training,
+            "encoder_source": self.encoder_source,
         }
         out.update(snapshot_summary(s) if s is not None else {})
         return out
@@ -432,10 +585,15 @@ class Session:
             elif start is not None:
                 new.length = None  # default length from the new start
         new.overrides = self.overrides()
+        new.encoder = {**{k: getattr(self.encoder_config, k) for k in ENCODER_FIELDS}, "kind": self.encoder_wanted}
+        if new.encoder["kind"] == "precomputed" and not self._features_path(
+                new.scene, new.sequence or self.root.scenes[new.scene].sequences[0]).is_file():
+            new.encoder["kind"] = "simulated"  # the other window has no stored features
         new.seed = None
         # Validate (and load) on this thread; swap on the worker.
         probe = object.__new__(Session)
         probe.root = self.root
+        probe.learned = self.learned
         Session._build(probe, new)
 
         def do():
@@ -443,9 +601,11 @@ class Session:
             self.playing = False
             old_map = self.pairing.map_scene
             dropped = self._other_branches()
-            for k in ("spec", "pairing", "window", "graph", "config", "encoder_config", "encoder", "loc"):
+            for k in ("spec", "pairing", "window", "graph", "query_graph", "config", "encoder_config", "encoder",
+                      "encoder_kind", "encoder_wanted", "encoder_source", "loc"):
                 setattr(self, k, getattr(probe, k))
             self._restart()
+            self._ensure_learned()
             self.replayed = None
             self._log("open", scene=self.spec.scene, sequence=self.spec.sequence, start=self.spec.start,
                       length=self.spec.length, dropped_branches=dropped)
@@ -457,11 +617,13 @@ class Session:
     def configure(self, preset: str | None = None, overrides: dict | None = None,
                   encoder: dict | None = None, source: str = "api", origin: str | None = None) -> Future:
         """Change parameters from the next step on. A preset replaces all overrides; then
-        ``overrides`` (dotted keys) and ``encoder`` settings apply. Validated here."""
+        ``overrides`` (dotted keys) and ``encoder`` settings apply; ``encoder["kind"]`` picks
+        the encoder (a learned one not on disk yet trains in the background). Validated here."""
         cfg, enc_cfg, base_preset = self._resolve(preset, overrides, encoder)
+        kind = (encoder or {}).get("kind")
 
         def do():
-            return self._apply_config(cfg, enc_cfg, source=source, preset=base_preset, origin=origin)
+            return self._apply_config(cfg, enc_cfg, source=source, preset=base_preset, origin=origin, kind=kind)
 
         return self.submit(do)
 
@@ -520,7 +682,8 @@ class Session:
 
     def _ctx(self) -> dict:
         return {"config": self.config, "encoder_config": self.encoder_config, "encoder": self.encoder,
-                "loc": self.loc, "window": self.window, "state": self._state, "preset": self.spec.preset,
+                "encoder_kind": self.encoder_kind, "encoder_wanted": self.encoder_wanted,
+                "encoder_source": self.encoder_source, "loc": self.loc, "window": self.window, "state": self._state, "preset": self.spec.preset,
                 "last_error": self.last_error, "segments": list(self.segments)}
 
     def _swap_to(self, bid: int) -> None:
@@ -533,6 +696,9 @@ class Session:
             cur.dropped = self._dropped
             ctx, tgt.saved = tgt.saved, None
             self.config, self.encoder_config, self.encoder = ctx["config"], ctx["encoder_config"], ctx["encoder"]
+            self.encoder_kind = ctx.get("encoder_kind", "simulated")
+            self.encoder_wanted = ctx.get("encoder_wanted", self.encoder_kind)
+            self.encoder_source = ctx.get("encoder_source")
             self.loc, self.window, self._state = ctx["loc"], ctx["window"], ctx["state"]
             self.spec = replace(self.spec, preset=ctx["preset"])
             self.last_error, self.segments = ctx["last_error"], list(ctx["segments"])
@@ -548,6 +714,10 @@ class Session:
         ov.update(overrides or {})
         if "seed" in (overrides or {}):
             raise SessionError("the seed defines the run: change it with reset")
+        kind = self._check_kind((encoder or {}).get("kind") or self.encoder_wanted, self.spec.scene,
+                                self.spec.sequence)
+        if kind == "precomputed":  # the stored features fix the patch grid
+            ov["patch_grid"] = self._features_grid(self.spec.scene, self.spec.sequence)
         cfg = self._make_config(base_preset, ov, self.seed)
         try:
             check_strides(cfg, self.window.intrinsics)
@@ -609,7 +779,7 @@ class Session:
             if self.compare_id == b.id:
                 self.compare_id = None
             self._swap_to(b.id)
-            res = self._apply_config(cfg, enc_cfg, source=source, preset=base)
+            res = self._apply_config(cfg, enc_cfg, source=source, preset=base, kind=(encoder or {}).get("kind"))
             if idx is None:
                 self._state = self.loc.initial_state(self.seed)
             b.note = self._describe_changes(res["changes"], res["encoder"]) or "same parameters"
@@ -644,6 +814,10 @@ class Session:
         steps it too, up to the same snapshot count. The future gives its branch id."""
         if bid is None:
             cfg, enc_cfg, base = self._resolve(preset, overrides, encoder)
+            if (encoder or {}).get("kind") == "learned" and self.encoder_kind != "learned" \
+                    and not self.learned_ready(cfg):
+                raise SessionError("the learned encoder of this map is not trained yet: choose it for this run "
+                                   "first (it trains in the background), then compare", 409)
 
         def do():
             self._stop_goals()
@@ -659,7 +833,8 @@ class Session:
                 self._quiet = True
                 try:
                     self._swap_to(b.id)
-                    res = self._apply_config(cfg, enc_cfg, source="compare", preset=base)
+                    res = self._apply_config(cfg, enc_cfg, source="compare", preset=base,
+                                             kind=(encoder or {}).get("kind"))
                     self._state = self.loc.initial_state(self.seed)
                     b.note = self._describe_changes(res["changes"], res["encoder"]) or "same parameters"
                 finally:
@@ -813,6 +988,7 @@ class Session:
                              "note": b.note, "own": len(b.snapshots) - own_from, "preset": ctx["preset"],
                              "overrides": {k: v for k, v in cur.items() if base.get(k) != v},
                              "encoder": {k: float(getattr(ctx["encoder_config"], k)) for k in ENCODER_FIELDS},
+                             "encoder_kind": ctx.get("encoder_kind", "simulated"),
                              "segments": [list(x) for x in ctx["segments"]]})
         return {"kind": "sg2loc-session", "scene": self.spec.scene, "map_scene": self.pairing.map_scene,
                 "sequence": self.spec.sequence, "start": self.spec.start, "length": self.spec.length,
@@ -860,10 +1036,14 @@ class Session:
             enc_cfg = self._make_encoder_config(bm.get("encoder") or {}, cfg.seed)
             segs = [tuple(x) for x in bm.get("segments") or [(self.spec.sequence, self.spec.start, self.spec.length)]]
             window = self._segments_window(segs)
-            encoder = SimulatedEncoder(self.graph, tuple(cfg.patch_grid), enc_cfg)
+            try:  # the recorded encoder kind where it is available here, else the simulated one
+                encoder, ekind = self._encoder_or_fallback(bm.get("encoder_kind") or "simulated", cfg, enc_cfg)
+            except SessionError:
+                encoder, ekind = self._encoder_or_fallback("simulated", cfg, enc_cfg)
             loc = Localizer(self.graph, window, encoder, cfg)
             state = b.snapshots[-1].state if b.snapshots else loc.initial_state(self.seed)
             b.saved = {**main_ctx, "config": cfg, "encoder_config": enc_cfg, "encoder": encoder, "loc": loc,
+                       "encoder_kind": ekind, "encoder_wanted": ekind, "encoder_source": self.encoder_source,
                        "window": window, "state": state, "preset": bm.get("preset", DEFAULT_PRESET),
                        "last_error": None, "segments": segs}
             by_id[bid] = b
@@ -875,6 +1055,8 @@ class Session:
         b0 = by_id[0]
         ctx, b0.saved = b0.saved, None
         self.config, self.encoder_config, self.encoder = ctx["config"], ctx["encoder_config"], ctx["encoder"]
+        self.encoder_kind, self.encoder_wanted = ctx["encoder_kind"], ctx["encoder_wanted"]
+        self.encoder_source = ctx["encoder_source"]
         self.loc, self.window, self._state = ctx["loc"], ctx["window"], ctx["state"]
         self.spec = replace(self.spec, preset=ctx["preset"])
         self.segments = list(ctx["segments"])
@@ -895,7 +1077,8 @@ class Session:
 
     # ---- worker --------------------------------------------------------------------------
     def _apply_config(self, cfg: LocalizerConfig, enc_cfg: SimulatedEncoderConfig | None, *,
-                      source: str, preset: str | None = None, origin: str | None = None) -> dict:
+                      source: str, preset: str | None = None, origin: str | None = None,
+                      kind: str | None = None) -> dict:
         old = flatten_config(self.config)
         new = flatten_config(cfg)
         changes = {k: [old.get(k), v] for k, v in new.items() if old.get(k) != v}
@@ -908,15 +1091,23 @@ class Session:
         preset_changed = preset is not None and preset != self.spec.preset
         if preset_changed:
             self.spec = replace(self.spec, preset=preset)
-        rebuild_encoder = (enc_changes or enc_cfg.seed != self.encoder_config.seed
-                           or tuple(cfg.patch_grid) != tuple(self.config.patch_grid))
+        wanted = kind or self.encoder_wanted
+        # the simulated encoder's settings and seed only matter while it is the one in use
+        sim_changed = bool(enc_changes) or enc_cfg.seed != self.encoder_config.seed
+        rebuild_encoder = (tuple(cfg.patch_grid) != tuple(self.config.patch_grid) or wanted != self.encoder_kind
+                           or (self.encoder_kind == "simulated" and sim_changed))
         self.config = cfg
         self.encoder_config = enc_cfg
+        self.encoder_wanted = wanted
         if rebuild_encoder:
-            self.encoder = SimulatedEncoder(self.graph, tuple(cfg.patch_grid), enc_cfg)
+            self.encoder, now = self._encoder_or_fallback(wanted, cfg, enc_cfg)
+            if now != self.encoder_kind:
+                enc_changes["kind"] = [self.encoder_kind, now]
+            self.encoder_kind = now
             self.loc = Localizer(self.graph, self.window, self.encoder, cfg)
         else:
             self.loc = self.loc.with_config(cfg)
+        self._ensure_learned()
         if changes or enc_changes or preset_changed:
             entry = self._log("config", source=source, preset=self.spec.preset, changes=changes,
                               encoder=enc_changes)
@@ -1055,6 +1246,27 @@ def snapshot_summary(s: Snapshot) -> dict:
     }
 
 
+def predicted_confidence(session: "Session", snap: Snapshot) -> np.ndarray | None:
+    """(rows, cols) float32: the encoder's top object probability per patch of ``snap``'s frame
+    (the learned encoder reports it), or None when the encoder has none or the snapshot's
+    predicted labels came from another encoder than the current one (swapped since)."""
+    if snap.predicted_labels is None or snap.frame < 0:
+        return None
+    loc = session.loc
+    try:
+        emb = loc.embeddings(int(snap.frame))
+    except Exception:  # noqa: BLE001 - a teleported or re-opened window: nothing to show
+        return None
+    if emb.confidence is None or emb.pred_index is None:
+        return None
+    pred = np.asarray(snap.predicted_labels)
+    ids = loc.scene.instance_ids
+    mine = np.where(emb.pred_index >= 0, ids[np.maximum(emb.pred_index, 0)], 0)
+    if mine.size != pred.size or not np.array_equal(mine.reshape(pred.shape), pred):
+        return None
+    return np.where(emb.pred_index >= 0, emb.confidence, 0.0).astype(np.float32).reshape(pred.shape)
+
+
 def _short(v) -> str:
     if isinstance(v, float):
         return f"{v:.4g}"
@@ -1104,10 +1316,12 @@ class SessionManager:
     """
 
     def __init__(self, root: SampleRoot, max_sessions: int = 4, idle_timeout_s: float | None = 900.0,
-                 max_workers: int | None = None, on_evict: Callable[[Session], None] | None = None):
+                 max_workers: int | None = None, on_evict: Callable[[Session], None] | None = None,
+                 learned: LearnedOptions | None = None):
         import os
 
         self.root = root
+        self.learned = learned or LearnedOptions()  #: every session's learned encoder config and cache
         self.max_sessions = int(max_sessions)
         self.idle_timeout_s = float(idle_timeout_s) if idle_timeout_s else None
         self.max_workers = int(max_workers or max(1, min(4, os.cpu_count() or 1)))
@@ -1138,7 +1352,7 @@ class SessionManager:
                 raise SessionLimitError(self.full_message(), 429)
             self._reserved += 1
         try:
-            s = Session(self.root, spec, kind=kind, slots=self._slots, **kwargs)
+            s = Session(self.root, spec, kind=kind, slots=self._slots, learned=self.learned, **kwargs)
         finally:
             with self._lock:
                 self._reserved -= 1

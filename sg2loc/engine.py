@@ -7,6 +7,11 @@ encoder_cfg)``, which yields the per-window rows in task order. Every window is
 the data, so every engine writes the same results.json (timings aside: ``Seconds`` and
 ``sec_per_frame`` are measured).
 
+``encoder`` is a fixed PatchEncoder, None (a SimulatedEncoder per window) or an
+:class:`~sg2loc.encoder_choice.EncoderFactory` (the learned encoder): the factory pickles as
+its config, ``run_benchmark`` trains any missing weights into the cache before the windows
+run, and each worker process loads a map's weights from disk once.
+
 - :class:`LocalEngine` (``--engine local --workers N``): N worker processes (spawned, so no
   thread state is forked), each loading the dataset once.
 - :class:`RayEngine` (``--engine ray [--address auto]``): one Ray task per window. The maps the

@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from . import depth_refine as _depth
 from . import filter as _filter
 from .atomic import atomic_path
 from . import localizer as _loc
@@ -23,7 +24,7 @@ from . import observation as _obs
 
 _TYPES = {c.__name__: c for c in (
     _loc.Snapshot, _loc.FilterState, _loc.RefineSummary, _filter.ParticleSet,
-    _filter.ResampleInfo, _obs.Scores)}
+    _filter.ResampleInfo, _obs.Scores, _depth.DepthRefineSummary)}
 
 
 def _encode(obj: Any, arrays: dict, path: str) -> Any:

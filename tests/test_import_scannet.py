@@ -454,3 +454,25 @@ def test_cli_errors_are_one_line(tmp_path, capsys):
     assert main(["import", "scannet", str(tmp_path / "empty"), "--out", str(tmp_path / "o")]) == 2
     assert "no ScanNet mesh" in capsys.readouterr().err
     assert main(["import", "scannet", str(tmp_path / "empty"), "--out", str(tmp_path / "o"), "--rgb-size", "x"]) == 2
+
+
+def test_cli_eval_with_the_learned_encoder(imported, tmp_path, monkeypatch, capsys):
+    """`sg2loc eval --dataset DIR --encoder learned` on the import (rescan map): results.json
+    says "encoder": "learned", with the encoder config and the map's cache key and file
+    (issue 15; a fast config: plumbing, not accuracy)."""
+    from sg2loc.cli import main
+
+    monkeypatch.setenv("SG2LOC_CACHE_DIR", str(tmp_path / "cache"))
+    fast = ["--encoder-preset", "tiny", "--set", "learned.n_views=16", "--set", "learned.n_holdout=8",
+            "--set", "learned.steps=10", "--set", "learned.batch_size=4"]
+    out = tmp_path / "res"
+    rc = main(["eval", "--dataset", str(imported[0]), "--encoder", "learned", "--lengths", "3", "--out", str(out),
+               "--preset", "ci", "--max-sequences", "1", "--set", "refine.enabled=false", "--quiet", *fast])
+    assert rc == 0, capsys.readouterr().err
+    res = json.loads((out / "results.json").read_text())
+    assert res["encoder"] == "learned" and res["patch_grid"] == [32, 24]  # the import's grid hint
+    assert res["encoder_config"]["steps"] == 10 and res["lengths"]["3"]["sequences"] == 1
+    (rec,) = res["encoders"]
+    assert rec["map"] == M and rec["grid"] == [32, 24] and rec["source"] == "trained"
+    assert rec["key"] in rec["path"] and (tmp_path / "cache" / "learned_encoders").is_dir()
+    assert json.loads((out / "run.json").read_text())["encoder"] == "learned"

@@ -15,6 +15,7 @@ import time
 import viser
 
 from ..session import Session, _short
+from .controls import training_text
 from .cameras import CamerasView
 from .compare import CompareView
 from .controls import Controls
@@ -88,6 +89,9 @@ def history_text(entries: list[dict], n: int = 8) -> str:
             lines.append(f"- reset (seed {e.get('seed')})" + _dropped(e))
         elif ev == "error":
             lines.append(f"- step {e['step']}: **error** {e.get('message', '')}")
+        elif ev == "encoder_training":
+            lines.append(f"- step {e['step']}: training the learned encoder of map {e.get('map', '?')} "
+                         "<small>(background)</small>")
         elif ev in ("play", "pause"):
             continue
         else:
@@ -128,6 +132,7 @@ class Viewer:
 
         self.header = g.add_markdown(self._header())
         self.status = g.add_markdown("starting…")
+        self.encoder_line = g.add_markdown("")  #: the learned encoder's training progress, while it trains
         self.explain_md = g.add_markdown("")
         self.particles = ParticlesView(target)
         self.controls = Controls(self, scenes)
@@ -390,8 +395,15 @@ class Viewer:
             self.controls.sync_from_session()
         elif kind == "config":
             self.controls.sync_from_session(skip=info.get("origin") if info.get("source") == "viewer" else None)
-            if info.get("source") != "viewer":
+            if info.get("source") == "encoder":
+                self.notify("Learned encoder ready", f"trained for map {session.pairing.map_scene}; "
+                                                     "used from the next step")
+            elif info.get("source") != "viewer":
                 self.notify("Parameters changed", "applied from the next step (see History)")
+            self.encoder_line.content = self._encoder_line(session)
+        elif kind == "encoder":
+            self.encoder_line.content = self._encoder_line(session)
+            self.controls.sync_encoder()
         elif kind in ("branch", "compare", "teleport"):
             self.cursor = None
             if kind != "teleport":
@@ -406,6 +418,14 @@ class Viewer:
         elif kind == "playing":
             self.controls.set_playing(bool(info.get("playing")))
         self.history.content = history_text(session.log)
+
+    @staticmethod
+    def _encoder_line(session: Session) -> str:
+        tr = session.encoder_training
+        if tr is None or session.encoder_wanted != "learned":
+            return ""
+        return (f"⏳ {training_text(tr)} <small>(the {session.encoder_kind} encoder runs meanwhile; "
+                "the learned one takes over when ready)</small>")
 
     def close(self) -> None:
         self.closed = True

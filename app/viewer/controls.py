@@ -1,6 +1,7 @@
 """Controls: the status line, scene/sequence pickers, run buttons (Step = one phase, Next frame,
 Run round, Run to end, Play/Pause with speed, Reset, Seed), live filter parameters with a
-preset picker, the simulated encoder, view toggles, and the history log.
+preset picker, the encoder picker (simulated / learned / precomputed) with the simulated
+encoder's settings, view toggles, and the history log.
 
 Callbacks only enqueue work on the session (its worker thread runs it) and never wait for it;
 outcomes come back through the session's listener (the Viewer) or a future's callback.
@@ -62,6 +63,38 @@ HINTS = {
     "encoder.same_class_share": "Of the wrong patches, the share pointing to another object of the same class.",
     "encoder.noise": "Std. dev. of the Gaussian added to the target embedding.",
 }
+
+
+ENCODER_HINT = ("simulated: from the frame's GT labels at the set accuracy; learned: the map's encoder "
+                "trained from the map alone (shipped or cached, else trained now, in the background); "
+                "precomputed: stored features")
+
+
+def encoder_text(session) -> str:
+    """One markdown line: the encoder in use, where its weights came from, or training progress."""
+    kind, wanted, tr = session.encoder_kind, session.encoder_wanted, session.encoder_training
+    if tr is not None and wanted == "learned":
+        return "<small>" + training_text(tr) + f"; the {kind} encoder is used meanwhile</small>"
+    if kind == "learned":
+        src = session.encoder_source or {}
+        acc = src.get("held_out_accuracy")
+        how = {"shipped": "shipped with the map", "cache": "from the cache", "trained": "trained now"}.get(
+            src.get("source"), "")
+        return (f"<small>learned encoder of map **{src.get('map', session.pairing.map_scene)}** ({how}"
+                + (f"; held-out render accuracy {acc:.0%}" if acc is not None else "")
+                + "): reads only the query's RGB and depth; the panel shows its predictions and confidence</small>")
+    if kind == "precomputed":
+        return "<small>precomputed: the stored patch features of this sequence</small>"
+    return "<small>simulated from the frame's GT labels (the settings below)</small>"
+
+
+def training_text(tr: dict) -> str:
+    """"learned encoder for map M: training 340/1500 steps (23 %)"."""
+    stage = "rendering training views" if tr.get("stage") == "render" else "training"
+    unit = "views" if tr.get("stage") == "render" else "steps"
+    done, total = int(tr.get("done", 0)), int(tr.get("total", 0))
+    frac = f" ({done / total:.0%})" if total else ""
+    return f"learned encoder for map **{tr.get('map', '?')}**: {stage} {done}/{total or '?'} {unit}{frac}"
 
 
 def _fmt_tuple(v) -> str:
@@ -166,12 +199,42 @@ class Controls:
             for p in FILTER_PARAMS:
                 self.widgets[p.key] = self._add_param(g, p, HINTS.get(p.key) or self._docs.get(p.key))
         self.preset.on_update(self._guard(lambda ev: self._preset_changed()))
-        with g.add_folder("Encoder (simulated)", expand_by_default=False):
+        with g.add_folder("Encoder", expand_by_default=False):
+            self.encoder_kind = g.add_dropdown("encoder", options=tuple(s.encoder_kinds()),
+                                               initial_value=s.encoder_wanted, hint=ENCODER_HINT)
+            self.encoder_info = g.add_markdown(encoder_text(s))
             for p in ENCODER_PARAMS:
                 self.widgets[p.key] = self._add_param(g, p, HINTS.get(p.key))
         for p in (*FILTER_PARAMS, *ENCODER_PARAMS):
             w = self.widgets[p.key]
             w.on_update(self._guard(self._param_changed(p, w)))
+        self.encoder_kind.on_update(self._guard(lambda ev: self._encoder_picked()))
+        self.sync_encoder()
+
+    def _encoder_picked(self) -> None:
+        # applied to the live run at once (a learned encoder not on disk trains meanwhile)
+        self._call(self.session.configure, encoder={"kind": self.encoder_kind.value}, source="viewer",
+                   origin="encoder.kind")
+
+    def sync_encoder(self) -> None:
+        """The picker, its info line and the simulated sliders (enabled only while it is chosen)."""
+        s = self.session
+        self._sync.on = True
+        try:
+            kinds = tuple(s.encoder_kinds())
+            if tuple(self.encoder_kind.options) != kinds:
+                self.encoder_kind.options = kinds
+            if self.encoder_kind.value != s.encoder_wanted:
+                self.encoder_kind.value = s.encoder_wanted
+            text = encoder_text(s)
+            if self.encoder_info.content != text:
+                self.encoder_info.content = text
+            off = s.encoder_wanted != "simulated"
+            for p in ENCODER_PARAMS:
+                if self.widgets[p.key].disabled != off:
+                    self.widgets[p.key].disabled = off
+        finally:
+            self._sync.on = False
 
     # ---- widgets -------------------------------------------------------------------------
     def _sequences(self, scene: str) -> tuple[str, ...]:
@@ -273,6 +336,7 @@ class Controls:
             self.set_playing(s.playing)
         finally:
             self._sync.on = False
+        self.sync_encoder()
 
     def set_playing(self, playing: bool) -> None:
         self.btn_play.label = "Pause" if playing else "Play"

@@ -1,6 +1,7 @@
 """Image panels: query RGB and depth, the encoder's predicted patch labels next to the patch
 labels ray-cast at the MLE and at GT (instance colours, the same as the 3D instance colours),
-and a legend with the object names."""
+the encoder's confidence per patch (the learned encoder's top object probability), and a
+legend with the object names."""
 
 from __future__ import annotations
 
@@ -11,7 +12,8 @@ import numpy as np
 
 from sg2loc.visualize import depth_image
 
-from .common import hex_color, instance_color, patch_grid_image, resize_width
+from ..session import predicted_confidence
+from .common import hex_color, instance_color, patch_grid_image, resize_width, upscale_nearest
 
 PANEL_WIDTH = 320  #: px; GUI images show at natural size up to the panel width
 
@@ -24,6 +26,9 @@ class ImagePayload:
     gt: np.ndarray | None
     legend_html: str
     stats: str
+    confidence: np.ndarray | None = None  #: the confidence image (None: unchanged)
+    show_confidence: bool = False
+    predicted_label: str = ""
 
 
 def blank(width: int = PANEL_WIDTH, aspect: float = 16 / 9) -> np.ndarray:
@@ -55,6 +60,35 @@ def match_stats(pred, mle, gt) -> str:
     return "predicted labels agreeing with the render: " + ", ".join(parts) if parts else ""
 
 
+def confidence_stats(conf: np.ndarray | None, pred) -> str:
+    """"confidence of the predicted patches: mean 0.71, 64 % >= 0.5"."""
+    if conf is None or pred is None:
+        return ""
+    c = np.asarray(conf, np.float32).ravel()[np.asarray(pred).ravel() > 0]
+    if c.size == 0:
+        return "encoder confidence: no object predicted in this frame"
+    return (f"encoder confidence of the {c.size} predicted patches: mean **{float(c.mean()):.2f}**, "
+            f"{float((c >= 0.5).mean()):.0%} ≥ 0.5")
+
+
+def confidence_grid_image(conf: np.ndarray, width: int = PANEL_WIDTH) -> np.ndarray:
+    """(rows, cols) probabilities in [0, 1] -> (H, width, 3) uint8, viridis (dark 0, yellow 1)."""
+    g = (np.clip(np.asarray(conf, np.float32), 0, 1) * 255).astype(np.uint8)
+    small = np.ascontiguousarray(cv2.applyColorMap(g, cv2.COLORMAP_VIRIDIS)[:, :, ::-1])
+    big = upscale_nearest(small, width)  # the same size and borders as the label panels
+    f = big.shape[1] // g.shape[1]
+    if f >= 6:
+        big[::f, :] = 255
+        big[:, ::f] = 255
+    return big
+
+
+def predicted_title(kind: str) -> str:
+    return {"learned": "predicted patch labels (learned encoder)",
+            "precomputed": "predicted patch labels (precomputed features)"}.get(
+        kind, "predicted patch labels (simulated encoder)")
+
+
 def legend_html(ids, names: dict[int, str]) -> str:
     items = []
     for i in sorted(int(v) for v in ids):
@@ -79,13 +113,16 @@ class ImagesView:
         self.names = names or {}
         g = target.gui
         self.query = g.add_image(blank(aspect=32 / 9), label="query RGB | depth (turbo, 0–6 m)", format="jpeg")
-        self.predicted = g.add_image(blank(), label="predicted patch labels (encoder)", format="png")
+        self.predicted = g.add_image(blank(), label=predicted_title("simulated"), format="png")
+        self.confidence = g.add_image(blank(), label="encoder confidence per patch (top object probability: "
+                                                     "dark 0 … yellow 1)", format="png", visible=False)
         self.mle = g.add_image(blank(), label="rendered patch labels at the MLE", format="png")
         self.gt = g.add_image(blank(), label="rendered patch labels at GT", format="png")
         self.stats = g.add_markdown("")
         self.legend = g.add_html(legend_html([], {}))
         self._frame_key = None
         self._pred_key = None
+        self._conf_key = None
         self._legend_ids: tuple = ()
 
     def set_names(self, names: dict[int, str]) -> None:
@@ -95,6 +132,7 @@ class ImagesView:
     def reset(self) -> None:
         self._frame_key = None
         self._pred_key = None
+        self._conf_key = None
 
     def prepare(self, session, snap) -> ImagePayload:
         win = session.window
@@ -120,14 +158,29 @@ class ImagesView:
         ids_t = tuple(sorted(ids))
         html = legend_html(ids_t, self.names) if ids_t != self._legend_ids else None
         self._legend_ids = ids_t
-        return ImagePayload(query, pred, mle, gt, html,
-                            match_stats(snap.predicted_labels, snap.rendered_labels_mle, snap.rendered_labels_gt))
+        conf = predicted_confidence(session, snap)
+        conf_img = None
+        if conf is not None:
+            ckey = (key, conf.tobytes())
+            if ckey != self._conf_key:
+                conf_img = confidence_grid_image(conf)
+                self._conf_key = ckey
+        stats = match_stats(snap.predicted_labels, snap.rendered_labels_mle, snap.rendered_labels_gt)
+        cstats = confidence_stats(conf, snap.predicted_labels)
+        return ImagePayload(query, pred, mle, gt, html, stats + ("  \n" + cstats if cstats else ""),
+                            conf_img, conf is not None, predicted_title(getattr(session, "encoder_kind", "")))
 
     def apply(self, p: ImagePayload) -> None:
         for h, img in ((self.query, p.query), (self.predicted, p.predicted),
                        (self.mle, p.mle), (self.gt, p.gt)):
             if img is not None:
                 h.image = img
+        if p.confidence is not None:
+            self.confidence.image = p.confidence
+        if self.confidence.visible != p.show_confidence:
+            self.confidence.visible = p.show_confidence
+        if p.predicted_label and self.predicted.label != p.predicted_label:
+            self.predicted.label = p.predicted_label
         if p.legend_html is not None:
             self.legend.content = p.legend_html
         self.stats.content = p.stats

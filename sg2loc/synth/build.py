@@ -6,6 +6,11 @@ writes the native layout (sg2loc/datasets/native.py) for the scenes in layouts.S
 Deterministic: every random draw comes from a Generator seeded by (seed, scene, sequence, frame,
 stream), frames are rendered independently (in threads) and written in order, encoders are
 deterministic, so two builds with the same seed are byte-identical.
+
+Last step (:func:`ship_learned_encoders`): the learned patch encoder of every map the scenes'
+queries are localised against, trained from the map alone (single-threaded, seeded, float16
+weights in a fixed-timestamp zip) and stored next to it, ``<scene>/map/encoders/``
+(docs/scene-format.md), so the explorer and ``--encoder learned`` start without training.
 """
 from __future__ import annotations
 
@@ -168,12 +173,66 @@ def build_scene(name: str, out_dir: str | Path, seed: int = 0, *, n_sequences: i
     return stats
 
 
+def ship_learned_encoders(out_dir: str | Path, scenes: tuple[str, ...] | None = None, config=None,
+                          log: Callable[[str], None] | None = None, progress=None) -> list[dict]:
+    """Train (or keep) the learned encoder of every map the queries of ``scenes`` (default:
+    all) are localised against, for their camera and the localizer's default patch grid, and
+    store it in ``<map scene>/map/encoders/``; other weights files there are removed.
+
+    An up-to-date shipped file is kept; one already in the cache (same key) is copied.
+    ``config``: a LearnedEncoderConfig (default: sg2loc.learned's). ``progress(map, stage,
+    done, total)``. -> one record per encoder (sg2loc.encoder_choice.LearnedSource).
+    """
+    from ..config import LocalizerConfig
+    from ..datasets.native import SampleRoot
+    from ..encoder_choice import learned_encoder, locate_learned, shipped_dir
+    from ..evaluate import pairings
+    from ..learned import LearnedEncoderConfig
+    from ..learned.encoder import cache_path
+
+    log = log or (lambda s: None)
+    cfg = (config or LearnedEncoderConfig()).validate()
+    root = SampleRoot(out_dir)
+    grid = tuple(LocalizerConfig().patch_grid)
+    keep: dict[Path, set] = {}
+    out, done = [], set()
+    for pr in pairings(root, list(scenes) if scenes else None):
+        for seq in root.scenes[pr.query_scene].sequences:
+            cam = root.sequence(pr.query_scene, seq).intrinsics
+            if (pr.map_scene, cam) in done:
+                continue
+            done.add((pr.map_scene, cam))
+            sg = root.scene_graph(pr.map_scene)
+            folder = shipped_dir(root.root / pr.map_scene / "map")
+            key, path, source = locate_learned(sg, folder.parent, grid, cam, cfg)
+            target = cache_path(folder, sg, key)
+            if source == "cache":
+                target.parent.mkdir(parents=True, exist_ok=True)
+                shutil.copyfile(path, target)
+            elif source == "trained":
+                cb = None if progress is None else (lambda st, d, t, m=pr.map_scene: progress(m, st, d, t))
+                enc, _ = learned_encoder(sg, None, grid, cam, cfg, cache_dir=folder, progress=cb)
+                acc = enc.report.held_out_accuracy
+                log(f"  learned encoder for map {pr.map_scene}: held-out render accuracy {acc:.1%}, "
+                    f"{enc.report.seconds:.0f} s")
+            keep.setdefault(folder, set()).add(target.name)
+            out.append({"map": pr.map_scene, "key": key, "path": str(target), "was": source})
+    for folder, names in keep.items():
+        for stale in folder.glob("*.npz"):
+            if stale.name not in names:
+                stale.unlink()
+    return out
+
+
 def build_samples(out_dir: str | Path, seed: int = 0, *, scenes: tuple[str, ...] | None = None,
                   n_sequences: int = N_SEQUENCES, n_frames: int = N_FRAMES, workers: int = 2,
-                  log: Callable[[str], None] | None = None) -> None:
+                  log: Callable[[str], None] | None = None, encoders: bool = True, encoder_config=None,
+                  encoder_progress=None) -> None:
     """Build the sample scenes into out_dir (index.json + one folder per scene).
 
     Existing folders of the scenes being built are replaced; nothing else in out_dir is touched.
+    ``encoders``: then ship the maps' learned encoders (:func:`ship_learned_encoders` with
+    ``encoder_config``; minutes per map on a CPU).
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -185,3 +244,5 @@ def build_samples(out_dir: str | Path, seed: int = 0, *, scenes: tuple[str, ...]
     index = {"scenes": entries, "generator": {"name": "sg2loc.synth", "seed": int(seed),
                                               "version": GENERATOR_VERSION}}
     (out / "index.json").write_text(json.dumps(index, indent=1) + "\n")
+    if encoders:
+        ship_learned_encoders(out, names, encoder_config, log=log, progress=encoder_progress)

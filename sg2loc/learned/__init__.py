@@ -1,0 +1,12 @@
+"""A patch encoder trained per map from the map alone (docs/learned-encoder.md).
+
+``load_or_train(scene, grid, config, cache_dir, progress, camera)`` -> LearnedEncoder, a
+PatchEncoder that reads only the query's RGB and depth.
+"""
+
+from .config import PRESETS, LearnedEncoderConfig, preset
+from .encoder import (EncoderByScene, LearnedEncoder, TrainReport, default_cache_dir, load_or_train,
+                      map_content_hash, train_encoder)
+
+__all__ = ["EncoderByScene", "LearnedEncoder", "LearnedEncoderConfig", "PRESETS", "TrainReport", "default_cache_dir",
+           "load_or_train", "map_content_hash", "preset", "train_encoder"]

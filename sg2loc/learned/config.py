@@ -1,0 +1,126 @@
+"""The learned patch encoder's configuration (docs/learned-encoder.md).
+
+Every field changes the trained weights, so all of them are part of the cache key.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields, replace
+
+
+@dataclass(frozen=True)
+class LearnedEncoderConfig:
+    # ---- training views (views.py)
+    n_views: int = 1500
+    """Training views rendered from the map (plus ``n_holdout`` held out for validation)."""
+    n_holdout: int = 80
+    """Extra rendered views never trained on: the held-out render accuracy is measured on them."""
+    height_range: tuple[float, float] = (1.0, 1.8)
+    """Camera height above the floor (m), uniform: hand-held poses like the filter's."""
+    pitch_range_deg: tuple[float, float] = (-35.0, 10.0)
+    """Camera pitch (deg, positive looks up), uniform."""
+    roll_range_deg: float = 5.0
+    """Camera roll (deg), uniform in +-this."""
+    zoom_levels: tuple[float, ...] = (0.9, 1.0, 1.12)
+    """Focal-length factors the views are rendered at (equal shares): scale augmentation."""
+    min_clearance: float = 0.3
+    """A camera closer than this (m) to the map along any of 14 directions is rejected."""
+    min_hit_fraction: float = 0.8
+    """A view whose rays hit the map less often than this is rejected (outside the room, holes)."""
+    hfov_deg: float = 60.0
+    """Horizontal field of view of the training camera when no query camera is given."""
+    input_width: int = 64
+    """Network input width (px); the input is (cols s) x (rows s) for the patch grid
+    (cols, rows), s = 2 or a multiple of 4, closest to input_width / cols."""
+    # ---- network (model.py)
+    use_depth: bool = False
+    """Feed the query's depth (and its validity) to the network as well as RGB."""
+    width: int = 64
+    """Channels of the network's context layers (at stride 8)."""
+    emb_dim: int = 32
+    """Dimension of the network's internal patch embedding (the cosine classifier's space)."""
+    global_context: bool = True
+    """Add the image's pooled features to every position (which room corner is this?)."""
+    spatial_context: bool = False
+    """Also give the head the view's layout (context pooled on a 4 x 3 grid) and each
+    patch's image coordinates."""
+    logit_scale: float = 10.0
+    """Inverse temperature of the cosine classifier (1 / tau)."""
+    # ---- training (train.py)
+    steps: int = 1500
+    """Optimiser steps."""
+    batch_size: int = 24
+    """Views per step."""
+    lr: float = 3e-3
+    """Peak learning rate of the one-cycle schedule (AdamW)."""
+    weight_decay: float = 1e-4
+    """AdamW weight decay."""
+    label_smoothing: float = 0.05
+    """Cross-entropy label smoothing."""
+    hflip: bool = False
+    """Mirror views (and their labels) at random. Off: a mirrored room is not the map."""
+    input_blur: float = 0.7
+    """Gaussian blur (px, at network input size) applied to every image, render or photo
+    alike: vertex-coloured meshes are blurry."""
+    photometric: float = 0.6
+    """Strength of the photometric augmentation (0 = none, 1 = the documented ranges)."""
+    depth_noise: float = 1.0
+    """Strength of the depth augmentation (noise, holes, quantisation; 0 = none)."""
+    # ---- output (encoder.py)
+    min_confidence: float = 0.0
+    """Patches whose top object probability is below this are invalid (as "none" ones)."""
+    embedding_mode: str = "weighted"
+    """"weighted": the probability-weighted map embeddings; "top": the top object's."""
+    seed: int = 0
+    """Seed of pose sampling, augmentation and weight initialisation."""
+    threads: int = 1
+    """Torch threads while training and encoding (restored afterwards). One: augmentation
+    runs on a second thread meanwhile, and on a shared 2-core machine two OpenMP threads
+    were several times slower than one."""
+
+    def to_dict(self) -> dict:
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items()}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "LearnedEncoderConfig":
+        names = {f.name for f in fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise ValueError(f"learned encoder config: unknown field {unknown[0]!r}")
+        return cls(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items()})
+
+    def validate(self) -> "LearnedEncoderConfig":
+        checks = [
+            (self.n_views >= 1 and self.n_holdout >= 0, "n_views must be >= 1 and n_holdout >= 0"),
+            (0 < self.height_range[0] <= self.height_range[1], "height_range must be 0 < lo <= hi"),
+            (self.pitch_range_deg[0] <= self.pitch_range_deg[1], "pitch_range_deg must be lo <= hi"),
+            (len(self.zoom_levels) >= 1 and min(self.zoom_levels) > 0, "zoom_levels must be > 0"),
+            (0 <= self.min_hit_fraction <= 1, "min_hit_fraction must be in [0, 1]"),
+            (1 < self.hfov_deg < 170, "hfov_deg must be in (1, 170)"),
+            (self.input_width >= 16, "input_width must be >= 16"),
+            (self.width >= 4 and self.emb_dim >= 2, "width must be >= 4 and emb_dim >= 2"),
+            (self.steps >= 1 and self.batch_size >= 1, "steps and batch_size must be >= 1"),
+            (self.lr > 0 and self.weight_decay >= 0, "lr must be > 0, weight_decay >= 0"),
+            (0 <= self.label_smoothing < 1, "label_smoothing must be in [0, 1)"),
+            (0 <= self.min_confidence <= 1, "min_confidence must be in [0, 1]"),
+            (self.embedding_mode in ("weighted", "top"), "embedding_mode must be 'weighted' or 'top'"),
+            (self.threads >= 1, "threads must be >= 1"),
+        ]
+        for ok, msg in checks:
+            if not ok:
+                raise ValueError(f"learned encoder config: {msg}")
+        return self
+
+
+#: Named presets: "default" (the measured configuration), "tiny" (a few seconds, for tests).
+PRESETS = {
+    "default": LearnedEncoderConfig(),
+    "tiny": LearnedEncoderConfig(n_views=100, n_holdout=30, steps=100, batch_size=8, width=16,
+                                 emb_dim=16, lr=1e-2, photometric=0.3, depth_noise=0.5),
+}
+
+
+def preset(name: str = "default", **overrides) -> LearnedEncoderConfig:
+    if name not in PRESETS:
+        raise ValueError(f"unknown learned encoder preset {name!r} (use {', '.join(PRESETS)})")
+    return replace(PRESETS[name], **overrides).validate()

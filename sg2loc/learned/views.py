@@ -1,0 +1,175 @@
+"""Training data from the map alone: camera poses in free space and their renders.
+
+Poses are of the kind the filter considers (hand-held heights, pitch/roll ranges, any yaw);
+each view is cast through the map's Embree caster at the network's input size, giving RGB
+(vertex colours), Z-depth, camera-frame normals, per-pixel object index and per-patch labels
+with the ray casts' majority / "mixed" rule (raycast.patch_labels, min fraction 0.5).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..encoders import patch_majority
+from ..filter import above_geometry, inside_objects
+from ..geometry import Intrinsics, ray_bundle, rot_z, tilt_matrix
+from ..scene import SceneGraph
+from .config import LearnedEncoderConfig
+
+#: Share of a patch that its majority object must cover (observation.patch_min_fraction).
+PATCH_MIN_FRACTION = 0.5
+
+#: 14 directions (6 axes + 8 diagonals) for the clearance test.
+_DIRS = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]]
+                 + [[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], np.float32)
+_DIRS /= np.linalg.norm(_DIRS, axis=1, keepdims=True)
+
+
+@dataclass(frozen=True, eq=False)
+class TrainingViews:
+    """N rendered views at the network input size (H, W); labels over the patch grid."""
+
+    rgb: np.ndarray  #: (N, H, W, 3) uint8 vertex colours, 0 on a miss
+    depth: np.ndarray  #: (N, H, W) float32 Z-depth (m), 0 on a miss
+    normals: np.ndarray  #: (N, H, W, 3) int8 camera-frame normals x 127
+    ids: np.ndarray  #: (N, H, W) int16 object index, -1 on a miss
+    labels: np.ndarray  #: (N, P) int64 object index per patch, n_objects = none / mixed
+    poses: np.ndarray  #: (N, 4, 4) float32 world_from_cam
+
+    def __len__(self) -> int:
+        return len(self.rgb)
+
+    def subset(self, idx) -> "TrainingViews":
+        return TrainingViews(self.rgb[idx], self.depth[idx], self.normals[idx], self.ids[idx],
+                             self.labels[idx], self.poses[idx])
+
+
+def pixels_per_patch(grid: tuple[int, int], input_width: int) -> int:
+    """Input pixels s a patch side spans: 2, or a multiple of 4, closest to input_width / cols."""
+    s = 2 * max(1, round(input_width / (2 * grid[0])))
+    return s if s <= 4 else 4 * round(s / 4)
+
+
+def input_size(grid: tuple[int, int], input_width: int) -> tuple[int, int]:
+    """Network input (W, H) for a patch grid (cols, rows): (cols s, rows s)."""
+    s = pixels_per_patch(grid, input_width)
+    return grid[0] * s, grid[1] * s
+
+
+def training_camera(grid: tuple[int, int], cfg: LearnedEncoderConfig,
+                    camera: Intrinsics | None = None) -> Intrinsics:
+    """The pinhole the views are rendered with, at network input size: the query camera
+    resampled (when known), else ``cfg.hfov_deg`` with the grid's aspect and square pixels."""
+    W, H = input_size(grid, cfg.input_width)
+    if camera is not None:
+        return camera.scaled(W, H)
+    f = (W / 2) / math.tan(math.radians(cfg.hfov_deg) / 2)
+    return Intrinsics(fx=f, fy=f, cx=W / 2 - 0.5, cy=H / 2 - 0.5, width=W, height=H)
+
+
+def sample_poses(scene: SceneGraph, n: int, rng: np.random.Generator,
+                 cfg: LearnedEncoderConfig) -> np.ndarray:
+    """n world_from_cam poses (n, 4, 4) float32 in the map's free space (see module docstring).
+
+    Positions: uniform over the floor region at a uniform height, not inside furniture boxes,
+    map geometry straight below, at least ``min_clearance`` from the map in 14 directions.
+    """
+    lo, hi = np.asarray(scene.bounds_min, float), np.asarray(scene.bounds_max, float)
+    caster = scene.caster
+    kept: list[np.ndarray] = []
+    total, tries = 0, 0
+    while total < n:
+        tries += 1
+        if tries > 50:
+            raise ValueError(f"scene {scene.name!r}: found only {total} free camera positions of {n} "
+                             "(is the map a closed room with a floor?)")
+        m = max(64, 3 * (n - total))
+        xy = lo[:2] + rng.random((m, 2)) * (hi[:2] - lo[:2])
+        z = scene.floor_z + rng.uniform(*cfg.height_range, m)
+        xyz = np.column_stack([xy, np.minimum(z, hi[2] - 0.05)])
+        xyz = xyz[~inside_objects(scene, xyz, 0.1)]
+        if len(xyz):
+            xyz = xyz[above_geometry(scene, xyz)]
+        if len(xyz):
+            orig = np.repeat(xyz.astype(np.float32), len(_DIRS), axis=0)
+            dirs = np.tile(_DIRS, (len(xyz), 1))
+            t = np.asarray(caster.embree_scene.run(orig, dirs, dists=np.inf, output=1)["tfar"])
+            xyz = xyz[t.reshape(len(xyz), -1).min(1) >= cfg.min_clearance]
+        kept.append(xyz)
+        total += len(xyz)
+    xyz = np.concatenate(kept)[:n]
+    yaw = rng.uniform(-np.pi, np.pi, n)
+    pitch = np.radians(rng.uniform(*cfg.pitch_range_deg, n))
+    roll = np.radians(rng.uniform(-cfg.roll_range_deg, cfg.roll_range_deg, n))
+    T = np.zeros((n, 4, 4), np.float32)
+    for i in range(n):
+        T[i, :3, :3] = rot_z(yaw[i]) @ tilt_matrix(float(pitch[i]), float(roll[i]))
+    T[:, :3, 3] = xyz
+    T[:, 3, 3] = 1.0
+    return T
+
+
+def render_views(scene: SceneGraph, poses: np.ndarray, intr: Intrinsics, grid: tuple[int, int],
+                 chunk: int = 32, progress=None) -> tuple[TrainingViews, np.ndarray]:
+    """Render every pose at ``intr`` -> (views, hit fraction (N,) float32)."""
+    caster = scene.caster
+    b = ray_bundle(intr, 1, tuple(grid))
+    N, H, W = len(poses), intr.height, intr.width
+    O = len(scene.objects)
+    rgb = np.zeros((N, H, W, 3), np.uint8)
+    depth = np.zeros((N, H, W), np.float32)
+    normals = np.zeros((N, H, W, 3), np.int8)
+    ids = np.zeros((N, H, W), np.int16)
+    labels = np.zeros((N, grid[0] * grid[1]), np.int64)
+    hitfrac = np.zeros(N, np.float32)
+    for a in range(0, N, chunk):
+        T = poses[a:a + chunk]
+        h = caster.cast(T, b, rgb=True, normals=True)
+        n = len(T)
+        hit = h.mesh_index >= 0
+        hitfrac[a:a + n] = hit.mean(1)
+        rgb[a:a + n] = np.clip(h.rgb * 255 + 0.5, 0, 255).astype(np.uint8).reshape(n, H, W, 3)
+        depth[a:a + n] = np.where(hit, h.range * b.z_factor[None], 0.0).reshape(n, H, W)
+        # Camera-frame normals: n_cam = R^T n_world, i.e. row vectors n_world @ R.
+        ncam = np.einsum("nrk,nkj->nrj", h.normal, T[:, :3, :3])
+        normals[a:a + n] = np.clip(ncam * 127, -127, 127).astype(np.int8).reshape(n, H, W, 3)
+        ids[a:a + n] = h.mesh_index.reshape(n, H, W)
+        for k in range(n):
+            lab, share = patch_majority(ids[a + k].astype(np.int32), tuple(grid))
+            labels[a + k] = np.where((lab >= 0) & (share >= PATCH_MIN_FRACTION), lab, O)
+        if progress:
+            progress("render", min(a + chunk, N), N)
+    return TrainingViews(rgb, depth, normals, ids, labels, poses.astype(np.float32)), hitfrac
+
+
+def make_views(scene: SceneGraph, n: int, intr: Intrinsics, grid: tuple[int, int],
+               cfg: LearnedEncoderConfig, rng: np.random.Generator, progress=None) -> TrainingViews:
+    """n accepted views (hit fraction >= cfg.min_hit_fraction), zoom levels in equal shares."""
+    out: list[TrainingViews] = []
+    got, rounds = 0, 0
+    while got < n:
+        rounds += 1
+        if rounds > 6:
+            raise ValueError(f"scene {scene.name!r}: only {got} of {n} rendered views see enough of the map")
+        want = int((n - got) * 1.15) + 4
+        poses = sample_poses(scene, want, rng, cfg)
+        zoom = np.asarray(cfg.zoom_levels)[np.arange(want) % len(cfg.zoom_levels)]
+        for z in np.unique(zoom):
+            sel = np.flatnonzero(zoom == z)
+            zi = Intrinsics(intr.fx * z, intr.fy * z, intr.cx, intr.cy, intr.width, intr.height)
+            v, hf = render_views(scene, poses[sel], zi, grid,
+                                 progress=(lambda s, d, t, base=got: progress(s, min(n, base + d), n)) if progress else None)
+            v = v.subset(np.flatnonzero(hf >= cfg.min_hit_fraction))
+            out.append(v)
+            got += len(v)
+    views = _concat(out)
+    # Shuffle (the concatenation is sorted by zoom level), then keep n.
+    return views.subset(rng.permutation(len(views))[:n])
+
+
+def _concat(vs: list[TrainingViews]) -> TrainingViews:
+    return TrainingViews(*(np.concatenate([getattr(v, f) for v in vs]) for f in
+                           ("rgb", "depth", "normals", "ids", "labels", "poses")))

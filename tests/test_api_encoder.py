@@ -1,0 +1,144 @@
+"""The encoder choice in the REST API and the session (issue 15): simulated / learned /
+precomputed, the learned encoder training in the background while the server keeps serving,
+and its predictions' confidence in snapshots and images. A fast training config (seconds)."""
+
+from __future__ import annotations
+
+import time
+
+import httpx
+import numpy as np
+import pytest
+
+from app.server import BackgroundServer
+from app.session import LearnedOptions
+from sg2loc.encoder_choice import learned_config
+
+from test_app_support import build_tiny_root
+
+FAST = {"n_views": "16", "n_holdout": "8", "steps": "10", "batch_size": "4"}  # plumbing, not accuracy
+
+
+def poll(fn, timeout=60.0, what="condition"):
+    t0 = time.time()
+    while time.time() - t0 < timeout:
+        v = fn()
+        if v:
+            return v
+        time.sleep(0.1)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+@pytest.fixture(scope="module")
+def root(tmp_path_factory):
+    r = build_tiny_root(tmp_path_factory.mktemp("enc_root"))
+    # stored features for the precomputed kind: an 8x6 grid, one unit vector per patch
+    seq = r / "tiny" / "sequences" / "walk"
+    ids = sorted(p.stem for p in (seq / "rgb").glob("*.jpg"))
+    f = np.random.default_rng(0).normal(size=(len(ids), 48, 16)).astype(np.float32)
+    np.savez(seq / "features.npz", frame_ids=np.array(ids, dtype="<U16"), features=f,
+             grid=np.array([8, 6], np.int32), layout=np.array("image"), dataset=np.array("test"))
+    return r
+
+
+@pytest.fixture(scope="module")
+def http(root, tmp_path_factory):
+    opts = LearnedOptions(learned_config("tiny", FAST), str(tmp_path_factory.mktemp("enc_cache")))
+    with BackgroundServer(root=root, max_sessions=3, learned=opts) as s:
+        with httpx.Client(base_url=s.url, timeout=60) as c:
+            yield c
+
+
+def new_session(http, **body):
+    r = http.post("/api/sessions", json={"scene": "tiny", "preset": "ci",
+                                         "overrides": {"refine.enabled": False}, **body})
+    assert r.status_code == 201, r.text
+    return r.json()["id"]
+
+
+def test_learned_trains_in_the_background_then_predicts_with_confidence(http):
+    sid = new_session(http)
+    st = http.get(f"/api/sessions/{sid}/state").json()
+    assert st["encoder"] == "simulated" and st["encoder_kinds"] == ["simulated", "learned", "precomputed"]
+    r = http.post(f"/api/sessions/{sid}/config", json={"encoder": {"kind": "learned"}})
+    assert r.status_code == 200, r.text
+    c = r.json()
+    assert c["encoder_wanted"] == "learned" and c["encoder_kind"] == "simulated"  # not on disk yet: trains
+    # the server keeps serving and the filter keeps stepping (simulated) meanwhile
+    assert http.get("/api/health").status_code == 200
+    assert http.post(f"/api/sessions/{sid}/step", json={"unit": "phase"}).status_code == 200
+    st = poll(lambda: (s := http.get(f"/api/sessions/{sid}/state").json())["encoder"] == "learned" and s,
+              what="the learned encoder to be trained and swapped in")
+    assert st["encoder_training"] is None and st["encoder_source"]["map"] == "tiny"
+    assert 0 <= st["encoder_source"]["held_out_accuracy"] <= 1
+    log = http.get(f"/api/sessions/{sid}/config").json()["log"]
+    assert any(e["event"] == "encoder_training" for e in log)
+    swap = [e for e in log if e["event"] == "config" and e.get("source") == "encoder"]
+    assert swap and swap[-1]["encoder"]["kind"] == ["simulated", "learned"]
+    http.post(f"/api/sessions/{sid}/step", json={"unit": "frame"})
+    snap = http.get(f"/api/sessions/{sid}/snapshots/-1").json()
+    conf = np.array(snap["predicted_confidence"])
+    pred = np.array(snap["predicted_labels"])
+    assert conf.shape == pred.shape == (9, 16) and 0 <= conf.min() and conf.max() <= 1
+    assert (conf[pred > 0] > 0).all() and (conf[pred == 0] == 0).all()
+    png = http.get(f"/api/sessions/{sid}/images/predicted_confidence.png")
+    assert png.status_code == 200 and png.content[:4] == b"\x89PNG"
+    # back to the simulated encoder: no confidence any more
+    assert http.post(f"/api/sessions/{sid}/config", json={"encoder": {"kind": "simulated"}}).json()[
+        "encoder_kind"] == "simulated"
+    http.post(f"/api/sessions/{sid}/step", json={"unit": "frame"})
+    assert http.get(f"/api/sessions/{sid}/snapshots/-1").json()["predicted_confidence"] is None
+    r = http.get(f"/api/sessions/{sid}/images/predicted_confidence.png")
+    assert r.status_code == 404 and "only the learned encoder" in r.json()["detail"]
+    http.delete(f"/api/sessions/{sid}")
+
+
+def test_a_session_opened_with_the_learned_encoder_loads_it_at_once(http):
+    sid = new_session(http, encoder={"kind": "learned"})  # cached by the test above
+    st = http.get(f"/api/sessions/{sid}/state").json()
+    assert st["encoder"] == "learned" and st["encoder_training"] is None
+    assert st["encoder_source"]["source"] == "cache"
+    http.delete(f"/api/sessions/{sid}")
+
+
+def test_precomputed_where_available_fixes_the_grid(http):
+    sid = new_session(http)
+    r = http.post(f"/api/sessions/{sid}/config", json={"encoder": {"kind": "precomputed"}})
+    assert r.status_code == 200, r.text
+    assert r.json()["encoder_kind"] == "precomputed" and r.json()["config"]["patch_grid"] == [8, 6]
+    st = http.post(f"/api/sessions/{sid}/step", json={"unit": "frame"}).json()
+    assert st["encoder"] == "precomputed" and st["last_error"] is None
+    http.delete(f"/api/sessions/{sid}")
+
+
+def test_bad_encoder_kinds_are_one_line_errors(http, root):
+    sid = new_session(http)
+    r = http.post(f"/api/sessions/{sid}/config", json={"encoder": {"kind": "dino"}})
+    assert r.status_code == 422
+    (root / "tiny" / "sequences" / "walk" / "features.npz").rename(root / "features.bak")
+    try:
+        r = http.post(f"/api/sessions/{sid}/config", json={"encoder": {"kind": "precomputed"}})
+        assert r.status_code == 400 and "no stored patch features" in r.json()["detail"]
+        assert http.get(f"/api/sessions/{sid}/state").json()["encoder_kinds"] == ["simulated", "learned"]
+    finally:
+        (root / "features.bak").rename(root / "tiny" / "sequences" / "walk" / "features.npz")
+    http.delete(f"/api/sessions/{sid}")
+
+
+def test_reopening_keeps_the_encoder_settings_and_takes_the_new_query_graph():
+    """Regression: open() rebuilt the encoder from the settings the session was created with
+    (a changed accuracy was lost), and kept the old scene's query graph (a rescan's), so the
+    next encoder change on a same-scan scene aimed at the old scan's objects."""
+    from app.session import Session, SessionSpec
+    from sg2loc.datasets.native import SampleRoot, default_root
+
+    s = Session(SampleRoot(default_root()), SessionSpec(scene="studio_rescan", preset="ci", length=2))
+    try:
+        s.configure(encoder={"accuracy": 0.3}).result(60)
+        assert s.encoder.seen is not None  # a rescan: its own scene graph
+        s.open(scene="office").result(120)
+        assert s.encoder_config.accuracy == 0.3 and s.query_graph is None and s.encoder.seen is None
+        s.configure(encoder={"noise": 0.5}).result(60)
+        assert s.encoder.seen is None and s.encoder_config.accuracy == 0.3
+    finally:
+        s.close()

@@ -1,0 +1,180 @@
+"""The learned per-map patch encoder (sg2loc/learned): training from the map alone beats
+chance on held-out renders, never reads labels or poses, caches by map content, and rejects
+bad inputs with one-line errors."""
+
+import ast
+import dataclasses
+import inspect
+import time
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from sg2loc.datasets.native import Frame, SampleRoot, default_root
+from sg2loc.learned import LearnedEncoder, LearnedEncoderConfig, load_or_train, preset, train_encoder
+from sg2loc.learned import config as config_module
+from sg2loc.learned.encoder import cache_key, map_content_hash
+from sg2loc.learned.views import training_camera
+
+GRID = (16, 9)
+SCENE = "symmetric"
+
+
+@pytest.fixture(scope="module")
+def root():
+    return SampleRoot(default_root())
+
+
+@pytest.fixture(scope="module")
+def scene(root):
+    return root.scene_graph(SCENE)
+
+
+@pytest.fixture(scope="module")
+def camera(root):
+    return root.sequence(SCENE, "seq0").intrinsics
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory, scene, camera):
+    """One tiny training run (a few seconds), cached in a temporary folder."""
+    cache = tmp_path_factory.mktemp("learned_cache")
+    calls = []
+    enc = load_or_train(scene, GRID, preset("tiny"), cache, progress=lambda *a: calls.append(a), camera=camera)
+    return enc, cache, calls
+
+
+def test_tiny_training_beats_chance_on_held_out_renders(trained, scene, camera):
+    enc, _, calls = trained
+    assert not enc.report.loaded and enc.report.path.is_file()
+    assert {c[0] for c in calls} == {"render", "train"}  # progress reported for both stages
+    assert calls[-1] == ("train", preset("tiny").steps, preset("tiny").steps)
+    # Chance: always answering the most frequent object of fresh renders of this map.
+    from sg2loc.learned.views import make_views
+
+    cfg = preset("tiny")
+    views = make_views(scene, 40, training_camera(GRID, cfg, camera), GRID, cfg, np.random.default_rng(99))
+    lab = views.labels[views.labels < len(scene.objects)]
+    chance = np.bincount(lab).max() / len(lab)
+    assert enc.report.held_out_accuracy > chance + 0.15, (enc.report.held_out_accuracy, chance)
+
+
+def _frame(root, k=3):
+    return root.sequence(SCENE, "seq0").frame(k)
+
+
+def test_encoder_never_reads_labels_or_pose(trained, root):
+    """Honesty: the same RGB and depth give the same output whatever labels / poses say."""
+    enc, _, _ = trained
+    f = _frame(root)
+    a = enc.encode(f, "k")
+    blind = Frame(frame_id=f.frame_id, rgb=f.rgb, depth=f.depth, labels=None, world_from_cam_gt=None,
+                  odom_from_cam=np.eye(4))
+    lies = Frame(frame_id="other", rgb=f.rgb, depth=f.depth, labels=np.zeros_like(f.labels) + 7,
+                 world_from_cam_gt=np.diag([1.0, -1, -1, 1]), odom_from_cam=np.eye(4) * 2)
+    for g in (blind, lies):
+        b = enc.encode(g, "another key")
+        assert np.array_equal(a.embeddings, b.embeddings) and np.array_equal(a.valid, b.valid)
+    assert a.embeddings.shape == (GRID[0] * GRID[1], scene_dim(enc)) and a.embeddings.dtype == np.float32
+    n = np.linalg.norm(a.embeddings[a.valid], axis=1)
+    assert np.allclose(n, 1.0, atol=1e-5) and not a.embeddings[~a.valid].any()
+    # The paper's top-1 rule picks the object the network ranks first.
+    sims = a.embeddings @ enc.scene.embeddings.T
+    assert np.array_equal(sims.argmax(1)[a.valid], a.pred_index[a.valid])
+
+
+def scene_dim(enc):
+    return enc.scene.embeddings.shape[1]
+
+
+def test_cache_round_trip_is_fast_and_identical(trained, scene, camera, root):
+    enc, cache, _ = trained
+    t = time.perf_counter()
+    again = load_or_train(scene, GRID, preset("tiny"), cache, camera=camera)
+    assert again.report.loaded and time.perf_counter() - t < 5.0  # generous: shared CI machine
+    f = _frame(root, 10)
+    a, b = enc.encode(f, "k"), again.encode(f, "k")
+    assert np.array_equal(a.embeddings, b.embeddings) and np.array_equal(a.valid, b.valid)
+    assert enc.report.path.stat().st_size < 1_000_000
+
+
+def test_map_change_invalidates_the_cache(trained, scene, camera):
+    enc, cache, _ = trained
+    cfg = preset("tiny")
+    o = scene.objects[0]
+    changed = replace(scene, objects=[dataclasses.replace(o, colors=(o.colors // 2).astype(np.uint8))]
+                      + scene.objects[1:])
+    assert map_content_hash(changed) != map_content_hash(scene)
+    intr = training_camera(GRID, cfg, camera)
+    assert cache_key(changed, GRID, cfg, intr) != cache_key(scene, GRID, cfg, intr)
+    assert cache_key(scene, GRID, replace(cfg, seed=1), intr) != cache_key(scene, GRID, cfg, intr)
+    with pytest.raises(ValueError, match="another map") as e:
+        LearnedEncoder.load(enc.report.path, changed)
+    assert "\n" not in str(e.value)
+
+
+def test_bad_inputs_give_one_line_errors(trained, root, tmp_path, scene):
+    enc, _, _ = trained
+    f = _frame(root)
+    small = Frame(f.frame_id, np.ascontiguousarray(f.rgb[::2, ::2]), f.depth, None, None, f.odom_from_cam)
+    assert enc.encode(small, "k").embeddings.shape[0] == GRID[0] * GRID[1]  # other sizes are resized
+    bad = [
+        Frame(f.frame_id, f.rgb[:, :, 0], f.depth, None, None, f.odom_from_cam),  # gray
+        Frame(f.frame_id, f.rgb.astype(np.float32), f.depth, None, None, f.odom_from_cam),  # float
+        Frame(f.frame_id, f.rgb[:, :200], f.depth, None, None, f.odom_from_cam),  # another aspect
+    ]
+    # An RGB-D encoder (untrained: only its input checks run) also checks the depth.
+    from sg2loc.learned.train import build_net
+
+    cfg_d = replace(enc.config, use_depth=True)
+    rgbd = LearnedEncoder(scene, GRID, build_net(len(scene.objects), GRID, enc.input_size, cfg_d), cfg_d, enc.camera)
+    assert rgbd.encode(f, "k").valid.shape == (GRID[0] * GRID[1],)
+    mm = Frame(f.frame_id, f.rgb, (f.depth * 1000).astype(np.uint16), None, None, f.odom_from_cam)  # mm ints
+    for e_, b in [(enc, b) for b in bad] + [(rgbd, mm)]:
+        with pytest.raises(ValueError) as e:
+            e_.encode(b, "scene/seq/7")
+        assert "\n" not in str(e.value) and "scene/seq/7" in str(e.value)
+    for kw in ({"grid": (0, 9)}, {"grid": "x"}):
+        with pytest.raises(ValueError, match="patch grid"):
+            load_or_train(scene, kw["grid"], preset("tiny"), tmp_path)
+    with pytest.raises(ValueError, match="learned encoder config"):
+        load_or_train(scene, GRID, replace(preset("tiny"), steps=0), tmp_path)
+    junk = tmp_path / "junk.npz"
+    junk.write_bytes(b"not a zip")
+    with pytest.raises(ValueError, match="not a learned encoder file") as e:
+        LearnedEncoder.load(junk, scene)
+    assert "\n" not in str(e.value)
+    with pytest.raises(ValueError, match="unknown field"):
+        LearnedEncoderConfig.from_dict({"nope": 1})
+
+
+def test_training_is_deterministic_given_a_seed(scene, camera):
+    cfg = replace(preset("tiny"), n_views=16, n_holdout=0, steps=4, batch_size=4)
+    a = train_encoder(scene, GRID, cfg, camera).net.state_dict()
+    b = train_encoder(scene, GRID, cfg, camera).net.state_dict()
+    assert all(np.array_equal(a[k].numpy(), b[k].numpy()) for k in a)
+
+
+def test_every_config_field_is_documented():
+    tree = ast.parse(inspect.getsource(config_module))
+    cls = next(n for n in tree.body if isinstance(n, ast.ClassDef) and n.name == "LearnedEncoderConfig")
+    documented = set()
+    body = cls.body
+    for a, b in zip(body, body[1:]):
+        if isinstance(a, ast.AnnAssign) and isinstance(b, ast.Expr) and isinstance(b.value, ast.Constant):
+            documented.add(a.target.id)
+    names = {f.name for f in dataclasses.fields(LearnedEncoderConfig)}
+    assert names - documented == set()
+
+
+def test_encoder_by_scene_dispatches_on_the_key(trained, root):
+    from sg2loc.learned import EncoderByScene
+
+    enc, _, _ = trained
+    both = EncoderByScene({SCENE: enc})
+    f = _frame(root)
+    assert np.array_equal(both.encode(f, f"{SCENE}/seq0/3").embeddings, enc.encode(f, "k").embeddings)
+    assert both.grid == GRID
+    with pytest.raises(KeyError, match="no learned encoder for query scene 'office'"):
+        both.encode(f, "office/seq0/3")
