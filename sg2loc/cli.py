@@ -125,8 +125,10 @@ def cmd_samples_build(args) -> int:
               f"in {time.perf_counter() - t0:.1f} s")
         return 0
     out = args.out or str(Path(__file__).resolve().parents[1] / "sample_scenes")
-    build_samples(Path(out), seed=args.seed)
-    print(f"built sample scenes into {out} in {time.perf_counter() - t0:.1f} s")
+    build_samples(Path(out), seed=args.seed, encoders=not args.no_encoders,
+                  encoder_progress=_train_progress(False), log=lambda m: print(m, file=sys.stderr, flush=True))
+    print(f"built sample scenes into {out} in {time.perf_counter() - t0:.1f} s"
+          + ("" if args.no_encoders else ", with their maps' learned encoders (map/encoders/)"))
     return 0
 
 
@@ -172,12 +174,58 @@ def cmd_merged(args) -> int:
 
 def _config(args):
     from .config import parse_set_args, preset, with_overrides
+    from .encoder_choice import split_learned_overrides
 
     cfg = preset(args.preset)
-    over = parse_set_args(args.set)
+    over, learned = split_learned_overrides(parse_set_args(args.set))
+    if learned and getattr(args, "encoder", None) != "learned":
+        raise UserError(f"--set learned.{next(iter(learned))}: learned encoder settings need --encoder learned")
     if args.seed is not None:
         over["seed"] = str(args.seed)
     return with_overrides(cfg, over)
+
+
+def _learned_config(args, bare_keys: bool = False):
+    """The learned encoder config of --encoder-preset and --set learned.KEY=VALUE (bare
+    KEY=VALUE too for train-encoder, whose --set only sets the encoder)."""
+    from .config import parse_set_args
+    from .encoder_choice import learned_config, split_learned_overrides
+
+    over = parse_set_args(args.set)
+    _, learned = split_learned_overrides(over) if not bare_keys else ({}, over)
+    return learned_config(args.encoder_preset, learned)
+
+
+def _train_progress(quiet: bool):
+    """progress(map, stage, done, total) as one tqdm bar per map and stage on stderr."""
+    if quiet:
+        return None
+    from tqdm import tqdm
+
+    bars: dict = {}
+
+    def cb(map_name: str, stage: str, done: int, total: int) -> None:
+        key = (map_name, stage)
+        if key not in bars:
+            for b in bars.values():
+                b.close()
+            bars.clear()
+            what = ("rendering training views", "view") if stage == "render" else ("training", "step")
+            bars[key] = tqdm(total=total, desc=f"learned encoder {map_name}: {what[0]}", unit=what[1],
+                             file=sys.stderr, leave=True)
+        b = bars[key]
+        b.update(max(0, done - b.n))
+        if done >= total:
+            b.close()
+
+    return cb
+
+
+def _describe_learned(src) -> str:
+    acc = "-" if src.held_out_accuracy is None else f"{src.held_out_accuracy:.1%}"
+    how = {"shipped": "loaded the shipped", "cache": "loaded the cached", "trained": "trained a"}[src.source]
+    return (f"{how} learned encoder for map {src.map} in {src.seconds:.2f} s (held-out render accuracy {acc}): "
+            f"{src.path}")
 
 
 def cmd_localize(args) -> int:
@@ -185,7 +233,7 @@ def cmd_localize(args) -> int:
     from tqdm import tqdm
 
     from .encoders import SimulatedEncoder, SimulatedEncoderConfig
-    from .evaluate import make_window, pairings
+    from .evaluate import make_window, pairings, seen_graph
     from .localizer import Localizer
 
     cfg = _config(args)
@@ -201,10 +249,21 @@ def cmd_localize(args) -> int:
     length = args.length if args.length is not None else max(1, min(10, len(seq) - args.start))
     win = make_window(root, pr, sequence, args.start, length)
     sg = root.scene_graph(pr.map_scene)
-    enc = SimulatedEncoder(sg, tuple(cfg.patch_grid), SimulatedEncoderConfig(seed=cfg.seed))
+    learned_src = None
+    if args.encoder == "learned":
+        from .encoder_choice import LearnedEncoderFactory
+
+        lcfg = _learned_config(args)
+        progress = _train_progress(False)
+        enc, learned_src = LearnedEncoderFactory(lcfg).get(
+            root, pr.map_scene, cfg.patch_grid, seq.intrinsics, sg,
+            progress=(lambda st, d, t: progress(pr.map_scene, st, d, t)))
+        print(_describe_learned(learned_src), file=sys.stderr)
+    else:
+        enc = SimulatedEncoder(sg, tuple(cfg.patch_grid), SimulatedEncoderConfig(seed=cfg.seed), seen=seen_graph(root, pr))
     loc = Localizer(sg, win, enc, cfg)
     print(f"localizing {args.scene}/{sequence} frames {args.start}..{args.start + length - 1} "
-          f"against map {pr.map_scene} ({len(sg.objects)} objects), preset {args.preset}")
+          f"against map {pr.map_scene} ({len(sg.objects)} objects), preset {args.preset}, {args.encoder} encoder")
     snaps, stage = [], {}
     bar, cur = None, None
     t0 = time.perf_counter()
@@ -230,13 +289,16 @@ def cmd_localize(args) -> int:
     st = done.state
     res = {
         "scene": args.scene, "map": pr.map_scene, "sequence": sequence, "start": args.start,
-        "length": length, "preset": args.preset, "seed": cfg.seed,
+        "length": length, "preset": args.preset, "seed": cfg.seed, "encoder": args.encoder,
+        "encoder_source": None if learned_src is None else {**learned_src.as_dict(), "config": lcfg.to_dict()},
         "final_pose": np.asarray(done.mle_pose).tolist(),
         "position_error_m": done.pos_error, "rotation_error_deg": done.rot_error,
         "coarse_pose": np.asarray(st.round_mles[-1]).tolist(),
         "refine": None if st.refine is None else {
             "accepted": st.refine.accepted, "best_frame": st.refine.best_frame,
             "inliers": st.refine.inliers, "matches": st.refine.matches, "reason": st.refine.reason},
+        "depth_refine": None if st.depth_refine is None else {
+            k: v for k, v in st.depth_refine.as_dict().items() if k not in ("world_from_cam", "start_pose")},
         "particles_per_update": list(st.round_particles),
         "timings_s": {k: round(v, 4) for k, v in sorted(stage.items())},
         "seconds_total": total, "seconds_per_frame": total / length,
@@ -250,10 +312,18 @@ def cmd_localize(args) -> int:
     for row in np.asarray(done.mle_pose):
         print("  " + " ".join(f"{v:+.4f}" for v in row))
     if done.pos_error is not None:
-        print(f"error: {done.pos_error:.3f} m, {done.rot_error:.2f}°   (filter before PnP: "
+        print(f"error: {done.pos_error:.3f} m, {done.rot_error:.2f}°   (filter before refinement: "
               f"{res['coarse_position_error_m']:.3f} m, {res['coarse_rotation_error_deg']:.2f}°)")
     if st.refine is not None:
         print(f"PnP refinement: {'accepted' if st.refine.accepted else 'not accepted'} — {st.refine.reason}")
+    if st.depth_refine is not None:
+        d = st.depth_refine
+        print(f"depth refinement: {'accepted' if d.accepted else 'not accepted'} — {d.reason}; "
+              f"correction {d.delta_m:.3f} m {d.delta_yaw_deg:+.2f}° yaw; cost {d.cost_before:.3f} -> "
+              f"{d.cost_after:.3f}, inliers {d.inliers_before:.0%} -> {d.inliers_after:.0%}, RMS "
+              f"{d.rms_before * 100:.1f} -> {d.rms_after * 100:.1f} cm, semantic {d.semantic_before:.3f} -> "
+              f"{d.semantic_after:.3f} ({d.points} points, frames {d.frames[0] if d.frames else '-'}.."
+              f"{d.frames[-1] if d.frames else '-'}, {d.seconds:.2f} s)")
     print("particles per update: " + " ".join(str(n) for n in st.round_particles))
     print("time per stage (s; raycast/semantic/depth/ssim are thread-seconds on "
           f"{loc.caster.threads} threads): " + ", ".join(f"{k} {v:.2f}" for k, v in sorted(stage.items())))
@@ -296,6 +366,17 @@ def cmd_eval(args) -> int:
         cfg = with_overrides(cfg, {"patch_grid": f"{hint[0]},{hint[1]}"})
         print(f"patch grid {hint[0]}x{hint[1]} (the dataset's import hint; override with --set patch_grid=C,R)",
               file=sys.stderr)
+    if args.encoder == "learned":
+        from .encoder_choice import LearnedEncoderFactory
+        from .evaluate import pairings
+
+        # one encoder per map of the pairings: trained here (progress bars) unless shipped or
+        # cached; the windows, on any engine, load the weights from disk
+        encoder = LearnedEncoderFactory(_learned_config(args))
+        for src in encoder.prepare(root, pairings(root, args.scenes), cfg, _train_progress(args.quiet)):
+            if not args.quiet:
+                print(f"learned encoder for map {src['map']}: {src['source']} ({src['seconds']:.2f} s, key "
+                      f"{src['key']}) {src['path']}", file=sys.stderr)
 
     def progress(msg):
         print(msg, file=sys.stderr, flush=True)
@@ -312,6 +393,59 @@ def cmd_eval(args) -> int:
     print((Path(args.out) / "table.md").read_text())
     print(f"wrote {args.out}/results.json, table.md, error_cdf.png and per-sequence CSVs "
           f"in {time.perf_counter() - t0:.0f} s")
+    return 0
+
+
+def cmd_train_encoder(args) -> int:
+    from .config import LocalizerConfig
+    from .encoder_choice import learned_encoder
+    from .evaluate import pairings
+
+    if bool(args.scene) == bool(args.root_dataset):
+        raise UserError("train-encoder needs --scene S (its queries' map) or --dataset DIR (every map it uses)")
+    if args.scene:
+        _scene_folder(args)
+    root = _root(args)
+    scenes = [args.scene] if args.scene else None
+    if args.grid:
+        try:
+            grid = tuple(int(v) for v in args.grid.split(","))
+        except ValueError:
+            grid = ()
+        if len(grid) != 2 or min(grid) < 1:
+            raise UserError(f"--grid must be COLS,ROWS (positive integers), got {args.grid!r}")
+    else:
+        grid = root.patch_grid_hint(scenes) or tuple(LocalizerConfig().patch_grid)
+    lcfg = _learned_config(args, bare_keys=True)
+    progress = _train_progress(args.quiet)
+    records = []
+    done = set()
+    for pr in pairings(root, scenes):
+        seqs = root.scenes[pr.query_scene].sequences
+        if not seqs:
+            raise UserError(f"scene {pr.query_scene!r} has no query sequences: the encoder needs their camera")
+        for seq in seqs:
+            cam = root.sequence(pr.query_scene, seq).intrinsics
+            key = (pr.map_scene, tuple(sorted(cam.to_dict().items())))
+            if key in done:
+                continue
+            done.add(key)
+            sg = root.scene_graph(pr.map_scene)
+            cb = None if progress is None else (lambda st, d, t, m=pr.map_scene: progress(m, st, d, t))
+            _, src = learned_encoder(sg, root.root / pr.map_scene / "map", grid, cam, lcfg, progress=cb,
+                                     force=args.force)
+            acc = "-" if src.held_out_accuracy is None else f"{src.held_out_accuracy:.1%}"
+            how = {"shipped": "loaded (shipped with the map)", "cache": "loaded from the cache",
+                   "trained": "trained"}[src.source]
+            print(f"map {src.map} (queries of {pr.query_scene}, grid {grid[0]}x{grid[1]}, camera "
+                  f"{cam.width}x{cam.height}): {how} in {src.seconds:.2f} s, held-out render accuracy {acc}")
+            print(f"  {src.path}")
+            records.append({**src.as_dict(), "query_scene": pr.query_scene, "grid": list(grid),
+                            "camera": cam.to_dict()})
+    if args.json:
+        _write_output(Path(args.json), (json.dumps({"config": lcfg.to_dict(), "encoders": records}, indent=1)
+                                        + "\n").encode())
+        print(f"wrote {args.json}")
     return 0
 
 
@@ -370,6 +504,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--seed", type=int, default=0)
     b.add_argument("--rooms", type=int, help="instead: N procedurally generated rooms for scene retrieval "
                                              "(docs/scale.md), into --out")
+    b.add_argument("--no-encoders", action="store_true",
+                   help="skip the last step, training the maps' learned encoders (minutes per map)")
     b.set_defaults(fn=cmd_samples_build)
 
     s = sub.add_parser("retrieve", help="sequential scene retrieval over a database of scenes (paper Table 4)")
@@ -388,8 +524,13 @@ def build_parser() -> argparse.ArgumentParser:
 
     def common(sp):
         sp.add_argument("--preset", default="paper")
-        sp.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config field (repeatable)")
+        sp.add_argument("--set", action="append", metavar="KEY=VALUE",
+                        help="override a config field (repeatable); learned.FIELD=V sets the learned encoder's")
         sp.add_argument("--seed", type=int)
+
+    def learned_opts(sp):
+        sp.add_argument("--encoder-preset", default="default", metavar="NAME",
+                        help="learned encoder config preset: default, or tiny (seconds; tests)")
 
     s = sub.add_parser("localize", help="localize one sequence window")
     s.add_argument("--scene", required=True, help="a scene name, a scene folder, or a folder of scenes")
@@ -400,6 +541,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="localize against the scene's own map instead of the cross-temporal one")
     s.add_argument("--record", help="write the snapshots to this file")
     s.add_argument("--json", help="write the result as JSON")
+    s.add_argument("--encoder", choices=("simulated", "learned"), default="simulated",
+                   help="patch embeddings: simulated from GT labels, or the map's learned encoder "
+                        "(shipped, cached, or trained now: docs/learned-encoder.md)")
+    learned_opts(s)
     common(s)
     s.set_defaults(fn=cmd_localize)
 
@@ -411,8 +556,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--ablation-lengths", type=int, nargs="+", help="run the ablation rows only at these lengths")
     s.add_argument("--ablation-windows", type=int, metavar="K",
                    help="run the ablation rows on the first K windows of each length only (the full row uses all)")
-    s.add_argument("--encoder", choices=("simulated", "precomputed"), default="simulated",
-                   help="patch embeddings: simulated from GT labels, or the features.npz stored by `sg2loc import --features`")
+    s.add_argument("--encoder", choices=("simulated", "learned", "precomputed"), default="simulated",
+                   help="patch embeddings: simulated from GT labels, each map's learned encoder (shipped, cached, "
+                        "or trained first), or the features.npz stored by `sg2loc import --features`")
+    learned_opts(s)
     s.add_argument("--resume", action="store_true",
                    help="reuse the windows an interrupted run with the same settings left in OUT/progress.jsonl")
     s.add_argument("--max-sequences", type=int, help="cap per length (quick checks)")
@@ -425,6 +572,22 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--address", help="Ray cluster to join (e.g. auto); default: start a local Ray")
     common(s)
     s.set_defaults(fn=cmd_eval)
+
+    s = sub.add_parser("train-encoder", help="train (or find) the learned patch encoder of a scene's map, or of "
+                                             "every map of a dataset (docs/learned-encoder.md)")
+    s.add_argument("--scene", help="a scene name or folder: the map its queries are localised against")
+    s.add_argument("--dataset", dest="root_dataset", help="a native dataset folder: every map its queries use")
+    s.add_argument("--grid", metavar="COLS,ROWS",
+                   help="patch grid (default: the dataset's import hint, else the localizer's 16,9)")
+    s.add_argument("--set", action="append", metavar="KEY=VALUE",
+                   help="override a learned encoder config field, e.g. steps=500 (repeatable)")
+    learned_opts(s)
+    s.add_argument("--force", action="store_true",
+                   help="train again into the cache even when weights exist (a file shipped next to the map "
+                        "still comes first in the lookup)")
+    s.add_argument("--json", help="write what was trained or found as JSON")
+    s.add_argument("--quiet", action="store_true", help="no progress bars")
+    s.set_defaults(fn=cmd_train_encoder)
 
     s = sub.add_parser("merged", help="localize in several rooms merged into one map vs retrieval + SG2Loc (docs/scale.md)")
     s.add_argument("--scenes", nargs="+", default=["studio_rescan", "office", "symmetric"],

@@ -4,7 +4,8 @@ Every field says where its value comes from: the paper (sg2loc-icml2026.tex Sec.
 reference code (spec/reference-implementation.md), or "not specified by the paper" (then the
 ``paper`` preset takes the reference value, as the spec asks).
 
-Presets: ``paper`` (the method as published, default), ``reference`` (the authors' code
+Presets: ``paper`` (the method as published, default), ``refined`` (``paper`` plus the depth
+refinement after the rounds, ``depth_refine``, which the paper does not have), ``reference`` (the authors' code
 choices, without their bugs), ``teaching`` (fast and small, for the explorer), ``ci`` (tiny).
 Override any field with dotted keys: ``with_overrides(cfg, {"observation.sigma": 0.3})``.
 """
@@ -181,6 +182,85 @@ class RefineConfig:
 
 
 @dataclass(frozen=True)
+class DepthRefineConfig:
+    """Depth refinement after the rounds: the window's query depth aligned to the coarse map by
+    4-DoF point-to-plane ICP (sg2loc/depth_refine.py; docs/architecture.md). Not in the paper."""
+
+    enabled: bool = False
+    """Run the depth refinement (needs query depth; without it the stage reports and keeps
+    the pose). Off in ``paper`` (the method as published), on in ``refined``."""
+    order: str = "before_pnp"
+    """"before_pnp": depth refinement first, PnP (when ``refine.enabled``) starts from its pose;
+    "after_pnp": PnP first. PnP alone or depth alone: disable the other stage."""
+    frames: int = 5
+    """The last ``frames`` frames of the window whose depth is stacked through the odometry
+    (0 = all)."""
+    points_per_frame: int = 1000
+    """Depth points per frame (a pixel grid, then evenly thinned)."""
+    min_depth: float = 0.3
+    """Nearest valid query depth (m)."""
+    max_depth: float = 5.0
+    """Farthest valid query depth (m); Kinect-class noise grows with the square of the range."""
+    edge_jump: float = 0.05
+    """A point is dropped when a grid neighbour's depth differs by more than this fraction of its
+    depth (depth edges give mixed pixels and wrong normals)."""
+    min_incidence: float = 0.2
+    """Drop points whose surface normal makes |cos| < this with the viewing ray (grazing)."""
+    map_spacing: float = 0.04
+    """Metres between the map's surface samples (the residual is point-to-plane along the face
+    normal, so this limits the association only)."""
+    thresholds: tuple[float, ...] = (0.20, 0.10, 0.05)
+    """Coarse-to-fine distance gates (m) on the band residual; the robust scale is a third."""
+    iterations: int = 10
+    """Gauss-Newton iterations per threshold (fewer when the step vanishes)."""
+    normal_gate_deg: float = 30.0
+    """Largest angle between a query normal and the matched map normal."""
+    surface_band: float = 0.01
+    """Residual band ±(m) around every map surface that costs nothing (depth noise, flatness of
+    coarse structure)."""
+    object_band: float = 0.10
+    """Object surfaces: points up to this far *behind* them (m) cost nothing as well (coarse
+    hulls are grown outwards; a non-convex object lies inside its hull)."""
+    object_weight: float = 1.0
+    """Weight of object matches relative to structure matches in the 4-DoF stage."""
+    frame_yaw: bool = False
+    """Give every frame but the last its own yaw offset about its camera centre (the odometry's
+    yaw drift), held near 0 by ``frame_yaw_prior``; only the last frame's pose is kept."""
+    frame_yaw_prior: float = 0.1
+    """Weight of the prior on those offsets, as a share of the frame's own yaw information."""
+    key_tilt: bool = False
+    """Also correct the last frame's roll and pitch (its gravity estimate from the odometry is
+    ~0.3° off per axis), from its own points: a 6-DoF last frame."""
+    structure_translation: bool = True
+    """After the 4-DoF stage, solve the translation again from structure matches only (yaw
+    kept): coarse object hulls bias translation, walls and floor do not."""
+    min_eigen: float = 0.01
+    """An eigen-direction of the normal equations (trace-normalised, yaw scaled by the lever
+    arm) below this share is degenerate: no update along it (the filter's value is kept)."""
+    min_points: int = 500
+    """Fewest depth points for a refinement."""
+    inlier_threshold: float = 0.03
+    """|residual| (m) below which a point is an inlier (Kinect-class noise is 1-4 cm)."""
+    max_yaw_deg: float = 5.0
+    """Acceptance: largest yaw correction (degrees)."""
+    max_translation_m: float = 0.25
+    """Acceptance: largest translation correction (m)."""
+    min_inliers: float = 0.3
+    """Acceptance: smallest inlier share at the refined pose."""
+    min_cost_drop: float = 0.05
+    """Acceptance: the robust cost must fall by at least this fraction."""
+    min_frames_improved: float = 0.6
+    """Acceptance: share of the used frames whose own cost must fall."""
+    semantic_check: bool = True
+    """Acceptance: the window's mean semantic score (the observation model, last round's rays)
+    at the refined pose must not fall below the filter pose's by more than ``semantic_tolerance``."""
+    semantic_tolerance: float = 0.01
+    """Allowed drop of that mean semantic score (range 0..2): the filter's pose is the best of
+    thousands of particles by this very score, so a correct pose a few cm away often scores a
+    little lower (0.008 on a set-aside ScanNet window)."""
+
+
+@dataclass(frozen=True)
 class LocalizerConfig:
     init: InitConfig = field(default_factory=InitConfig)
     motion: MotionConfig = field(default_factory=MotionConfig)
@@ -188,6 +268,8 @@ class LocalizerConfig:
     resample: ResampleConfig = field(default_factory=ResampleConfig)
     rounds: RoundConfig = field(default_factory=RoundConfig)
     refine: RefineConfig = field(default_factory=RefineConfig)
+    depth_refine: DepthRefineConfig = field(default_factory=DepthRefineConfig)
+    """Depth refinement after the rounds (before or after PnP; not in the paper)."""
     patch_grid: tuple[int, int] = (16, 9)
     """Patch grid (columns, rows) of the image encoder. Paper: 16 x 9 on 3RScan, 32 x 24 on
     ScanNet."""
@@ -209,6 +291,12 @@ def _paper() -> LocalizerConfig:
     return LocalizerConfig()
 
 
+def _refined() -> LocalizerConfig:
+    # The paper's method plus the depth refinement after the rounds (before PnP). Opt-in until
+    # it is measured on the real ScanNet windows (docs/results.md).
+    return LocalizerConfig(depth_refine=DepthRefineConfig(enabled=True))
+
+
 def _reference() -> LocalizerConfig:
     return LocalizerConfig(
         init=InitConfig(cell_size=0.1, samples_per_cell=4, drop_inside_objects=False,
@@ -216,6 +304,7 @@ def _reference() -> LocalizerConfig:
         observation=ObservationConfig(sigma=0.6, s_max=6.0, depth_mode="reference", rgb_scale=2.0),
         resample=ResampleConfig(inject_count=2000, inject_every=5),
         rounds=RoundConfig(strides=(20, 12, 20), reinit_modes=8),
+        depth_refine=DepthRefineConfig(enabled=False),  # not in the authors' code
     )
 
 
@@ -228,6 +317,7 @@ def _teaching() -> LocalizerConfig:
         resample=ResampleConfig(min_particles=200, max_particles=1000),
         rounds=RoundConfig(strides=(20, 12), box_sizes=(1.2,), yaw_sigmas=(0.2,)),
         refine=RefineConfig(frames="last", n_views=3),
+        depth_refine=DepthRefineConfig(enabled=False),  # the explorer's own stage comes later
         display_cap=1000,
     )
 
@@ -239,11 +329,12 @@ def _ci() -> LocalizerConfig:
         resample=ResampleConfig(min_particles=150, max_particles=600),
         rounds=RoundConfig(strides=(20, 10), box_sizes=(1.2,), yaw_sigmas=(0.2,)),
         refine=RefineConfig(frames="last", n_views=3),
+        depth_refine=DepthRefineConfig(enabled=False),
         display_cap=600,
     )
 
 
-PRESETS = {"paper": _paper, "reference": _reference, "teaching": _teaching, "ci": _ci}
+PRESETS = {"paper": _paper, "refined": _refined, "reference": _reference, "teaching": _teaching, "ci": _ci}
 
 
 class ConfigError(ValueError):
@@ -385,6 +476,7 @@ def validate(cfg: LocalizerConfig) -> None:
         (cfg.refine.n_views <= 64 and 1 <= cfg.refine.max_features <= 100_000,
          "refine: n_views must be <= 64 and max_features in 1..100000"),
         (cfg.refine.render_scale > 0 and cfg.refine.render_scale <= 4, "refine.render_scale must be in (0, 4]"),
+        *_depth_refine_checks(cfg.depth_refine),
         (0 <= cfg.seed < 2 ** 32, "seed must be in [0, 2^32)"),
     ]
     bad = _non_finite(cfg)
@@ -393,6 +485,29 @@ def validate(cfg: LocalizerConfig) -> None:
     for ok, msg in checks:
         if not ok:
             raise ConfigError(msg)
+
+
+def _depth_refine_checks(d: DepthRefineConfig) -> list:
+    return [
+        (d.order in ("before_pnp", "after_pnp"), "depth_refine.order must be 'before_pnp' or 'after_pnp'"),
+        (0 <= d.frames <= 1000, "depth_refine.frames must be in 0..1000"),
+        (1 <= d.points_per_frame <= 100_000, "depth_refine.points_per_frame must be in 1..100000"),
+        (0 <= d.min_depth < d.max_depth, "depth_refine: need 0 <= min_depth < max_depth"),
+        (d.edge_jump > 0 and 0 <= d.min_incidence < 1, "depth_refine: edge_jump must be > 0 and min_incidence in [0, 1)"),
+        (d.map_spacing >= 0.005, "depth_refine.map_spacing must be >= 0.005 m"),
+        (1 <= len(d.thresholds) <= 8 and all(t > 0 for t in d.thresholds), "depth_refine.thresholds: 1..8 values > 0"),
+        (1 <= d.iterations <= 100, "depth_refine.iterations must be in 1..100"),
+        (0 < d.normal_gate_deg <= 90, "depth_refine.normal_gate_deg must be in (0, 90]"),
+        (d.surface_band >= 0 and d.object_band >= 0 and d.object_weight >= 0,
+         "depth_refine: bands and object_weight must be >= 0"),
+        (0 < d.min_eigen < 1, "depth_refine.min_eigen must be in (0, 1)"),
+        (d.min_points >= 10 and d.inlier_threshold > 0, "depth_refine: min_points >= 10, inlier_threshold > 0"),
+        (d.max_yaw_deg >= 0 and d.max_translation_m >= 0, "depth_refine: correction bounds must be >= 0"),
+        (0 <= d.min_inliers <= 1 and 0 <= d.min_cost_drop < 1 and 0 <= d.min_frames_improved <= 1,
+         "depth_refine: min_inliers and min_frames_improved in [0, 1], min_cost_drop in [0, 1)"),
+        (d.semantic_tolerance >= 0, "depth_refine.semantic_tolerance must be >= 0"),
+        (d.frame_yaw_prior >= 0, "depth_refine.frame_yaw_prior must be >= 0"),
+    ]
 
 
 def _non_finite(cfg: Any, prefix: str = "") -> str | None:
@@ -457,7 +572,8 @@ def _parse_field_docs() -> dict[str, str]:
             docs[node.name] = d
     out = {}
     groups = {"init": "InitConfig", "motion": "MotionConfig", "observation": "ObservationConfig",
-              "resample": "ResampleConfig", "rounds": "RoundConfig", "refine": "RefineConfig"}
+              "resample": "ResampleConfig", "rounds": "RoundConfig", "refine": "RefineConfig",
+              "depth_refine": "DepthRefineConfig"}
     for g, cls in groups.items():
         for k, v in docs.get(cls, {}).items():
             out[f"{g}.{k}"] = v

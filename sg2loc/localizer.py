@@ -10,7 +10,8 @@ Phases of round r over a window of L frames (paper Sec. 3.5, Fig. 3):
 round's MLE brought back to the first frame through the odometry), then for each frame k:
 ``predict`` (k > 0, odometry motion + noise), ``update`` (frame 0 is scored too; reference bug
 9.8) and ``resample`` (KLD, not after the last frame, whose weights give the round's MLE).
-After the last round: ``refine`` (PnP) and ``done``.
+After the last round: ``refine`` (the depth refinement and PnP, in ``depth_refine.order``; each
+stage is optional) and ``done``.
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ from typing import Iterator
 import numpy as np
 
 from .config import LocalizerConfig
+from .depth_refine import DepthRefineSummary
 from .encoders import PatchEmbeddings, PatchEncoder
 from .filter import (ParticleSet, ResampleInfo, init_box, init_uniform, inject, kld_resample,
                      predict, top_modes, update)
@@ -95,6 +97,7 @@ class FilterState:
     last_resample: ResampleInfo | None = None
     refine: RefineSummary | None = None
     final_pose: np.ndarray | None = None
+    depth_refine: DepthRefineSummary | None = None  #: the depth refinement's outcome
     round_particles: tuple = ()  #: particle count per update (all rounds)
     w_slow: float = 0.0  #: augmented MCL: slow average of the mean measurement likelihood
     w_fast: float = 0.0  #: augmented MCL: fast average
@@ -136,6 +139,7 @@ class Snapshot:
     timings: dict  #: seconds per stage of this step
     state: FilterState = field(repr=False)
     refine: RefineSummary | None = None
+    depth_refine: DepthRefineSummary | None = None
 
     @property
     def done(self) -> bool:
@@ -278,7 +282,8 @@ class Localizer:
             mle = self._poses_of(ps, [ps.mle_index], k)[0]
             last = k == L - 1
             nxt = "resample" if not last else ("reinit" if r + 1 < self.n_rounds else
-                                               ("refine" if cfg.refine.enabled else "done"))
+                                               ("refine" if cfg.refine.enabled or cfg.depth_refine.enabled
+                                                else "done"))
             new = replace(state, particles=ps, next_phase=nxt, last_scores=scores,
                           frame_mles=state.frame_mles + ((r, k, mle),),
                           round_particles=state.round_particles + (len(ps),))
@@ -310,8 +315,10 @@ class Localizer:
                           w_slow=w_slow, w_fast=w_fast, injected=injected)
             snap_phase = phase
         elif phase == "refine":
-            summary = self._refine(state)
-            new = replace(state, refine=summary, final_pose=summary.world_from_cam, next_phase="done")
+            pnp, depth, pose = self._refine(state)
+            if depth is not None:
+                timings["depth_refine"] = depth.seconds
+            new = replace(state, refine=pnp, depth_refine=depth, final_pose=pose, next_phase="done")
             snap_phase = phase
         else:
             raise ValueError(f"unknown phase {phase!r}")
@@ -387,10 +394,37 @@ class Localizer:
                       hi=self.scene.bounds_max)
         return ps, (xyz0[0].copy(), edge)
 
-    def _refine(self, state: FilterState) -> RefineSummary:
+    def _refine(self, state: FilterState) -> tuple[RefineSummary | None, DepthRefineSummary | None, np.ndarray]:
+        """The enabled refinement stages in ``depth_refine.order``, each from the pose the one
+        before gave. -> (PnP summary, depth summary, final pose of the last frame)."""
+        from .depth_refine import refine_depth_window
         from .refine import refine_window
 
-        return refine_window(self, state)
+        cfg = self.config
+        pose = np.asarray(state.round_mles[-1], float)
+        pnp = depth = None
+        stages = ["depth", "pnp"] if cfg.depth_refine.order == "before_pnp" else ["pnp", "depth"]
+        for stage in stages:
+            if stage == "depth" and cfg.depth_refine.enabled:
+                depth = refine_depth_window(self, pose)
+                pose = depth.world_from_cam
+            elif stage == "pnp" and cfg.refine.enabled:
+                # PnP refines "the last round's MLE": hand it the pose so far in that slot
+                pnp = refine_window(self, replace(state, round_mles=state.round_mles[:-1] + (pose,)))
+                pose = pnp.world_from_cam
+        return pnp, depth, pose
+
+    def refine_with(self, state: FilterState, config: LocalizerConfig
+                    ) -> tuple[RefineSummary | None, DepthRefineSummary | None, np.ndarray]:
+        """The refine phase of ``state`` (its rounds finished) under ``config``'s refinement
+        settings, e.g. an ablation's; the rounds are not re-run. Encoder outputs and query
+        observations are shared when ``config`` scores as this one does. Pure."""
+        if not state.round_mles:
+            raise ValueError("refine_with needs a state whose rounds are finished")
+        other = self.with_config(config)
+        if config.observation == self.config.observation and other._emb is self._emb:
+            other._obs = self._obs
+        return other._refine(state)
 
     def _snapshot(self, st: FilterState, phase: str, scores: Scores | None, box, timings) -> Snapshot:
         cfg = self.config
@@ -444,4 +478,4 @@ class Localizer:
             mle_pose=mle, gt_pose=gt, pos_error=pe, rot_error=re,
             kld_bins=st.last_resample.k_bins if (phase == "resample" and st.last_resample) else None,
             predicted_labels=pred, rendered_labels_mle=rend_mle, rendered_labels_gt=rend_gt,
-            box=box, timings=timings, state=st, refine=st.refine)
+            box=box, timings=timings, state=st, refine=st.refine, depth_refine=st.depth_refine)
