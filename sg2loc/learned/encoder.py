@@ -15,12 +15,10 @@ training camera and the config, so any change retrains.
 from __future__ import annotations
 
 import hashlib
-import io
 import json
 import os
 import re
 import time
-import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -31,7 +29,7 @@ import torch
 from ..atomic import atomic_path
 from ..encoders import PatchEmbeddings
 from ..geometry import Intrinsics
-from ..scene import SceneGraph
+from ..scene import SceneGraph, _savez_deterministic
 from .config import LearnedEncoderConfig
 from .model import PatchNet
 from .train import build_net, patch_accuracy, prepare_input, resize_depth, resize_rgb, torch_threads, train_net
@@ -177,7 +175,7 @@ class LearnedEncoder:
                 "held_out_accuracy": None if self.report is None else self.report.held_out_accuracy}
         arrays["meta"] = np.frombuffer(json.dumps(meta, sort_keys=True).encode(), np.uint8)
         with atomic_path(path) as tmp:
-            _savez_deterministic(Path(tmp), arrays)
+            _savez_deterministic(Path(tmp), **arrays)
 
     @classmethod
     def load(cls, path: Path, scene: SceneGraph) -> "LearnedEncoder":
@@ -222,18 +220,6 @@ class EncoderByScene:
             raise KeyError(f"{key}: no learned encoder for query scene {scene!r} "
                            f"(have {', '.join(self.encoders) or 'none'})")
         return self.encoders[scene].encode(frame, key)
-
-
-def _savez_deterministic(path: Path, arrays: dict) -> None:
-    """A compressed .npz whose bytes depend only on the arrays (fixed zip timestamps), so
-    regenerated weights can be compared byte for byte."""
-    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED) as zf:
-        for name, arr in arrays.items():
-            buf = io.BytesIO()
-            np.lib.format.write_array(buf, np.ascontiguousarray(arr), allow_pickle=False)
-            info = zipfile.ZipInfo(name + ".npy", date_time=(1980, 1, 1, 0, 0, 0))
-            info.compress_type = zipfile.ZIP_DEFLATED
-            zf.writestr(info, buf.getvalue())
 
 
 def _round_to_half(net: PatchNet) -> None:
