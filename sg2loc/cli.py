@@ -552,7 +552,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--dataset", dest="root_dataset", help="a native dataset folder (e.g. made by `sg2loc import`); same as --root")
     s.add_argument("--scenes", nargs="*")
     s.add_argument("--lengths", type=int, nargs="+", default=[5, 10, 25])
-    s.add_argument("--ablation", action="store_true", help="add the paper's Table 6 rows: semantic, +depth, +depth+RGB, +PnP")
+    s.add_argument("--ablation", action="store_true", help="add the paper's Table 6 rows (semantic, +depth, +depth+RGB) and the refinement rows +PnP, +depth refine, +both")
     s.add_argument("--ablation-lengths", type=int, nargs="+", help="run the ablation rows only at these lengths")
     s.add_argument("--ablation-windows", type=int, metavar="K",
                    help="run the ablation rows on the first K windows of each length only (the full row uses all)")
