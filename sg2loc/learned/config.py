@@ -73,10 +73,11 @@ class LearnedEncoderConfig:
     """"weighted": the probability-weighted map embeddings; "top": the top object's."""
     seed: int = 0
     """Seed of pose sampling, augmentation and weight initialisation."""
-    threads: int = 1
-    """Torch threads while training and encoding (restored afterwards). One: augmentation
-    runs on a second thread meanwhile, and on a shared 2-core machine two OpenMP threads
-    were several times slower than one."""
+    threads: int = 2
+    """Torch threads while training and encoding (restored afterwards). Two on an idle
+    2-core machine: 0.17 s per ScanNet step against 0.20 s with one (augmentation shares the
+    cores on its own thread); on a machine busy with other jobs one thread can be faster,
+    because OpenMP threads wait for each other."""
 
     def to_dict(self) -> dict:
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items()}

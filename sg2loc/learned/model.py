@@ -52,7 +52,9 @@ class PatchNet(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """x (B, C, H, W) -> logits (B, n_classes, H / (stem_stride pool), W / (stem_stride pool))."""
-        f4 = self.stem(x)
+        # Channels-last: oneDNN's convolutions (forward and backward) ran 1.2-1.3x faster on
+        # this small net than in the default layout (docs/learned-encoder.md, "Time").
+        f4 = self.stem(x.contiguous(memory_format=torch.channels_last))
         f = self.context(f4)
         if self.global_context:
             f = F.relu(f + self.glob(f.mean((2, 3), keepdim=True)))

@@ -200,9 +200,10 @@ def build_net(n_objects: int, grid: tuple[int, int], input_wh: tuple[int, int],
               cfg: LearnedEncoderConfig) -> PatchNet:
     s = input_wh[0] // grid[0]
     stem = 2 if s == 2 else 4
-    return PatchNet(in_channels(cfg), n_objects + 1, width=cfg.width, emb_dim=cfg.emb_dim, pool=s // stem,
-                    global_context=cfg.global_context, logit_scale=cfg.logit_scale, stem_stride=stem,
-                    spatial_context=cfg.spatial_context)
+    net = PatchNet(in_channels(cfg), n_objects + 1, width=cfg.width, emb_dim=cfg.emb_dim, pool=s // stem,
+                   global_context=cfg.global_context, logit_scale=cfg.logit_scale, stem_stride=stem,
+                   spatial_context=cfg.spatial_context)
+    return net.to(memory_format=torch.channels_last)
 
 
 def patch_accuracy(net: PatchNet, views: TrainingViews, n_objects: int, cfg: LearnedEncoderConfig,
