@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import math
 from typing import Annotated, Any, Literal, Union
 
 import cv2
@@ -199,6 +200,9 @@ class SnapshotOut(BaseModel):
         None, description="the encoder's top object probability per patch (the learned encoder; else null)")
     rendered_labels_mle: list[list[int]] | None
     rendered_labels_gt: list[list[int]] | None
+    depth_refine: dict | None = Field(
+        None, description="the depth refinement's outcome on the refine and done snapshots (DepthRefineSummary: "
+                          "accepted, reason, cost, inliers and RMS before / after, corrections, poses); else null")
     particles: Particles
 
 
@@ -370,6 +374,13 @@ def _ids(a) -> list | None:
     return None if a is None else np.asarray(a).astype(int).tolist()
 
 
+def summary_json(d) -> dict | None:
+    """A DepthRefineSummary as JSON (as_dict; nan, where a number was not computed, as null)."""
+    if d is None:
+        return None
+    return {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in d.as_dict().items()}
+
+
 def snapshot_out(snap, index: int, n_particles: int) -> dict:
     d = snapshot_summary(snap)
     m = min(n_particles, len(snap.xyz))
@@ -377,6 +388,7 @@ def snapshot_out(snap, index: int, n_particles: int) -> dict:
         "centre": [float(x) for x in snap.box[0]], "edge": float(snap.box[1])},
         predicted_labels=_ids(snap.predicted_labels), rendered_labels_mle=_ids(snap.rendered_labels_mle),
         rendered_labels_gt=_ids(snap.rendered_labels_gt),
+        depth_refine=summary_json(getattr(snap, "depth_refine", None)),
         particles={"shown": m, "total": int(snap.n_particles),
                    "xyz": np.asarray(snap.xyz[:m], float).round(4).tolist(),
                    "yaw": np.asarray(snap.yaw[:m], float).round(5).tolist(),

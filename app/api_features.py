@@ -1,5 +1,6 @@
 """REST routes of the explorer's features: branches (re-run from a snapshot), A/B compare,
-the particle inspector, kidnap/relocalisation, recordings and server-side exports.
+the particle inspector (and its depth refinement), kidnap/relocalisation, recordings and
+server-side exports.
 
 Same conventions as api.py: errors are ``{"detail": "<one line>"}`` (404 unknown session,
 snapshot or branch; 400/422 bad input; 409 not possible now).
@@ -11,11 +12,12 @@ import tempfile
 from pathlib import Path as FsPath
 from typing import Literal
 
+import numpy as np
 from fastapi import APIRouter, Query, Request
 from fastapi.responses import Response
 from pydantic import BaseModel, ConfigDict, Field
 
-from .api import STEP_TIMEOUT_S, ConfigureRequest
+from .api import STEP_TIMEOUT_S, ConfigureRequest, summary_json
 from .session import SessionError
 
 from .replay import RECORDING_MAX_BYTES as MAX_RECORDING_BYTES
@@ -94,6 +96,40 @@ def build_feature_router(explorer) -> APIRouter:
         return {"pose": pose, "step": res["step"], "frame": res["frame"], "round": res["round"],
                 "world_from_cam": res["pose"].round(6).tolist(), "scores": res["table"],
                 "likelihood_ranks_from": res["ll_source"]}
+
+    @r.get("/sessions/{sid}/depth_refine", summary="Run the depth refinement from one pose of snapshot k")
+    def depth_refine(sid: str, k: int = Query(-1, ge=-1_000_000, le=1_000_000),
+                     pose: Literal["MLE", "GT", "best of round", "particle"] = "MLE",
+                     rank: int = Query(1, ge=1, le=1_000_000),
+                     points: int = Query(0, ge=0, le=5000, description="depth points to include, before and after "
+                                                                      "(evenly thinned; 0: none)")) -> dict:
+        from .viewer.depth_refine import Unavailable, depth_refine_from
+
+        s = sess(sid)
+        snap = s.snapshot(k)
+
+        def run():
+            try:
+                return depth_refine_from(s, snap, pose, rank, max_points=max(points, 1))
+            except Unavailable as e:  # refinement off, no query depth
+                raise SessionError(str(e), 409) from None
+            except ValueError as e:  # no such pose in the snapshot
+                raise SessionError(str(e), 404) from None
+
+        res = s.submit(run).result(timeout=STEP_TIMEOUT_S)
+        out = {"pose": pose, "title": res["title"], "step": res["step"], "frame": res["frame"],
+               "last_frame": res["last_frame"], "world_from_cam": res["pose"].round(6).tolist(),
+               "start_pose": res["start_pose"].round(6).tolist(), "depth_refine": summary_json(res["summary"]),
+               "errors": None if res["errors"] is None else {k_: {"position_m": e[0], "rotation_deg": e[1]}
+                                                             for k_, e in res["errors"].items()}}
+        if points:
+            out["points"] = {name: None if pr is None else {
+                "total": pr.total, "inliers": pr.inliers, "gate": pr.gate,
+                "xyz": np.asarray(pr.points, float).round(4).tolist(),
+                "residual": [None if not np.isfinite(v) else round(float(v), 5) for v in pr.residual],
+                "inlier": pr.inlier.astype(bool).tolist()} for name, pr in (("before", res["before"]),
+                                                                            ("after", res["after"]))}
+        return out
 
     @r.post("/sessions/{sid}/kidnap", summary="Teleport the query, reinitialise globally, or set a pose estimate")
     def kidnap(sid: str, body: KidnapRequest) -> dict:

@@ -10,7 +10,8 @@ lesson_depletion / lesson_ambiguity / lesson_symmetry, recordings (the Save/Expo
 landing_recordings (the landing page's recordings list), replay (a recording opened from the
 landing page's upload), export_gif_frame (one frame of the server-side GIF), learned_encoder
 (the encoder picker on "learned": its predictions and confidence; the map's shipped or cached
-weights, else trained first, minutes). Each shot is
+weights, else trained first, minutes), depth_refine (a refined run at the refine phase: the depth
+points before and after, the decision in the status line; 1600 x 1000). Each shot is
 driven through the UI (buttons, sliders, dropdowns, the landing page's file upload); Python
 waits on the session's state and places this client's camera (closer to the room or to the
 particles). Prints one line per screenshot.
@@ -28,7 +29,13 @@ from pathlib import Path
 from .bench import ARGS, _wait, wait_viewer_ready
 
 SHOTS = ("timeline", "branches", "inspector", "compare", "kidnap", "teaching", "lessons", "recordings",
-         "landing", "export", "learned")
+         "landing", "export", "learned", "depth_refine")
+# The refined preset at the teaching preset's sizes (depth_refine shot): minutes, not an hour, on 2 vCPUs.
+REFINED_SHOT = {"init.cell_size": 0.4, "init.heights": "1.6", "init.samples_per_cell": 3, "observation.ssim_gray": True,
+                "observation.ssim_window": 3, "patch_centre_rays": True, "resample.min_particles": 200,
+                "resample.max_particles": 1000, "rounds.strides": "20,12", "rounds.box_sizes": "1.2",
+                "rounds.yaw_sigmas": "0.2", "refine.frames": "last", "refine.n_views": 3, "display_cap": 1000}
+DEPTH_SHOT = {"scene": "studio_rescan", "sequence": "seq0", "start": 0, "length": 8, "distance": 4.0}
 
 
 def small_png(path: Path) -> None:
@@ -346,6 +353,30 @@ def main(argv=None) -> int:
                 src = d.session.encoder_source or {}
                 print(f"  learned encoder: {src.get('source')} {src.get('path')} held-out {src.get('held_out_accuracy')}")
                 d.shot("learned_encoder")
+
+            if "depth_refine" in only:
+                ctx.set_default_timeout(180_000)  # a loaded 2-vCPU machine renders the studio slowly
+                d.open(f"?scene={DEPTH_SHOT['scene']}&sequence={DEPTH_SHOT['sequence']}&start={DEPTH_SHOT['start']}"
+                       f"&length={DEPTH_SHOT['length']}&preset=teaching")  # a fast init; then refined:
+                d.session.configure(preset="refined", overrides=REFINED_SHOT).result(timeout=60)
+                d.session.reset().result(timeout=60)
+                d.session.step("all").result(timeout=1800)  # minutes; the UI's Run to end does the same
+                d.idle(1800)
+                i = next(j for j, x in enumerate(d.session.snapshots()) if x.phase == "refine")
+                d.viewer.show_index(i)  # as the timeline's scrub does
+                dr = d.session.snapshot(i).depth_refine
+                print(f"  refine phase: {'accepted' if dr.accepted else 'refused'} ({dr.reason}); cost "
+                      f"{dr.cost_before:.3f} -> {dr.cost_after:.3f}, inliers {dr.inliers_before:.0%} -> "
+                      f"{dr.inliers_after:.0%}, {dr.delta_yaw_deg:+.2f} deg, {dr.delta_m:.3f} m, {dr.points} points")
+                for f in ("Run", "Timeline", "Plots", "Query"):
+                    d.folder(f, False)
+                d.folder("Depth refinement", True)
+                d.page.set_viewport_size({"width": 1600, "height": 1000})
+                d.top()
+                d.focus(d.viewer.depth.after.points.mean(axis=0), DEPTH_SHOT["distance"])
+                d.shot("depth_refine")
+                d.page.set_viewport_size({"width": 1500, "height": 1100})
+                ctx.set_default_timeout(30_000)
 
             rec_bytes = None
             if "recordings" in only or "landing" in only or "export" in only:

@@ -26,6 +26,9 @@ chained to the last (key) frame by the odometry, pins down the rest (docs/archit
   share, most frames improved, and a semantic score of the window at the refined pose at most
   ``semantic_tolerance`` below the filter pose's (the localizer's own observation model).
   Otherwise the filter pose is kept.
+- **Drawing** (:func:`point_residuals`): the same points at any pose of the last frame (the
+  summary's ``start_pose`` and ``solver_pose``) in the map, with their residuals and inlier
+  flags, thinned for display (the explorer's refine view, docs/explorer.md).
 """
 
 from __future__ import annotations
@@ -407,12 +410,17 @@ class PoseQuality:
     frame_cost: tuple  #: mean cost per used frame
 
 
+def inlier_mask(r: np.ndarray, cfg: DepthRefineConfig) -> np.ndarray:
+    """(N,) bool: matched and |r| < ``cfg.inlier_threshold`` (r (N,) band residuals, nan = unmatched)."""
+    return np.isfinite(r) & (np.abs(np.nan_to_num(r, nan=np.inf)) < cfg.inlier_threshold)
+
+
 def quality(pts: WindowPoints, surf: MapSurface, yaw: float, p: np.ndarray, cfg: DepthRefineConfig,
             workers: int = 1, frame_yaw: np.ndarray | None = None, tilt: np.ndarray | None = None) -> PoseQuality:
     thr = cfg.thresholds[-1]
     res = residuals(pts, surf, yaw, p, thr, cfg, workers, frame_yaw, tilt)
     c = gm_cost(res.r, thr / 3.0)
-    inl = np.isfinite(res.r) & (np.abs(np.nan_to_num(res.r, nan=np.inf)) < cfg.inlier_threshold)
+    inl = inlier_mask(res.r, cfg)
     fc = tuple(float(c[pts.frame == j].mean()) for j in pts.frames)
     rms = float(np.sqrt(np.mean(res.r[inl] ** 2))) if inl.any() else float("nan")
     return PoseQuality(cost=float(c.mean()) if len(c) else 1.0,
@@ -443,6 +451,7 @@ class DepthRefineSummary:
     iterations: int
     rank: int
     seconds: float
+    solver_pose: np.ndarray | None = None  #: (4, 4) the solver's pose (= world_from_cam when accepted); None: it did not run
 
     def as_dict(self) -> dict:
         """JSON-friendly fields (poses as lists)."""
@@ -510,11 +519,11 @@ def refine_depth_window(loc, start_pose: np.ndarray) -> DepthRefineSummary:
     key = L - 1
     T0 = np.asarray(start_pose, float)
     p0, yaw0, tilt = state_from_pose(T0)
-    frames = list(range(max(0, L - cfg.frames), L)) if cfg.frames > 0 else list(range(L))
+    frames = refine_frames(L, cfg)
     nan = float("nan")
 
     def summary(T, accepted, reason, qb=None, qa=None, dyaw=nan, dt=nan, sb=nan, sa=nan, pts=None,
-                al=None, improved=nan):
+                al=None, improved=nan, solved=None):
         return DepthRefineSummary(
             world_from_cam=np.asarray(T, float), start_pose=T0, accepted=accepted, reason=reason,
             cost_before=qb.cost if qb else nan, cost_after=qa.cost if qa else nan,
@@ -523,7 +532,7 @@ def refine_depth_window(loc, start_pose: np.ndarray) -> DepthRefineSummary:
             delta_yaw_deg=dyaw, delta_m=dt, frames_improved=improved, semantic_before=sb, semantic_after=sa,
             points=0 if pts is None else len(pts.local), frames=() if pts is None else pts.frames,
             iterations=0 if al is None else al.iterations, rank=0 if al is None else al.rank,
-            seconds=time.perf_counter() - t0)
+            seconds=time.perf_counter() - t0, solver_pose=None if solved is None else np.asarray(solved, float))
 
     if win.depth_intrinsics is None or all(win.frames[j].depth is None for j in frames):
         return summary(T0, False, "no query depth")
@@ -549,4 +558,58 @@ def refine_depth_window(loc, start_pose: np.ndarray) -> DepthRefineSummary:
         sem = semantic_of(loc, both, list(range(L)) * 2, rnd)
         sb, sa = float(sem[:L].mean()), float(sem[L:].mean())
         ok, reason = accept(qb, qa, dyaw, dt, sb, sa, cfg)
-    return summary(T1 if ok else T0, ok, reason, qb, qa, dyaw, dt, sb, sa, pts, al, improved)
+    return summary(T1 if ok else T0, ok, reason, qb, qa, dyaw, dt, sb, sa, pts, al, improved, solved=T1)
+
+
+def refine_frames(n_frames: int, cfg: DepthRefineConfig) -> list[int]:
+    """Window indices whose depth the refinement stacks: the last ``cfg.frames`` (0 = all)."""
+    return list(range(max(0, n_frames - cfg.frames), n_frames)) if cfg.frames > 0 else list(range(n_frames))
+
+
+# ------------------------------------------------------------------------------------------
+# The points at one pose, for drawing (the explorer's refine view)
+
+DRAW_POINTS = 3000
+"""Points :func:`point_residuals` keeps by default (evenly thinned): enough to see the fit."""
+
+
+@dataclass(frozen=True, eq=False)
+class PointResiduals:
+    """The window's depth points placed at one pose of its last frame, with their residuals."""
+
+    points: np.ndarray  #: (n, 3) float32 map points, n <= max_points
+    residual: np.ndarray  #: (n,) float32 band residual (m) at the final gate; nan where unmatched
+    inlier: np.ndarray  #: (n,) bool: |residual| < inlier_threshold
+    structure: np.ndarray  #: (n,) bool: matched to floor / wall / ceiling
+    frame: np.ndarray  #: (n,) int32 window index of each point's frame
+    total: int  #: the window's points before thinning (the summary's ``points``)
+    inliers: float  #: inlier share of all ``total`` points (the summary's inliers_before at its start pose)
+    gate: float  #: the final distance gate (m); a matched point has |residual| <= gate
+
+
+def point_residuals(window, scene: SceneGraph, key_pose: np.ndarray, cfg: DepthRefineConfig,
+                    max_points: int = DRAW_POINTS, workers: int = 1) -> PointResiduals:
+    """The points the refinement aligns (the same frames, extraction and odometry chaining),
+    placed with the last frame at ``key_pose`` (4, 4), and their band residuals at the final
+    gate, as :func:`quality` scores them; thinned evenly to ``max_points`` after scoring. Roll
+    and pitch come from the odometry, as in the solver (the ``frame_yaw`` / ``key_tilt``
+    options' extra unknowns are not applied). Pure; the map's samples are cached."""
+    T = np.asarray(key_pose, float)
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        raise ValueError(f"key_pose must be a finite (4, 4) pose, got shape {T.shape}")
+    if int(max_points) < 1:
+        raise ValueError(f"max_points must be >= 1, got {max_points}")
+    L = len(window)
+    frames = refine_frames(L, cfg)
+    if L == 0 or window.depth_intrinsics is None or all(window.frames[j].depth is None for j in frames):
+        raise ValueError("no query depth in the window's last frames: nothing to place")
+    pts = window_points(window, L - 1, frames, cfg)
+    p, yaw, _ = state_from_pose(T)
+    thr = cfg.thresholds[-1]
+    res = residuals(pts, map_surface(scene, cfg.map_spacing), yaw, p, thr, cfg, workers)
+    inl = inlier_mask(res.r, cfg)
+    n = len(res.r)
+    sel = np.arange(n) if n <= max_points else np.linspace(0, n - 1, int(max_points)).round().astype(np.int64)
+    return PointResiduals(points=res.q[sel].astype(np.float32), residual=res.r[sel].astype(np.float32),
+                          inlier=inl[sel], structure=res.structure[sel], frame=pts.frame[sel], total=n,
+                          inliers=float(inl.mean()) if n else 0.0, gate=float(thr))

@@ -142,3 +142,65 @@ def test_bad_settings_are_one_line_errors():
         with pytest.raises(ConfigError, match=r"^depth_refine") as e:
             with_overrides(preset("paper"), {key: value})
         assert "\n" not in str(e.value)
+
+
+def test_point_residuals_are_small_at_gt_and_larger_off_it(studio):
+    """The refinement's own points at one pose, for drawing (the explorer's refine view): at the
+    ground truth most are inliers and their residuals are near 0; 0.15 m and 3° of yaw off,
+    far fewer are and the residuals grow. Thinned evenly to ``max_points`` after scoring, so
+    the inlier share is over all points."""
+    sg, win = studio
+    cfg = _cfg().depth_refine
+    at = D.point_residuals(win, sg, win.gt(9), cfg, max_points=2000)
+    off = D.point_residuals(win, sg, _offset(win, (0.106, -0.106, 0.0), 3.0), cfg, max_points=2000)
+    n = len(at.points)
+    assert n == 2000 < at.total and at.total == off.total
+    assert at.points.shape == (n, 3) and at.points.dtype == np.float32
+    assert at.residual.shape == (n,) and at.residual.dtype == np.float32
+    assert at.inlier.dtype == bool and at.structure.dtype == bool and at.frame.dtype == np.int32
+    assert set(at.frame.tolist()) == {5, 6, 7, 8, 9} and at.gate == cfg.thresholds[-1]
+    m = np.isfinite(at.residual)
+    assert np.all(np.abs(at.residual[m]) <= at.gate + 1e-6)
+    np.testing.assert_array_equal(at.inlier, m & (np.abs(np.where(m, at.residual, 1.0)) < cfg.inlier_threshold))
+
+    def med(pr):  # median |residual|, an unmatched point counted at the gate
+        return float(np.median(np.abs(np.where(np.isfinite(pr.residual), pr.residual, pr.gate))))
+
+    # measured: 95 % inliers, median |r| 0 (the noise band) at GT; 42 %, median beyond the gate off it
+    assert at.inliers > 0.9 and med(at) < 0.005, (at.inliers, med(at))
+    assert off.inliers < 0.5 and med(off) >= cfg.inlier_threshold, (off.inliers, med(off))
+
+
+def test_point_residuals_match_the_summary(studio):
+    """At the summary's start pose the drawn points score exactly the summary's inliers_before;
+    at its solver pose (carried by the summary, also when refused) its inliers_after."""
+    sg, win = studio
+    start = _offset(win, (0.106, -0.106, 0.0), 3.0)
+    loc = Localizer(sg, win, SimulatedEncoder(sg, (16, 9)), _cfg())
+    s = D.refine_depth_window(loc, start)
+    assert s.accepted and s.solver_pose is not None
+    np.testing.assert_array_equal(s.solver_pose, s.world_from_cam)
+    cfg = loc.config.depth_refine
+    before = D.point_residuals(win, sg, s.start_pose, cfg)
+    after = D.point_residuals(win, sg, s.solver_pose, cfg)
+    assert before.total == after.total == s.points and len(before.points) == D.DRAW_POINTS
+    assert before.inliers == s.inliers_before
+    assert after.inliers == pytest.approx(s.inliers_after, abs=0.005)
+    refused = D.refine_depth_window(loc, _offset(win, (0.8, -0.6, 0.0), 3.0))
+    assert not refused.accepted and refused.solver_pose is not None
+    assert not np.array_equal(refused.solver_pose, refused.world_from_cam)  # the proposal is kept for drawing
+    assert "solver_pose" in s.as_dict() and np.asarray(s.as_dict()["solver_pose"]).shape == (4, 4)
+
+
+def test_point_residuals_bad_inputs_are_one_line_errors(studio):
+    sg, win = studio
+    cfg = _cfg().depth_refine
+    nodepth = QueryWindow(frames=tuple(replace(f, depth=None) for f in win.frames), keys=win.keys,
+                          intrinsics=win.intrinsics, depth_intrinsics=None)
+    for args, match in (((win, sg, np.eye(3), cfg), "finite \\(4, 4\\) pose"),
+                        ((win, sg, np.full((4, 4), np.nan), cfg), "finite \\(4, 4\\) pose"),
+                        ((win, sg, win.gt(9), cfg, 0), "max_points"),
+                        ((nodepth, sg, win.gt(9), cfg), "no query depth")):
+        with pytest.raises(ValueError, match=match) as e:
+            D.point_residuals(*args)
+        assert "\n" not in str(e.value)

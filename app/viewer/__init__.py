@@ -18,6 +18,7 @@ from ..session import Session, _short
 from .controls import training_text
 from .cameras import CamerasView
 from .compare import CompareView
+from .depth_refine import DepthRefineView, decision_text
 from .controls import Controls
 from .features import KidnapView, RecordingsView, TeachingView
 from .images import ImagesView
@@ -36,7 +37,8 @@ PHASE_TEXT = {
     "predict": "predict: particles moved by the odometry plus noise",
     "update": "update: particles weighted by how well their rendered view matches the query",
     "resample": "resample: particles redrawn by weight (KLD sets the count)",
-    "refine": "refine: PnP on rendered views refines the final pose",
+    "refine": "refine: the depth refinement (query depth aligned to the map) and/or PnP on rendered views "
+              "refine the final pose",
     "done": "done",
 }
 
@@ -63,9 +65,12 @@ def status_text(session: Session, snap, draw_ms: float | None = None, live: bool
     nxt = "" if nxt is None else (f" (next: {nxt})" if live else f" (then: {nxt})")
     t = format_timings(snap.timings)
     draw = "" if draw_ms is None else f" · draw {draw_ms:.0f} ms"
+    dr = getattr(snap, "depth_refine", None)
+    depth = "" if dr is None else f"{decision_text(dr)}  \n"
     return (f"round **{snap.round + 1}/{snap.n_rounds}** · frame **{snap.frame + 1}/{L}** · "
             f"phase **{snap.phase}**{nxt} · stride {snap.stride}  \n"
             f"N **{snap.n_particles}** · ESS {snap.ess:.1f} · entropy {snap.entropy:.2f}{err}  \n"
+            f"{depth}"
             f"<small>step {snap.step}: filter {t}{draw}</small>  \n"
             f"<small>{PHASE_TEXT.get(snap.phase, '')}</small>")
 
@@ -140,6 +145,7 @@ class Viewer:
         self.timeline = TimelineView(self)
         with g.add_folder("Plots", expand_by_default=True):
             self.plots = PlotsView(target)
+        self.depth = DepthRefineView(self)
         self.controls.build_query()
         self.controls.build_params()
         self.compare = CompareView(self)
@@ -331,6 +337,7 @@ class Viewer:
                                  compare=cmp_snaps)
         bp = self.compare.prepare(idx)
         rp = self.retrieval.prepare(snap)
+        dp = self.depth.prepare(s, snap)
         status = status_text(s, snap, self.last_draw_ms, live=index is None)
         if index is not None:
             status = f"**viewing snapshot {idx} of {n - 1}** (timeline; **Live** returns to {n - 1})  \n" + status
@@ -349,6 +356,7 @@ class Viewer:
             self.plots.apply(plp)
             self.compare.apply(bp)
             self.retrieval.apply(rp)
+            self.depth.apply(dp)
             self.status.content = status
             self.explain_md.content = explanation
             self.teaching.apply_modes(modes)

@@ -4,6 +4,8 @@ single-frame likelihood) next to the query, term by term, with its weight and li
 The scoring runs on the session's worker (:func:`inspect_snapshot`, via ``session.submit``)
 with :func:`sg2loc.inspect.inspect_pose`: the same functions the filter scores particles with,
 under the session's current parameters.
+**Depth refine from this particle** runs the depth refinement from the chosen pose
+(app/viewer/depth_refine.py).
 """
 
 from __future__ import annotations
@@ -70,19 +72,21 @@ def pick_particle(snap, origin, direction, tolerance: float = PICK_TOLERANCE_RAD
     return int(near.min())  # the snapshot's particles are sorted heaviest first
 
 
-def inspect_snapshot(session, snap, which: str, rank: int = 1) -> dict:
-    """Worker-thread work: the chosen pose's inspection, the MLE's and GT's, and the ranks."""
+def select_pose(session, snap, which: str, rank: int = 1, ll: np.ndarray | None = None):
+    """The inspector's choice in ``snap``: (world_from_cam (4, 4), weight rank or None, title).
+    ``ll``: the shown particles' log-likelihoods, for "best of round" (computed when None).
+    One-line ValueError for an unknown choice or a pose the snapshot does not have."""
     if which not in CHOICES:
         raise ValueError(f"unknown pose {which!r} (choose from {', '.join(CHOICES)})")
-    loc, k, r = session.loc, int(snap.frame), int(snap.round)
-    tilt = session.window.tilt(k)
-    ll, ll_src = particle_log_likelihoods(session, snap)
+    tilt = session.window.tilt(int(snap.frame))
     pose, weight_rank, title = None, None, which
     if which == "MLE":
         pose, weight_rank = snap.mle_pose, 1
     elif which == "GT":
         pose = snap.gt_pose
     elif which == "best of round":
+        if ll is None:
+            ll, _ = particle_log_likelihoods(session, snap)
         if len(ll):
             i = int(np.argmax(ll))
             pose = pose_from_state(snap.xyz[i:i + 1].astype(float), snap.yaw[i:i + 1].astype(float), tilt)[0]
@@ -94,6 +98,16 @@ def inspect_snapshot(session, snap, which: str, rank: int = 1) -> dict:
             weight_rank, title = i + 1, f"particle of weight rank {i + 1}"
     if pose is None:
         raise ValueError(f"this snapshot has no {which} pose")
+    return np.asarray(pose, float), weight_rank, title
+
+
+def inspect_snapshot(session, snap, which: str, rank: int = 1) -> dict:
+    """Worker-thread work: the chosen pose's inspection, the MLE's and GT's, and the ranks."""
+    if which not in CHOICES:
+        raise ValueError(f"unknown pose {which!r} (choose from {', '.join(CHOICES)})")
+    loc, k, r = session.loc, int(snap.frame), int(snap.round)
+    ll, ll_src = particle_log_likelihoods(session, snap)
+    pose, weight_rank, title = select_pose(session, snap, which, rank, ll)
     out = {"which": which, "title": title, "frame": k, "round": r, "phase": snap.phase, "step": int(snap.step),
            "ll_source": ll_src, "n": int(snap.n_particles), "shown": int(len(snap.xyz))}
     main = inspect_pose(loc, pose, k, r)
@@ -186,12 +200,17 @@ class InspectorView:
         self.rank = g.add_number("particle (weight rank)", 1, min=1, step=1,
                                  hint="1 = the heaviest particle; used when 'inspect' is 'particle'")
         self.btn = g.add_button("Inspect", icon=viser_icon())
+        self.btn_depth = g.add_button(
+            "Depth refine from this particle", icon=viser_icon(),
+            hint="Run the depth refinement (preset refined) from the pose chosen above, carried to the window's "
+                 "last frame by the odometry; draws its depth points before and after in the 3D view")
         self.md = g.add_markdown("Choose a pose and press **Inspect**, or click a particle in the 3D view.")
         self.img_rgb = g.add_image(blank(), label="colour at the rays: query | rendered", format="png")
         self.img_depth = g.add_image(blank(), label="depth: query | rendered (turbo, 0–6 m)", format="png")
         self.img_labels = g.add_image(blank(), label="patch labels: predicted | rendered", format="png")
         self.last: dict | None = None
         self.btn.on_click(lambda ev: self.request())
+        self.btn_depth.on_click(lambda ev: self.request_depth())
 
     def request(self, which: str | None = None, rank: int | None = None) -> None:
         """Inspect the viewer's displayed snapshot (runs on the session worker)."""
@@ -219,6 +238,14 @@ class InspectorView:
             self.show(f.result())
 
         fut.add_done_callback(done)
+
+    def request_depth(self, which: str | None = None, rank: int | None = None) -> None:
+        """Depth-refine from the chosen pose of the displayed snapshot (app/viewer/depth_refine.py)."""
+        if which is not None:
+            self.which.value = which
+        if rank is not None:
+            self.rank.value = int(rank)
+        self.viewer.depth.request(self.which.value, int(self.rank.value), self.md)
 
     def show(self, res: dict) -> None:
         self.last = res

@@ -109,7 +109,11 @@ def explain(prev, snap, config, window_length: int | None = None) -> str:
     if ph == "refine":
         r = snap.refine
         how = "" if r is None else f" ({'accepted' if r.accepted else 'not accepted'}: {r.reason})"
-        return f"**Refine**: PnP on rendered views polished the final pose{how}. Final error {_err(snap)}."
+        d = getattr(snap, "depth_refine", None)
+        depth = "" if d is None else ("the depth refinement (the window's query depth aligned to the map) was "
+                                      + ("accepted; " if d.accepted else f"refused ({d.reason}); "))
+        pnp = "" if r is None and d is not None else f"PnP on rendered views polished the final pose{how}"
+        return f"**Refine**: {depth}{pnp}. Final error {_err(snap)}.".replace("; .", ".")
     if ph == "done":
         return f"**Done.** Final error {_err(snap)}."
     return ""
