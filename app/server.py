@@ -112,7 +112,7 @@ class Explorer:
     # ---- scenes --------------------------------------------------------------------------
     def map_scene(self, name: str) -> str:
         if name not in self._maps:
-            from sg2loc.evaluate import pairings
+            from sg2loc.windows import pairings
 
             self._maps[name] = pairings(self.root, [name])[0].map_scene
         return self._maps[name]

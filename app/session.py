@@ -37,10 +37,11 @@ from sg2loc.config import ConfigError, LocalizerConfig, preset as make_preset, w
 from sg2loc.datasets.native import SampleRoot
 from sg2loc.encoder_choice import ENCODER_KINDS
 from sg2loc.encoders import SimulatedEncoder, SimulatedEncoderConfig
-from sg2loc.evaluate import Pairing, make_window, pairings, seen_graph
-from sg2loc.filter import init_box, init_uniform
+from sg2loc.filter import init_box_in_scene, init_uniform
+from sg2loc.geometry import yaw_of
 from sg2loc.localizer import Localizer, QueryWindow, Snapshot, check_strides
 from sg2loc.scene import SceneFormatError
+from sg2loc.windows import Pairing, make_window, pairings, seen_graph
 
 log = logging.getLogger("sg2loc.app")
 
@@ -926,9 +927,7 @@ class Session:
             rs = self.config.resample
             n = len(self._state.particles) if self._state.particles is not None else rs.min_particles
             n = int(np.clip(n, rs.min_particles, rs.max_particles))
-            g = self.graph
-            ps = init_box(c[None], np.array([yaw]), np.array([n]), edge, yaw_sigma, rng,
-                          lo=np.array([*g.bounds_min[:2], g.floor_z]), hi=np.asarray(g.bounds_max, float))
+            ps = init_box_in_scene(self.graph, c[None], np.array([yaw]), np.array([n]), edge, yaw_sigma, rng)
             self._state = replace(self._state, rng_state=rng.bit_generator.state)
             return self._replace_particles(ps, "pose_estimate", box=(c.copy(), edge),
                                            xyz=[round(float(v), 3) for v in c], yaw=round(yaw, 3))
@@ -1275,11 +1274,6 @@ def _short(v) -> str:
     return str(v)
 
 
-def _yaw_of(T: np.ndarray) -> float:
-    f = np.asarray(T, float)[:3, 2]
-    return float(np.arctan2(f[1], f[0]))
-
-
 def teleported_window(win: QueryWindow, k: int, other: QueryWindow) -> QueryWindow:
     """Frames 0..k of ``win`` followed by ``other``'s frames, whose odometry is moved (a yaw
     about gravity plus a shift) so the motion from frame k to the first new frame is zero:
@@ -1287,7 +1281,7 @@ def teleported_window(win: QueryWindow, k: int, other: QueryWindow) -> QueryWind
     import dataclasses
 
     last, first = win.frames[k].odom_from_cam, other.frames[0].odom_from_cam
-    d = _yaw_of(last) - _yaw_of(first)
+    d = yaw_of(np.asarray(last, float)) - yaw_of(np.asarray(first, float))
     R = np.array([[np.cos(d), -np.sin(d), 0.0], [np.sin(d), np.cos(d), 0.0], [0.0, 0.0, 1.0]])
     base = np.eye(4)
     base[:3, :3] = R

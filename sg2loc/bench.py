@@ -262,7 +262,7 @@ def measure_config(bench: Bench, n: int, stride: int | None, where: str, repeats
 
 def localize_seconds(root: SampleRoot, scene: str, length: int, cfg: LocalizerConfig) -> dict:
     """One full localization (all rounds, PnP included) on the scene's first sequence, timed."""
-    from .evaluate import make_window, pairings
+    from .windows import make_window, pairings
 
     pr = pairings(root, [scene])[0]
     sequence = root.scenes[scene].sequences[0]

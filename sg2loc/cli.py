@@ -5,7 +5,7 @@ from __future__ import annotations
 import os
 
 for _v in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_v, "1")  # before numpy: no nested BLAS pools (spec/performance.md)
+    os.environ.setdefault(_v, "1")  # before numpy: no nested BLAS pools (docs/performance.md)
 
 import argparse  # noqa: E402
 import json  # noqa: E402
@@ -90,7 +90,7 @@ def cmd_render(args) -> int:
     if f.world_from_cam_gt is None:
         raise UserError(f"{args.scene}/{args.sequence} has no ground-truth poses to render at")
     if args.map:
-        from .evaluate import pairings
+        from .windows import pairings
 
         pr = [p for p in pairings(root, [args.scene])][0]
         sg = root.scene_graph(pr.map_scene)
@@ -233,7 +233,7 @@ def cmd_localize(args) -> int:
     from tqdm import tqdm
 
     from .encoders import SimulatedEncoder, SimulatedEncoderConfig
-    from .evaluate import make_window, pairings, seen_graph
+    from .windows import make_window, pairings, seen_graph
     from .localizer import Localizer
 
     cfg = _config(args)
@@ -368,7 +368,7 @@ def cmd_eval(args) -> int:
               file=sys.stderr)
     if args.encoder == "learned":
         from .encoder_choice import LearnedEncoderFactory
-        from .evaluate import pairings
+        from .windows import pairings
 
         # one encoder per map of the pairings: trained here (progress bars) unless shipped or
         # cached; the windows, on any engine, load the weights from disk
@@ -399,7 +399,7 @@ def cmd_eval(args) -> int:
 def cmd_train_encoder(args) -> int:
     from .config import LocalizerConfig
     from .encoder_choice import learned_encoder
-    from .evaluate import pairings
+    from .windows import pairings
 
     if bool(args.scene) == bool(args.root_dataset):
         raise UserError("train-encoder needs --scene S (its queries' map) or --dataset DIR (every map it uses)")
@@ -423,6 +423,8 @@ def cmd_train_encoder(args) -> int:
     for pr in pairings(root, scenes):
         seqs = root.scenes[pr.query_scene].sequences
         if not seqs:
+            if scenes is None:  # a map-only scene of the dataset (e.g. a rescan): nothing queries it
+                continue
             raise UserError(f"scene {pr.query_scene!r} has no query sequences: the encoder needs their camera")
         for seq in seqs:
             cam = root.sequence(pr.query_scene, seq).intrinsics

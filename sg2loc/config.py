@@ -1,8 +1,8 @@
 """Frozen, documented configuration of the localizer, and named presets.
 
 Every field says where its value comes from: the paper (sg2loc-icml2026.tex Sec. 3), the
-reference code (spec/reference-implementation.md), or "not specified by the paper" (then the
-``paper`` preset takes the reference value, as the spec asks).
+authors' code ("reference", docs/reference.md), or "not specified by the paper" (then the
+``paper`` preset takes the authors' value).
 
 Presets: ``paper`` (the method as published, default), ``refined`` (``paper`` plus the depth
 refinement after the rounds, ``depth_refine``, which the paper does not have), ``reference`` (the authors' code
@@ -28,13 +28,13 @@ class InitConfig:
     samples_per_cell: int = 3
     """Poses sampled per (cell, height). Paper Sec. 3.1: three."""
     drop_inside_objects: bool = True
-    """Drop samples inside furniture (object boxes grown by ``clearance``); reference bug 9.10.
+    """Drop samples inside furniture (object boxes grown by ``clearance``); docs/reference.md, B10.
     Not specified by the paper."""
     clearance: float = 0.1
     """Margin (m) around object boxes for ``drop_inside_objects``. Not specified by the paper."""
     drop_outside_floor: bool = True
     """Drop samples with no map geometry straight below them (outside the room: the bounding
-    box of a rotated or non-convex room covers more than its floor; reference bug 9.10).
+    box of a rotated or non-convex room covers more than its floor; docs/reference.md, B10).
     Not specified by the paper."""
 
 
@@ -80,7 +80,7 @@ class ObservationConfig:
     semantic_top1: bool = True
     """Paper Sec. 3.3: a patch counts (with its cosine + 1) only where the encoder's top-1
     object equals the ray-cast object. False: use S[patch, ray-cast object] for every patch
-    labelled with an object (a "full-distribution" variant, spec §10)."""
+    labelled with an object (a "full-distribution" variant)."""
     backend: str = "numpy"
     """Scoring kernels (similarity table, SSIM): "numpy" (numpy + OpenCV; the fastest on
     CPU, measured by `sg2loc bench`) or "torch" (torch, on CUDA when available, else on
@@ -165,7 +165,7 @@ class RefineConfig:
     render_scale: float = 1.0
     """Render and match at this fraction of the query resolution."""
     max_features: int = 2000
-    """SIFT keypoints per image (RoMa v2 weights cannot be downloaded; spec §10)."""
+    """SIFT keypoints per image (RoMa v2 weights cannot be downloaded; docs/reference.md, S1)."""
     ratio_test: float = 0.8
     """Lowe ratio for matching."""
     max_reproj_error_px: float = 8.0
@@ -173,7 +173,7 @@ class RefineConfig:
     min_inliers: int = 30
     """Minimum absolute inliers for a refined pose to be accepted."""
     min_inlier_ratio: float = 0.3
-    """Minimum inlier fraction of the matches; resolution independent (reference bug 9.14)."""
+    """Minimum inlier fraction of the matches; resolution independent (docs/reference.md, B14)."""
     max_correction_m: float = 0.75
     """A refined pose further than this from the filter pose is rejected as a wrong match."""
     frames: str = "all"

@@ -9,7 +9,7 @@ at a configurable rate. :class:`PrecomputedEncoder` reads stored features (real 
 Layout: embeddings are always returned in *image* layout, row-major over the patch grid
 (row 0 = top of the image). Stored features in another layout (3RScan's rotated 16 x 9 grid)
 are converted by one explicit mapping applied to the whole feature array, so labels and
-similarities can never be indexed in different orders (reference bug 9.1).
+similarities can never be indexed in different orders (docs/reference.md, B1).
 """
 
 from __future__ import annotations

@@ -24,9 +24,10 @@ from .config import LocalizerConfig, with_overrides
 from .datasets.native import SampleRoot
 from .encoders import SimulatedEncoder, SimulatedEncoderConfig
 from .encoder_choice import EncoderFactory
-from .geometry import invert, pose_errors
-from .localizer import Localizer, QueryWindow
+from .geometry import pose_errors
+from .localizer import Localizer
 from .metrics import markdown_table, summarize
+from .windows import Pairing, make_window, pairings, seen_graph, window_starts
 
 _NO_REFINE = {"refine.enabled": False, "depth_refine.enabled": False}
 ABLATIONS = {
@@ -45,47 +46,6 @@ filter), so they cost a refinement each, not a run."""
 
 
 @dataclass(frozen=True)
-class Pairing:
-    query_scene: str
-    map_scene: str
-    map_from_query: np.ndarray
-
-
-def pairings(root: SampleRoot, scenes: list[str] | None = None) -> list[Pairing]:
-    names = scenes or list(root.scenes)
-    out = []
-    for name in names:
-        info = root._check(name)
-        if info.rescan_of and info.rescan_of in root.scenes:
-            m, T = root.map_for(name)
-            out.append(Pairing(name, m, T))
-            continue
-        rescans = [s for s, i in root.scenes.items() if i.rescan_of == name]
-        if rescans:
-            T = np.asarray(root.scene_graph(rescans[0]).meta.get("reference_from_scan", np.eye(4)), float)
-            out.append(Pairing(name, rescans[0], invert(T)))
-        else:
-            out.append(Pairing(name, name, np.eye(4)))
-    return out
-
-
-def window_starts(n_frames: int, length: int, limit: int | None = None) -> list[int]:
-    """Start frames of the non-overlapping windows of ``length`` in a sequence of ``n_frames``
-    (the paper's evaluation windows), the first ``limit`` of them if given."""
-    return list(range(0, n_frames - length + 1, length))[:limit]
-
-
-def make_window(root: SampleRoot, pairing: Pairing, seq: str, start: int, length: int) -> QueryWindow:
-    s = root.sequence(pairing.query_scene, seq)
-    if start < 0 or length < 1 or start + length > len(s):
-        raise ValueError(f"{pairing.query_scene}/{seq} has {len(s)} frames; cannot take {length} from frame {start}")
-    frames = tuple(s.frame(k) for k in range(start, start + length))
-    keys = tuple(f"{pairing.query_scene}/{seq}/{f.frame_id}" for f in frames)
-    return QueryWindow(frames=frames, keys=keys, intrinsics=s.intrinsics,
-                       depth_intrinsics=s.depth_intrinsics, map_from_query=pairing.map_from_query)
-
-
-@dataclass(frozen=True)
 class WindowTask:
     """One evaluation unit: a window of a query sequence against its map (picklable)."""
 
@@ -94,15 +54,6 @@ class WindowTask:
     start: int
     length: int
     refine_variants: tuple[str, ...] = ()  #: REFINE_VARIANTS names to add to the row
-
-
-def seen_graph(root: SampleRoot, pairing: Pairing):
-    """The query scan's own scene graph when its map is another scan (a rescan pairing), else
-    None: the simulated encoder aims at the objects as the query's scan shows them
-    (``SimulatedEncoder(seen=...)``, docs/scale.md), as scene retrieval does."""
-    if pairing.query_scene == pairing.map_scene:
-        return None
-    return root.scene_graph(pairing.query_scene)
 
 
 def run_window(root: SampleRoot, task: WindowTask, cfg: LocalizerConfig, encoder=None,

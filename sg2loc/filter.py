@@ -133,6 +133,14 @@ def init_box(centres: np.ndarray, yaws: np.ndarray, counts: np.ndarray, box: flo
     return uniform(xyz, yaw)
 
 
+def init_box_in_scene(scene: SceneGraph, centres: np.ndarray, yaws: np.ndarray, counts: np.ndarray,
+                      box: float, yaw_sigma: float, rng: np.random.Generator) -> ParticleSet:
+    """:func:`init_box` with positions clipped to the scene's free space (floor to
+    ``bounds_max``): the localizer's re-initialisation and the explorer's pose estimate."""
+    return init_box(centres, yaws, counts, box, yaw_sigma, rng,
+                    lo=np.array([*scene.bounds_min[:2], scene.floor_z]), hi=np.asarray(scene.bounds_max, float))
+
+
 def predict(ps: ParticleSet, motion: np.ndarray, cfg: MotionConfig, rng: np.random.Generator) -> ParticleSet:
     """Paper Sec. 3.2: s' = s ⊕ (t + ω), ω ~ N(0, diag(σ_t², σ_t², σ_t², σ_r²)), per particle."""
     n = len(ps)
@@ -155,7 +163,7 @@ def update(ps: ParticleSet, log_likelihood: np.ndarray) -> ParticleSet:
 def kld_count(k: int, epsilon: float, z: float) -> int:
     """Fox (2001) KLD bound: n = (k-1)/(2ε) · (1 - 2/(9(k-1)) + sqrt(2/(9(k-1))) z)³.
 
-    The paper prints the formula without the (k-1) factor; Fox's bound has it (spec §6.18).
+    The paper prints the formula without the (k-1) factor; Fox's bound has it (docs/reference.md, D10).
     """
     if k <= 1:
         return 1
@@ -191,7 +199,7 @@ def kld_resample(ps: ParticleSet, cfg: ResampleConfig, rng: np.random.Generator)
     """KLD-sampling (Fox 2001) for the count, then stratified resampling to draw it.
 
     As in Fox, the bins are counted over the samples *as they are drawn* (not over the
-    weighted pre-resampling set; reference bug 9.9): samples are drawn i.i.d. from the weights
+    weighted pre-resampling set; docs/reference.md, B9): samples are drawn i.i.d. from the weights
     until their number reaches the bound for the bins they occupy. The count is then drawn
     again by stratified resampling (paper Sec. 3.5), which has lower variance.
     """

@@ -6,7 +6,7 @@ Conventions (docs/conventions.md): metres, world +z up (gravity = -z), OpenCV ca
 A particle is (x, y, z, yaw). Its rotation is ``R = Rz(yaw) @ tilt`` where ``tilt`` is the
 world_from_cam rotation of a camera with yaw 0 (optical axis heading along world +x) that
 carries the frame's pitch and roll. The tilt is derived from the gravity direction *in the
-camera frame* only, so it never leaks the ground-truth heading (reference bug 9.5).
+camera frame* only, so it never leaks the ground-truth heading (docs/reference.md, B5).
 """
 
 from __future__ import annotations
@@ -235,7 +235,7 @@ class RayBundle:
 
     The cell grid (rows x cols = H//s x W//s) is centred in the image, so the margin left by a
     stride that does not divide the image is split evenly. Each ray's patch is chosen from its
-    pixel coordinate, so any stride works with any patch grid (reference bugs 9.2 and 9.3).
+    pixel coordinate, so any stride works with any patch grid (docs/reference.md, B2 and B3).
     """
 
     stride: int

@@ -8,8 +8,8 @@ with another config (``Localizer(..., config=changed).step(snapshot.state)``).
 Phases of round r over a window of L frames (paper Sec. 3.5, Fig. 3):
 ``init`` (round 0: uniform over the floor; round r > 0: ``reinit`` in a cube around the previous
 round's MLE brought back to the first frame through the odometry), then for each frame k:
-``predict`` (k > 0, odometry motion + noise), ``update`` (frame 0 is scored too; reference bug
-9.8) and ``resample`` (KLD, not after the last frame, whose weights give the round's MLE).
+``predict`` (k > 0, odometry motion + noise), ``update`` (frame 0 is scored too; docs/reference.md,
+B8) and ``resample`` (KLD, not after the last frame, whose weights give the round's MLE).
 After the last round: ``refine`` (the depth refinement and PnP, in ``depth_refine.order``; each
 stage is optional) and ``done``.
 """
@@ -23,17 +23,19 @@ from typing import Iterator
 import numpy as np
 
 from .config import LocalizerConfig
-from .depth_refine import DepthRefineSummary
+from .depth_refine import DepthRefineSummary, refine_depth_window
 from .encoders import PatchEmbeddings, PatchEncoder
-from .filter import (ParticleSet, ResampleInfo, init_box, init_uniform, inject, kld_resample,
+from .filter import (ParticleSet, ResampleInfo, init_box_in_scene, init_uniform, inject, kld_resample,
                      predict, top_modes, update)
 from .geometry import (Intrinsics, RayBundle, gravity_in_camera, oplus, pose_errors,
                        pose_from_state, ray_bundle, relative_motion, tilt_from_gravity)
 from .observation import FrameObservation, Scores, prepare_frame, score_poses, score_poses_cascade
 from .raycast import patch_labels
+from .refine import RefineSummary, refine_window
 from .scene import SceneGraph
 
 PHASES = ("init", "reinit", "predict", "update", "resample", "refine", "done")
+_PHASE_STEPS = {phase: f"_step_{phase}" for phase in PHASES}  #: phase -> the Localizer method running it
 
 
 @dataclass(frozen=True, eq=False)
@@ -66,19 +68,6 @@ class QueryWindow:
     def gt(self, k: int) -> np.ndarray | None:
         T = self.frames[k].world_from_cam_gt
         return None if T is None else self.map_from_query @ T
-
-
-@dataclass(frozen=True, eq=False)
-class RefineSummary:
-    """Outcome of the PnP refinement (set on the ``refine`` snapshot)."""
-
-    world_from_cam: np.ndarray  #: (4, 4) final pose of the last frame
-    accepted: bool
-    best_frame: int
-    inliers: int
-    matches: int
-    reason: str
-    per_frame: tuple = ()  #: (frame, inliers, matches, accepted) per refined frame
 
 
 @dataclass(frozen=True, eq=False)
@@ -240,93 +229,111 @@ class Localizer:
 
     def step(self, state: FilterState) -> tuple[FilterState, Snapshot]:
         """Run the next phase of ``state``. Pure: ``state`` is not modified."""
+        phase = state.next_phase
+        if phase not in _PHASE_STEPS:
+            raise ValueError(f"unknown phase {phase!r}")
         rng = np.random.default_rng()
         rng.bit_generator.state = state.rng_state
-        phase = state.next_phase
         t0 = time.perf_counter()
         timings: dict[str, float] = {}
-        cfg = self.config
-        L = len(self.window)
-        r, k = state.round, state.frame
-        box = None
-        scores = None
-        if phase == "done":
-            new = state
-            snap_phase = "done"
-        elif phase in ("init", "reinit"):
-            if phase == "init":
-                ps = init_uniform(self.scene, cfg.init, rng)
-            else:
-                ps, box = self._reinit(state, rng)
-            new = replace(state, frame=0, particles=ps, next_phase="update", last_scores=None,
-                          last_resample=None, w_slow=0.0, w_fast=0.0, injected=0)
-            snap_phase = phase
-        elif phase == "predict":
-            k = state.frame + 1
-            ps = predict(state.particles, self.window.motion(k), cfg.motion, rng)
-            new = replace(state, frame=k, particles=ps, next_phase="update", last_scores=None)
-            snap_phase = phase
-        elif phase == "update":
-            k = state.frame
-            obs = self.observation(k, r)
-            timings["prepare"] = time.perf_counter() - t0
-            T = self._poses(state.particles, k)
-            rc = cfg.rounds
-            if rc.cascade_stride is not None and obs.bundle.stride < rc.cascade_stride:  # speed option
-                scores = score_poses_cascade(self.caster, T, obs, self.observation_at(k, rc.cascade_stride),
-                                             cfg.observation, self.n_objects, rc.cascade_keep,
-                                             state.particles.log_w, timings=timings)
-            else:
-                scores, _ = score_poses(self.caster, T, obs, cfg.observation, self.n_objects, timings=timings)
-            ps = update(state.particles, scores.log_likelihood)
-            mle = self._poses_of(ps, [ps.mle_index], k)[0]
-            last = k == L - 1
-            nxt = "resample" if not last else ("reinit" if r + 1 < self.n_rounds else
-                                               ("refine" if cfg.refine.enabled or cfg.depth_refine.enabled
-                                                else "done"))
-            new = replace(state, particles=ps, next_phase=nxt, last_scores=scores,
-                          frame_mles=state.frame_mles + ((r, k, mle),),
-                          round_particles=state.round_particles + (len(ps),))
-            if cfg.resample.alpha_slow > 0 or cfg.resample.alpha_fast > 0:
-                new = replace(new, **self._recovery_averages(state, scores.log_likelihood))
-            if last:
-                new = replace(new, round_mles=state.round_mles + (mle,))
-                if nxt == "reinit":
-                    new = replace(new, round=r + 1)
-                elif nxt == "done":
-                    new = replace(new, final_pose=mle)
-            snap_phase = phase
-        elif phase == "resample":
-            ps, info = kld_resample(state.particles, cfg.resample, rng)
-            rs = cfg.resample
-            injected = 0
-            if rs.inject_count > 0 and rs.inject_every > 0 and k > 0 and k % rs.inject_every == 0:
-                ps = inject(ps, self.scene, rs.inject_count, cfg.init.heights, rng)
-                injected += rs.inject_count
-            w_slow, w_fast = state.w_slow, state.w_fast
-            if (rs.alpha_slow > 0 or rs.alpha_fast > 0) and w_slow > 0:
-                n_rand = int(round(max(0.0, 1.0 - w_fast / w_slow) * len(ps)))
-                n_rand = min(n_rand, max(rs.max_particles - len(ps), 0))
-                if n_rand > 0:
-                    ps = inject(ps, self.scene, n_rand, cfg.init.heights, rng)
-                    injected += n_rand
-                    w_slow = w_fast = 0.0  # as ROS AMCL: restart the averages after a recovery
-            new = replace(state, particles=ps, next_phase="predict", last_resample=info, last_scores=None,
-                          w_slow=w_slow, w_fast=w_fast, injected=injected)
-            snap_phase = phase
-        elif phase == "refine":
-            pnp, depth, pose = self._refine(state)
-            if depth is not None:
-                timings["depth_refine"] = depth.seconds
-            new = replace(state, refine=pnp, depth_refine=depth, final_pose=pose, next_phase="done")
-            snap_phase = phase
-        else:
-            raise ValueError(f"unknown phase {phase!r}")
+        new, scores, box = getattr(self, _PHASE_STEPS[phase])(state, rng, timings)
         timings["total"] = time.perf_counter() - t0
         new = replace(new, rng_state=rng.bit_generator.state, step_index=state.step_index + 1)
-        if phase == "done":
-            new = replace(new, next_phase="done")
-        return new, self._snapshot(new, snap_phase, scores, box, timings)
+        return new, self._snapshot(new, phase, scores, box, timings)
+
+    # ---- one function a phase: (state, rng, timings) -> (state', scores | None, search box | None)
+    def _step_done(self, state: FilterState, rng: np.random.Generator, timings: dict):
+        return state, None, None
+
+    def _step_init(self, state: FilterState, rng: np.random.Generator, timings: dict):
+        return self._start_round(state, init_uniform(self.scene, self.config.init, rng)), None, None
+
+    def _step_reinit(self, state: FilterState, rng: np.random.Generator, timings: dict):
+        ps, box = self._reinit(state, rng)
+        return self._start_round(state, ps), None, box
+
+    def _start_round(self, state: FilterState, ps: ParticleSet) -> FilterState:
+        return replace(state, frame=0, particles=ps, next_phase="update", last_scores=None,
+                       last_resample=None, w_slow=0.0, w_fast=0.0, injected=0)
+
+    def _step_predict(self, state: FilterState, rng: np.random.Generator, timings: dict):
+        k = state.frame + 1
+        ps = predict(state.particles, self.window.motion(k), self.config.motion, rng)
+        return replace(state, frame=k, particles=ps, next_phase="update", last_scores=None), None, None
+
+    def _step_update(self, state: FilterState, rng: np.random.Generator, timings: dict):
+        cfg = self.config
+        r, k = state.round, state.frame
+        scores = self._score(state, timings)
+        ps = update(state.particles, scores.log_likelihood)
+        mle = self._poses_of(ps, [ps.mle_index], k)[0]
+        nxt = self._phase_after_update(r, k)
+        new = replace(state, particles=ps, next_phase=nxt, last_scores=scores,
+                      frame_mles=state.frame_mles + ((r, k, mle),),
+                      round_particles=state.round_particles + (len(ps),))
+        if cfg.resample.alpha_slow > 0 or cfg.resample.alpha_fast > 0:
+            new = replace(new, **self._recovery_averages(state, scores.log_likelihood))
+        if k == len(self.window) - 1:  # the round ends: its MLE is that of the last frame
+            new = replace(new, round_mles=state.round_mles + (mle,))
+            if nxt == "reinit":
+                new = replace(new, round=r + 1)
+            elif nxt == "done":
+                new = replace(new, final_pose=mle)
+        return new, scores, None
+
+    def _score(self, state: FilterState, timings: dict) -> Scores:
+        """The observation scores of the particles at the current frame (timed in ``timings``)."""
+        t0 = time.perf_counter()
+        cfg, k = self.config, state.frame
+        obs = self.observation(k, state.round)
+        timings["prepare"] = time.perf_counter() - t0
+        T = self._poses(state.particles, k)
+        rc = cfg.rounds
+        if rc.cascade_stride is not None and obs.bundle.stride < rc.cascade_stride:  # speed option
+            return score_poses_cascade(self.caster, T, obs, self.observation_at(k, rc.cascade_stride),
+                                       cfg.observation, self.n_objects, rc.cascade_keep,
+                                       state.particles.log_w, timings=timings)
+        scores, _ = score_poses(self.caster, T, obs, cfg.observation, self.n_objects, timings=timings)
+        return scores
+
+    def _phase_after_update(self, r: int, k: int) -> str:
+        if k < len(self.window) - 1:
+            return "resample"
+        if r + 1 < self.n_rounds:
+            return "reinit"
+        return "refine" if self.config.refine.enabled or self.config.depth_refine.enabled else "done"
+
+    def _step_resample(self, state: FilterState, rng: np.random.Generator, timings: dict):
+        rs = self.config.resample
+        ps, info = kld_resample(state.particles, rs, rng)
+        injected = 0
+        k = state.frame
+        if rs.inject_count > 0 and rs.inject_every > 0 and k > 0 and k % rs.inject_every == 0:
+            ps = inject(ps, self.scene, rs.inject_count, self.config.init.heights, rng)
+            injected += rs.inject_count
+        ps, n_recovery, w_slow, w_fast = self._recovery_injection(state, ps, rng)
+        new = replace(state, particles=ps, next_phase="predict", last_resample=info, last_scores=None,
+                      w_slow=w_slow, w_fast=w_fast, injected=injected + n_recovery)
+        return new, None, None
+
+    def _recovery_injection(self, state: FilterState, ps: ParticleSet, rng: np.random.Generator):
+        """Augmented MCL: inject max(0, 1 - w_fast / w_slow) of the particles at random (capped
+        by resample.max_particles). -> (particles, injected count, w_slow, w_fast)."""
+        rs = self.config.resample
+        w_slow, w_fast = state.w_slow, state.w_fast
+        if (rs.alpha_slow > 0 or rs.alpha_fast > 0) and w_slow > 0:
+            n_rand = int(round(max(0.0, 1.0 - w_fast / w_slow) * len(ps)))
+            n_rand = min(n_rand, max(rs.max_particles - len(ps), 0))
+            if n_rand > 0:
+                ps = inject(ps, self.scene, n_rand, self.config.init.heights, rng)
+                return ps, n_rand, 0.0, 0.0  # as ROS AMCL: restart the averages after a recovery
+        return ps, 0, w_slow, w_fast
+
+    def _step_refine(self, state: FilterState, rng: np.random.Generator, timings: dict):
+        pnp, depth, pose = self._refine(state)
+        if depth is not None:
+            timings["depth_refine"] = depth.seconds
+        return replace(state, refine=pnp, depth_refine=depth, final_pose=pose, next_phase="done"), None, None
 
     def with_particles(self, state: FilterState, particles: ParticleSet, phase: str = "reinit",
                        box=None) -> tuple[FilterState, Snapshot]:
@@ -389,17 +396,12 @@ class Localizer:
         counts[0] += n - counts.sum()  # the heaviest mode absorbs the rounding
         counts = np.maximum(counts, 0)
         xyz0, yaw0 = self.back_to_first(prev.xyz[idx], prev.yaw[idx], L - 1)
-        ps = init_box(xyz0, yaw0, counts, edge, ysig, rng,
-                      lo=np.array([*self.scene.bounds_min[:2], self.scene.floor_z]),
-                      hi=self.scene.bounds_max)
+        ps = init_box_in_scene(self.scene, xyz0, yaw0, counts, edge, ysig, rng)
         return ps, (xyz0[0].copy(), edge)
 
     def _refine(self, state: FilterState) -> tuple[RefineSummary | None, DepthRefineSummary | None, np.ndarray]:
         """The enabled refinement stages in ``depth_refine.order``, each from the pose the one
         before gave. -> (PnP summary, depth summary, final pose of the last frame)."""
-        from .depth_refine import refine_depth_window
-        from .refine import refine_window
-
         cfg = self.config
         pose = np.asarray(state.round_mles[-1], float)
         pnp = depth = None

@@ -21,19 +21,18 @@ import dataclasses
 import time
 import zlib
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
 from .config import LocalizerConfig
 from .datasets.native import SampleRoot
 from .encoders import SimulatedEncoder, SimulatedEncoderConfig
-from .evaluate import Pairing, make_window, pairings, window_starts
 from .geometry import pose_errors
 from .localizer import Localizer, QueryWindow
 from .metrics import summarize
 from .retrieval import VIEW_NOISE, QueryEncoder, QuerySequence, RetrievalDatabase, ranking
 from .scene import Edge, SceneGraph, SceneObject
+from .windows import Pairing, make_window, pairings, window_starts
 
 
 @dataclass(frozen=True, eq=False)
@@ -212,8 +211,3 @@ def merged_table(res: dict) -> str:
                      f"{m['median_pos_m']:.2f} | {m['median_rot_deg']:.2f} | {r['0.1m,5deg']:.2f} | "
                      f"{r['0.25m,10deg']:.2f} | {r['0.25m,2deg']:.2f} | {m['seconds_per_window']:.1f} |")
     return "\n".join(lines) + "\n"
-
-
-def save_merged(env: MergedEnvironment, folder: str | Path) -> None:
-    """Write the merged map as a native scene (SceneGraph.save): open it in the explorer."""
-    env.graph.save(folder)

@@ -95,7 +95,7 @@ def sample_depth(depth: np.ndarray, depth_intr: Intrinsics, bundle: RayBundle) -
 
     The ray direction is projected with the *depth* intrinsics (registered depth, shared
     optical centre), so a depth image of another size or K is sampled at the right place
-    (reference bug 9.4). Invalid (0) pixels are excluded; rays whose footprint is less than
+    (docs/reference.md, B4). Invalid (0) pixels are excluded; rays whose footprint is less than
     half valid get nan.
     """
     d = np.asarray(depth, np.float32)

@@ -1,7 +1,7 @@
 """Embree-backed batched ray casting over a set of meshes (the coarse map, or a detailed model).
 
 One Embree geometry per mesh, so Embree's ``geomID`` *is* the mesh (object) index and no
-face-to-object lookup is needed (spec/performance.md, lever 8). Particles are cast in chunks on
+face-to-object lookup is needed (docs/performance.md). Particles are cast in chunks on
 two Python threads: embreex >= 4.4 releases the GIL inside ``run()``, so threads scale ~2x
 while chunks keep the working set in cache and memory bounded.
 """
@@ -51,7 +51,7 @@ class RayCaster:
     """Closest-hit caster. Build once per map (``build_seconds`` is the mapping time).
 
     ``robust=True`` by default: the fast mode lets rays through shared triangle edges (seen on
-    a plain box room: 5 of 576 rays), i.e. the see-through artifacts of reference bug 9.6.
+    a plain box room: 5 of 576 rays), i.e. the see-through artifacts of docs/reference.md, B6.
     """
 
     def __init__(self, meshes: Sequence[Mesh], robust: bool = True, threads: int | None = None,

@@ -21,9 +21,10 @@ from . import filter as _filter
 from .atomic import atomic_path
 from . import localizer as _loc
 from . import observation as _obs
+from . import refine as _refine
 
 _TYPES = {c.__name__: c for c in (
-    _loc.Snapshot, _loc.FilterState, _loc.RefineSummary, _filter.ParticleSet,
+    _loc.Snapshot, _loc.FilterState, _refine.RefineSummary, _filter.ParticleSet,
     _filter.ResampleInfo, _obs.Scores, _depth.DepthRefineSummary)}
 
 

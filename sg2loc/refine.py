@@ -9,9 +9,9 @@ the most inliers wins; its pose is carried to the last frame with the odometry. 
 frame: the filter pose is kept.
 
 Matcher: RoMa v2 weights cannot be downloaded here, so OpenCV SIFT with a ratio test stands in
-(spec §10). The coarse map has only flat per-vertex colours, so matches are scarce; a refined
+(docs/reference.md, S1). The coarse map has only flat per-vertex colours, so matches are scarce; a refined
 pose is accepted only by criteria that do not depend on the image resolution (inlier ratio
-and count) and a bound on the correction, else the filter pose is kept (reference bug 9.14).
+and count) and a bound on the correction, else the filter pose is kept (docs/reference.md, B14).
 """
 
 from __future__ import annotations
@@ -21,11 +21,23 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-import pycolmap
 
 from .config import RefineConfig
 from .geometry import Intrinsics, invert, oplus, pose_from_state, ray_bundle, state_from_pose
 from .raycast import RayCaster
+
+
+@dataclass(frozen=True, eq=False)
+class RefineSummary:
+    """Outcome of the PnP refinement (set on the ``refine`` snapshot)."""
+
+    world_from_cam: np.ndarray  #: (4, 4) final pose of the last frame
+    accepted: bool
+    best_frame: int
+    inliers: int
+    matches: int
+    reason: str
+    per_frame: tuple = ()  #: (frame, inliers, matches, accepted) per refined frame
 
 
 @dataclass(frozen=True)
@@ -124,6 +136,8 @@ def refine_frame(caster: RayCaster, query_rgb: np.ndarray, intr: Intrinsics,
         return FrameRefinement(T0, 0, n, False, f"too few matches ({n})")
     pts2 = np.concatenate(p2) + 0.5  # COLMAP puts pixel centres at +0.5
     pts3 = np.concatenate(p3)
+    import pycolmap  # here, not at the top: the localizer imports this module, PnP alone needs it (0.2 s)
+
     cam = pycolmap.Camera(model="PINHOLE", width=ri.width, height=ri.height,
                           params=[ri.fx, ri.fy, ri.cx + 0.5, ri.cy + 0.5])
     opts = pycolmap.AbsolutePoseEstimationOptions()
@@ -150,8 +164,6 @@ def refine_frame(caster: RayCaster, query_rgb: np.ndarray, intr: Intrinsics,
 def refine_window(loc, state):
     """Refine the localizer's final MLE over its window (paper: every frame, MLE carried back
     through the odometry; keep the accepted frame with the most inliers). -> RefineSummary."""
-    from .localizer import RefineSummary
-
     cfg = loc.config.refine
     win = loc.window
     L = len(win)

@@ -37,9 +37,9 @@ from pathlib import Path
 import numpy as np
 
 from .datasets.native import SampleRoot
-from .evaluate import window_starts
 from .encoders import PatchEmbeddings, SimulatedEncoder, SimulatedEncoderConfig
 from .scene import SceneFormatError, SceneGraph
+from .windows import window_starts
 
 RECALL_KS = (1, 3, 5)
 

@@ -3,7 +3,7 @@
 On-disk format (docs/scene-format.md): one folder per scene with
 ``graph.json`` (objects' metadata, edges, floor, bounds, meta), ``meshes.npz`` (all coarse
 meshes concatenated, with per-object offsets) and ``embeddings.npz`` (instance ids + float32
-embeddings, indexed by id so no ordering can misalign them; reference bug 9.7).
+embeddings, indexed by id so no ordering can misalign them; docs/reference.md, B7).
 """
 
 from __future__ import annotations

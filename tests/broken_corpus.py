@@ -25,7 +25,7 @@ import numpy as np
 
 HERE = Path(__file__).resolve().parent
 DATA = HERE / "data" / "broken"
-SEQ = "walk"  #: the tiny root's sequence (test_app_support.build_tiny_root)
+SEQ = "walk"  #: the tiny root's sequence (conftest.build_tiny_root)
 
 #: CLI arguments that localize a case's scene through its folder (``--scene DIR``).
 LOCALIZE = ["localize", "--length", "3", "--preset", "ci", "--set", "refine.enabled=false"]
@@ -300,7 +300,7 @@ if __name__ == "__main__":  # python tests/broken_corpus.py OUT
     sys.path.insert(0, str(HERE))
     import tempfile
 
-    from test_app_support import build_tiny_root
+    from conftest import build_tiny_root
 
     with tempfile.TemporaryDirectory() as tmp:
         print(build_corpus(Path(sys.argv[1]), build_tiny_root(Path(tmp))))

@@ -14,7 +14,7 @@ from app.server import BackgroundServer
 from app.session import LearnedOptions
 from sg2loc.encoder_choice import learned_config
 
-from test_app_support import build_tiny_root
+from conftest import build_tiny_root
 
 FAST = {"n_views": "16", "n_holdout": "8", "steps": "10", "batch_size": "4"}  # plumbing, not accuracy
 

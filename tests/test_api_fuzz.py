@@ -19,7 +19,6 @@ from hypothesis import strategies as st
 
 from app.server import BackgroundServer
 
-from test_app_support import tiny_root  # noqa: F401  (fixture)
 
 EXAMPLES = 12  #: per operation; about 25 operations -> ~300 requests, well under a minute
 

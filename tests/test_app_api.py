@@ -10,7 +10,6 @@ import pytest
 
 from app.server import BackgroundServer, decode_open, encode_open, serve
 
-from test_app_support import tiny_root  # noqa: F401  (fixture)
 
 
 @pytest.fixture(scope="module")

@@ -24,7 +24,7 @@ from app.viewer.depth_refine import (INLIER_RAMP, OUTLIER_RAMP, UNMATCHED, Unava
 from sg2loc.datasets.native import SampleRoot
 from sg2loc.depth_refine import point_residuals
 
-from test_app_support import build_tiny_root, tiny_root  # noqa: F401  (fixture)
+from conftest import build_tiny_root
 
 # The refined preset at the ci preset's sizes (a seconds-long run on the tiny room), PnP off.
 FAST = {"init.cell_size": 0.3, "init.heights": "1.6", "init.samples_per_cell": 2, "observation.ssim_gray": True,

@@ -16,7 +16,6 @@ from app.viewer.common import colorbar, pose_to_viser, weight_values
 from app.viewer.plots import series_from_history
 from sg2loc.datasets.native import SampleRoot
 
-from test_app_support import tiny_root  # noqa: F401  (fixture)
 
 
 def wait_for(pred, timeout=20.0, what="condition"):

@@ -14,7 +14,6 @@ from sg2loc.datasets.native import SampleRoot
 from sg2loc.geometry import relative_motion
 from sg2loc.inspect import inspect_pose, likelihood_rank
 
-from test_app_support import tiny_root  # noqa: F401  (fixture)
 
 
 @pytest.fixture(scope="module")

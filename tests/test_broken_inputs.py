@@ -24,7 +24,7 @@ from sg2loc.cli import main
 from sg2loc.recording import read_recording
 
 from broken_corpus import CASES, DATA, RECORDINGS, build_corpus
-from test_app_support import build_tiny_root
+from conftest import build_tiny_root
 
 BY_NAME = {c.name: c for c in CASES}
 PROGRESS = re.compile(r"^\s*round \d+/\d+ stride")  # tqdm bars on stderr

@@ -13,7 +13,6 @@ import pytest
 from test_app_depth_refine import FAST
 from test_browser_explorer import (ARTIFACTS, Page, api, browser_ctx, close_webgl_toast, poll,  # noqa: F401
                                    srv, wait_viewer_ready)
-from test_app_support import tiny_root  # noqa: F401  (fixture)
 
 pytestmark = pytest.mark.browser
 

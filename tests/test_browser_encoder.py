@@ -11,7 +11,7 @@ from app.server import BackgroundServer
 from app.session import LearnedOptions
 from sg2loc.encoder_choice import learned_config
 
-from test_app_support import build_tiny_root
+from conftest import build_tiny_root
 from test_browser_explorer import ARTIFACTS, Page, browser_ctx, close_webgl_toast, poll, wait_viewer_ready  # noqa: F401
 
 pytestmark = pytest.mark.browser

@@ -1,6 +1,6 @@
 """Real-browser tests: headless Chromium (Debian's /usr/bin/chromium) driven by Playwright.
 
-The recipe of spec/viser-guide.md §4: a persistent context with SwiftShader WebGL, readiness
+The recipe: a persistent context with SwiftShader WebGL, readiness
 waits (three.js canvas, "Connecting..." gone, the server has registered the client, a few
 frames rendered), role-based selectors, and state checked through the REST API.
 These tests fail (they do not skip) when Chromium is missing: install it (apt-get install
@@ -22,7 +22,6 @@ import pytest
 
 from app.server import BackgroundServer
 
-from test_app_support import tiny_root  # noqa: F401  (fixture)
 
 pytestmark = pytest.mark.browser
 

@@ -11,7 +11,6 @@ import pytest
 
 from test_browser_explorer import (ARTIFACTS, Page, browser_ctx, close_webgl_toast, poll,  # noqa: F401
                                    srv, wait_viewer_ready)
-from test_app_support import tiny_root  # noqa: F401  (fixture)
 
 pytestmark = pytest.mark.browser
 

@@ -17,7 +17,6 @@ import numpy as np
 
 from sg2loc.recording import read_recording
 
-from test_app_support import tiny_root  # noqa: F401  (fixture)
 
 SKIP = {"timings"}  #: wall-clock seconds: the only field allowed to differ
 

@@ -11,7 +11,7 @@ from render_fixture import INTR, tiny_window
 
 
 def test_rot90_layout_round_trip_3rscan_convention():
-    """Regression for reference bug 9.1 (3RScan fixture convention, spec §2/§10): features are
+    """Regression for docs/reference.md, B1 (the 3RScan fixture convention): features are
     stored row-major over the image rotated 90° clockwise (16 rows x 9 cols); converting them
     must give the raw landscape layout (9 rows x 16 cols) for *every* array, labels and
     similarities alike."""
@@ -42,7 +42,7 @@ def test_rotated_features_score_like_image_layout(tiny_scene):
         scores.append(score_poses(tiny_scene.caster, gt, obs, cfg, len(tiny_scene.objects))[0].semantic[0])
     assert scores[0] == pytest.approx(scores[1], abs=1e-6)
     assert scores[0] > 1.5  # a perfect encoder at the GT pose nearly reaches the maximum 2
-    # A feature grid taken in the wrong layout scores much worse (what bug 9.1 did on ScanNet).
+    # A feature grid taken in the wrong layout scores much worse (what B1 did on ScanNet).
     wrong = PrecomputedEncoder({"k": rot}, (16, 9), layout="image").encode(f, "k")
     obs = prepare_frame(wrong, tiny_scene.embeddings, b, f.rgb, None, None, cfg)
     bad = score_poses(tiny_scene.caster, gt, obs, cfg, len(tiny_scene.objects))[0].semantic[0]

@@ -19,7 +19,6 @@ import pytest
 from app.server import BackgroundServer, encode_open, host_warning
 from sg2loc.recording import read_recording
 
-from test_app_support import tiny_root  # noqa: F401  (fixture)
 from viser_client import ViewerClient, wait_for
 
 BODY = {"scene": "tiny", "preset": "ci", "length": 4, "overrides": {"refine.enabled": False}}

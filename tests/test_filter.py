@@ -49,7 +49,7 @@ def test_kld_resample_concentrated_vs_spread():
 
 
 def test_kld_counts_bins_of_drawn_samples_not_of_all_particles():
-    """Regression for reference bug 9.9: near-zero-weight particles do not inflate k."""
+    """Regression for docs/reference.md, B9: near-zero-weight particles do not inflate k."""
     rng = np.random.default_rng(1)
     xyz = rng.uniform(0, 20, (20000, 3))
     lw = np.full(20000, -700.0)

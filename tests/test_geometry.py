@@ -28,7 +28,7 @@ def test_state_pose_round_trip(yaw, pitch, roll, x, y, z):
 @given(yaw=angles, pitch=small, roll=small)
 @settings(max_examples=100, deadline=None)
 def test_tilt_depends_on_gravity_only(yaw, pitch, roll):
-    """Regression for reference bug 9.5: the tilt carries no heading information."""
+    """Regression for docs/reference.md, B5: the tilt carries no heading information."""
     tilt = tilt_matrix(pitch, roll)
     T = pose_from_state(np.zeros((1, 3)), np.array([yaw]), tilt)[0]
     g = gravity_in_camera(T)
@@ -84,7 +84,7 @@ def test_intrinsics_scaling_keeps_pixel_centres():
 @given(stride=st.integers(1, 40), pc=st.integers(1, 32), pr=st.integers(1, 24))
 @settings(max_examples=60, deadline=None)
 def test_ray_bundle_patches_cover_the_image(stride, pc, pr):
-    """Regression for reference bugs 9.2/9.3: each ray's patch comes from its own pixel."""
+    """Regression for docs/reference.md, B2/B3: each ray's patch comes from its own pixel."""
     K = Intrinsics(500, 480, 323.0, 241.0, 648, 484)
     b = ray_bundle(K, stride, (pc, pr))
     u, v = b.pixels[:, 0], b.pixels[:, 1]

@@ -1,5 +1,5 @@
-"""ScanNet importer on tiny synthetic fixtures with the exact file layouts of
-spec/data-formats.md §3 (SensReader export, binary vh_clean_2 PLY, aggregation + segs, v2
+"""ScanNet importer on tiny synthetic fixtures with the exact file layouts of the public
+ScanNet release (docs/datasets.md: SensReader export, binary vh_clean_2 PLY, aggregation + segs, v2
 per-vertex arrays, -inf poses, 640x480 depth with its own K, a points-only rescan with
 permuted instance ids and a non-trivial alignment)."""
 
@@ -64,7 +64,7 @@ def room(shift_table=0.0, max_edge=0.15):
 
 
 def write_vh_clean_2(path, V, F, C):
-    """Binary little-endian PLY with the header of spec §3.1."""
+    """Binary little-endian PLY with the header of ScanNet's vh_clean_2 meshes."""
     head = (f"ply\nformat binary_little_endian 1.0\ncomment VCGLIB generated\nelement vertex {len(V)}\n"
             "property float x\nproperty float y\nproperty float z\nproperty uchar red\nproperty uchar green\n"
             f"property uchar blue\nproperty uchar alpha\nelement face {len(F)}\n"

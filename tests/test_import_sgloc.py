@@ -1,4 +1,4 @@
-"""SceneGraphLoc feature files (spec/data-formats.md §4.2-4.4) -> PrecomputedEncoder, with the
+"""SceneGraphLoc feature files (docs/datasets.md) -> PrecomputedEncoder, with the
 3RScan rotated 16x9 token order, landscape patch annotations, ScanNet's natural 24x32 order,
 numpy-integer Features3D keys, and the native features.npz."""
 
@@ -15,7 +15,7 @@ from sg2loc.datasets import sgloc as G
 from sg2loc.datasets.native import SampleRoot
 from sg2loc.encoders import patch_majority
 
-from test_import_scan3r import REF, RES, make_3rscan
+from scan3r_fixture import REF, RES, make_3rscan
 
 D = 1536
 

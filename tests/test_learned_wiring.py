@@ -17,7 +17,7 @@ from sg2loc.datasets.native import SampleRoot
 from sg2loc.encoder_choice import (LearnedEncoderFactory, learned_config, learned_encoder, locate_learned,
                                    shipped_dir)
 
-from test_app_support import build_tiny_root
+from conftest import build_tiny_root
 
 FAST = {"n_views": "16", "n_holdout": "8", "steps": "10", "batch_size": "4"}  # plumbing, not accuracy
 FAST_ARGS = ["--encoder-preset", "tiny"] + [a for k, v in FAST.items() for a in ("--set", f"learned.{k}={v}")]
@@ -72,6 +72,25 @@ def test_train_encoder_trains_once_then_loads(root, cache, capsys):
     before = path.stat().st_mtime_ns
     assert main(args + ["--force"]) == 0
     assert "trained" in capsys.readouterr().out and path.stat().st_mtime_ns != before
+
+
+def test_train_encoder_dataset_skips_a_map_only_scene(tmp_path, cache, capsys):
+    # A rescan import holds the query scan and a map-only scan; --dataset trains the map the
+    # queries use and skips the scan nothing queries (it used to stop with exit 2 after training).
+    import shutil
+    r = build_tiny_root(tmp_path / "ds")
+    shutil.copytree(r / "tiny" / "map", r / "tinyb" / "map")
+    g = json.loads((r / "tinyb" / "map" / "graph.json").read_text())
+    g.setdefault("meta", {})["rescan_of"] = "tiny"  # tinyb: a later scan of tiny, with no queries
+    g["name"] = "tinyb"
+    (r / "tinyb" / "map" / "graph.json").write_text(json.dumps(g))
+    args = ["train-encoder", "--encoder-preset", "tiny", "--quiet"] + \
+        [a for k, v in FAST.items() for a in ("--set", f"{k}={v}")]
+    assert main(["--root", str(r)] + args + ["--dataset", str(r)]) == 0
+    out = capsys.readouterr().out
+    assert out.count("map tinyb (queries of tiny") == 1 and "map tiny " not in out
+    assert main(["--root", str(r)] + args + ["--scene", "tinyb"]) == 2  # named explicitly: still an error
+    assert "has no query sequences" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("argv, msg", [

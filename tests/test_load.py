@@ -26,7 +26,6 @@ import pytest
 
 from app.server import BackgroundServer, encode_open
 
-from test_app_support import tiny_root  # noqa: F401  (fixture)
 from viser_client import ViewerClient, wait_for
 
 pytestmark = pytest.mark.load

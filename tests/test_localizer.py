@@ -25,7 +25,7 @@ def test_phases_in_order_and_frame0_scored(setup):
     L = len(win)
     r0 = [("init", 0)] + [x for k in range(L) for x in ([("predict", k)] if k else []) + [("update", k)] + ([("resample", k)] if k < L - 1 else [])]
     assert [(p, f) for r, f, p in phases if r == 0] == r0
-    assert (0, 0, "update") in phases  # frame 0 is scored (reference bug 9.8)
+    assert (0, 0, "update") in phases  # frame 0 is scored (docs/reference.md, B8)
     assert [p for _, _, p in phases].count("reinit") == len(cfg.rounds.strides) - 1
     assert snaps[-1].phase == "done"
     strides = {s.round: s.stride for s in snaps}
@@ -63,7 +63,7 @@ def test_step_is_pure_and_resumable(setup):
 
 
 def test_no_gt_heading_in_particles(setup):
-    """Regression for reference bug 9.5: the particle rotations use only gravity in the camera
+    """Regression for docs/reference.md, B5: the particle rotations use only gravity in the camera
     frame; the odometry frame's arbitrary heading cannot leak into them."""
     scene, win, enc, cfg = setup
     loc = Localizer(scene, win, enc, cfg)

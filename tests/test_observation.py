@@ -55,7 +55,7 @@ def test_depth_score_modes():
 
 
 def test_sample_depth_uses_depth_intrinsics():
-    """Regression for reference bug 9.4: depth at another resolution is sampled where the ray is."""
+    """Regression for docs/reference.md, B4: depth at another resolution is sampled where the ray is."""
     rgbK = Intrinsics(100, 100, 63.5, 31.5, 128, 64)
     dK = rgbK.scaled(32, 16)
     yy, xx = np.mgrid[0:16, 0:32]

@@ -18,7 +18,6 @@ from sg2loc.datasets.native import SampleRoot
 from sg2loc.export import ExportError, export_timeline, render_topdown, write_animation
 from sg2loc.recording import read_recording
 
-from test_app_support import tiny_root  # noqa: F401  (fixture)
 
 SPEC = dict(scene="tiny", length=4, preset="ci", overrides={"refine.enabled": False})
 

@@ -12,7 +12,7 @@ from sg2loc.datasets.native import SampleRoot, default_root
 from sg2loc.encoders import PatchEmbeddings
 from sg2loc.retrieval import (QueryEncoder, RetrievalDatabase, candidate_indices, database_from_roots,
                               evaluate_retrieval, open_roots, rank_frames, ranking, retrieval_table)
-from sg2loc.synth.classes import CLASS_TABLE
+from sg2loc.vocabulary import CLASS_TABLE
 from sg2loc.synth.variants import build_variants
 
 N_ROOMS = 6

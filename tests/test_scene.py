@@ -24,7 +24,7 @@ def test_round_trip_and_storage(tiny_scene, tmp_path):
 
 
 def test_embeddings_indexed_by_id_not_order(tiny_scene, tmp_path):
-    """Regression for reference bug 9.7: reordering the embedding file cannot misalign objects."""
+    """Regression for docs/reference.md, B7: reordering the embedding file cannot misalign objects."""
     tiny_scene.save(tmp_path / "s")
     f = tmp_path / "s" / "embeddings.npz"
     with np.load(f) as e:

@@ -8,6 +8,8 @@ import numpy as np
 import pytest
 
 from sg2loc.geometry import Intrinsics, gravity_in_camera, pose_from_state, state_from_pose, tilt_matrix
+from sg2loc.object_embeddings import EMBED_DIM
+from sg2loc.odometry import simulate_odometry
 from sg2loc.synth import coarse as C
 from sg2loc.synth import embeddings as E
 from sg2loc.synth import layouts as LY
@@ -51,7 +53,7 @@ def test_built_scene_reads_back(sym_build):
     g = root.scene_graph("symmetric")
     assert len(g.objects) >= 25
     assert {"wall", "floor", "ceiling"} <= set(g.labels())
-    assert g.embeddings.shape[1] == E.EMBED_DIM
+    assert g.embeddings.shape[1] == EMBED_DIM
     assert np.allclose(np.linalg.norm(g.embeddings, axis=1), 1, atol=1e-5)
     s = root.sequence("symmetric", "seq0")
     assert len(s) == 3 and s.intrinsics == RGB_INTRINSICS
@@ -191,7 +193,7 @@ def test_odometry_drifts_but_stays_gravity_aligned():
     xyz = np.column_stack([6 * t, 1.5 * np.sin(3 * t), 1.6 + 0.02 * np.sin(9 * t)])
     yaw = 0.8 * np.sin(2 * t)
     gt = np.stack([pose_from_state(xyz[k], yaw[k], tilt_matrix(-0.08, 0.03))[0] for k in range(n)]).astype(float)
-    od = sensors.simulate_odometry(gt, np.random.default_rng(3))
+    od = simulate_odometry(gt, np.random.default_rng(3))
     assert np.allclose(od[0][:3, 3], 0)
     dist_gt = np.linalg.norm(np.diff(xyz, axis=0), axis=1).sum()
     dist_od = np.linalg.norm(np.diff(od[:, :3, 3], axis=0), axis=1).sum()

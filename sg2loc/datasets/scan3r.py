@@ -1,6 +1,6 @@
 """3RScan (+ 3DSSG, + SceneGraphLoc features) -> native scenes (``sg2loc import 3rscan``).
 
-Inputs (spec/data-formats.md §2, §4), for a root ``<root>/scenes/<scan>/`` + ``<root>/files/``
+Inputs (docs/datasets.md), for a root ``<root>/scenes/<scan>/`` + ``<root>/files/``
 or a single scan folder (metadata from ``--meta`` or ``<scan>/../../files``):
 
 - ``labels.instances.annotated.v2.ply`` (ASCII: xyz, label colours, objectId, globalId, NYU40,
@@ -33,6 +33,7 @@ from typing import Callable
 import numpy as np
 
 from ..geometry import Intrinsics
+from ..object_embeddings import EMBED_DIM, scanned_object_embedding
 from . import importers as I
 from .importers import DatasetError, ObjectPart
 from .native import read_rgb, read_uint16
@@ -311,7 +312,7 @@ LICENSE_NOTE = "3RScan / 3DSSG data (research licence of the dataset terms; do n
 
 def own_map_scans(todo: list[str], transforms: dict) -> list[str]:
     """The scans of ``todo`` whose queries would be localised against their own map: those
-    imported with neither their reference nor one of their rescans (``evaluate.pairings`` pairs
+    imported with neither their reference nor one of their rescans (``windows.pairings`` pairs
     a rescan with its reference and a reference with a rescan)."""
     paired: set[str] = set()
     for s in todo:
@@ -387,9 +388,9 @@ def import_3rscan(src: str | Path, out: str | Path, *, scans: list[str] | None =
                     attrs[k] = rec[k]
             parts.append(ObjectPart(iid, name, nid, V, F, C, attrs))
         base = ref or scan
-        emb = {p.instance_id: I.object_embedding(p.label, f"{base}/{p.instance_id}", seed,
+        emb = {p.instance_id: scanned_object_embedding(p.label, f"{base}/{p.instance_id}", seed,
                                                  rescan_key=scan if ref else None) for p in parts}
-        emb_src = f"simulated: class + instance prototypes (sg2loc.synth.embeddings), seed {seed}"
+        emb_src = f"simulated: class + instance prototypes (sg2loc.object_embeddings), seed {seed}"
         recs, color, depth, skipped = load_frames(sd, step or 1, max_frames)
         feats = None
         if features is not None:
@@ -414,7 +415,7 @@ def import_3rscan(src: str | Path, out: str | Path, *, scans: list[str] | None =
                   "coarse_mesh": f"{geom.mesh_source}: faces whose three vertices share an objectId"
                                  + (f", simplified to {simplify:.0%}" if simplify < 1 else ""),
                   "colors": geom.color_source, "embeddings": emb_src,
-                  "embedding_dim": int(len(next(iter(emb.values())))) if emb else I.EMBED_DIM,
+                  "embedding_dim": int(len(next(iter(emb.values())))) if emb else EMBED_DIM,
                   "odometry": I.ODOMETRY_NOTE, "gravity": "camera x axis (portrait content, landscape storage)",
                   "edges": "geometry (scene.compute_edges)" + (" + 3DSSG relationships.json" if scan in rels else "")}
         if ref:

@@ -1,6 +1,6 @@
 """ScanNet -> native scenes and query sequences (``sg2loc import scannet``).
 
-Inputs (spec/data-formats.md §3), found by name anywhere below the given folder, so both the
+Inputs (docs/datasets.md), found by name anywhere below the given folder, so both the
 official layout (``scans/<id>/...``) and collections such as ``../shared/realdata/
 scannet_scene0000`` (mesh, labels, frames and alignment in sibling repositories) work:
 
@@ -38,6 +38,7 @@ from typing import Callable
 import numpy as np
 
 from ..geometry import Intrinsics, invert
+from ..object_embeddings import EMBED_DIM, scanned_object_embedding
 from . import importers as I
 from .importers import DatasetError, ObjectPart
 from .native import read_rgb, read_uint16
@@ -585,12 +586,12 @@ def import_scannet(src: str | Path, out: str | Path, *, scan: str | None = None,
     I.say(log, f"{X}: mesh {fq.mesh}, frames {fq.frames_dir} ({fq.frames_layout})")
     lab_q = load_labels(fq, labels, "mesh")
     parts_q = object_parts(lab_q, simplify=simplify)
-    emb_q = {p.instance_id: I.object_embedding(p.label, f"{X}/{p.instance_id}", seed) for p in parts_q}
+    emb_q = {p.instance_id: scanned_object_embedding(p.label, f"{X}/{p.instance_id}", seed) for p in parts_q}
     extra = topology_edges(fq.topology) if fq.topology is not None else []
     base_meta = {
         "source": "scannet", "importer_version": I.IMPORTER_VERSION, "real_data": True, "license": LICENSE_NOTE,
-        "embeddings": f"simulated: class + instance prototypes (sg2loc.synth.embeddings), seed {seed}",
-        "embedding_dim": I.EMBED_DIM, "odometry": I.ODOMETRY_NOTE,
+        "embeddings": f"simulated: class + instance prototypes (sg2loc.object_embeddings), seed {seed}",
+        "embedding_dim": EMBED_DIM, "odometry": I.ODOMETRY_NOTE,
         "label_vocabulary": "nyu40 class names; catch-all nyu40 classes (other*) take the raw/ScanNet-SG name",
         "edges": "geometry (scene.compute_edges)" + (" + ScanNet-SG topology_map.json" if extra else ""),
     }
@@ -648,10 +649,10 @@ def import_scannet(src: str | Path, out: str | Path, *, scan: str | None = None,
                 q = match[src_id]
                 p.instance_id = q
                 p.label = sg_q.objects[sg_q.index_of_id[q]].label if q in sg_q.index_of_id else p.label
-                emb_m[q] = I.object_embedding(p.label, f"{X}/{q}", seed, rescan_key=fm.scan_id)
+                emb_m[q] = scanned_object_embedding(p.label, f"{X}/{q}", seed, rescan_key=fm.scan_id)
             else:
                 p.instance_id = new_id + src_id
-                emb_m[p.instance_id] = I.object_embedding(p.label, f"{fm.scan_id}/{src_id}", seed)
+                emb_m[p.instance_id] = scanned_object_embedding(p.label, f"{fm.scan_id}/{src_id}", seed)
             p.attributes["matched_to_query_instance"] = match.get(src_id)
             kept.append(p)
         meta_m = {**base_meta, "scan_id": fm.scan_id, "labels": lab_m.source, "rescan_of": X,

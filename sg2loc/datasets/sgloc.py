@@ -1,5 +1,5 @@
 """SceneGraphLoc (VLSG) precomputed files, read as the SG2Loc reference reads them, feeding
-:class:`sg2loc.encoders.PrecomputedEncoder` (spec/data-formats.md §4).
+:class:`sg2loc.encoders.PrecomputedEncoder` (docs/datasets.md).
 
 | file (under the ``files/`` folder) | content |
 |---|---|
@@ -11,7 +11,7 @@
 
 Every array is converted to *image layout* (row-major over (cols, rows), row 0 = top of the
 stored image) exactly once, by :func:`sg2loc.encoders.to_image_layout`, so features,
-annotations and similarities can never be indexed in different orders (reference bug 9.1).
+annotations and similarities can never be indexed in different orders (docs/reference.md, B1).
 
 Object embeddings. SG2Loc compares patch embeddings with SceneGraphLoc *object encoder*
 outputs (400-D, trained jointly with the patch head); the checkpoints cannot be used here.

@@ -27,12 +27,14 @@ import numpy as np
 
 from ..datasets.native import write_pose_file
 from ..geometry import Intrinsics
+from ..object_embeddings import EMBED_DIM
+from ..odometry import simulate_odometry
 from ..scene import SceneGraph, SceneObject, compute_edges
+from ..vocabulary import semantic_class
 from . import coarse as C
 from . import embeddings as E
 from . import layouts as LY
 from . import sensors, trajectories as TR
-from .classes import semantic_class
 from .model import DetailedModel, build_detailed_model, transform_model
 from .render import Renderer
 
@@ -73,7 +75,7 @@ def scene_graph_from_model(model: DetailedModel, coarse: dict[int, C.CoarseObjec
     bmax = np.array([fc[:, 0].max(), fc[:, 1].max(), floor_z + spec.height])
     meta = {"generator": "sg2loc.synth", "generator_version": GENERATOR_VERSION, "seed": int(seed),
             "room_size": [spec.sx, spec.sy, spec.height], "rescan_of": spec.rescan_of,
-            "synthetic": True, "embedding_dim": E.EMBED_DIM}
+            "synthetic": True, "embedding_dim": EMBED_DIM}
     if spec.rescan_of:
         meta["reference_from_scan"] = [[round(float(x), 9) for x in row] for row in spec.reference_from_scan]
     return SceneGraph(name=name, objects=objects, edges=compute_edges(objects), floor_z=floor_z,
@@ -153,7 +155,7 @@ def build_scene(name: str, out_dir: str | Path, seed: int = 0, *, n_sequences: i
         for sub in ("rgb", "depth", "labels"):
             (sdir / sub).mkdir(parents=True, exist_ok=True)
         poses = np.einsum("ij,njk->nik", frame_from_layout, tr.world_from_cam.astype(np.float64))
-        odo = sensors.simulate_odometry(poses, np.random.default_rng([seed, skey, s, 3]))
+        odo = simulate_odometry(poses, np.random.default_rng([seed, skey, s, 3]))
         ids = [frame_id(k) for k in range(len(poses))]
         write_pose_file(sdir / "poses_gt.txt", ids, poses)
         write_pose_file(sdir / "odometry.txt", ids, odo)
@@ -186,7 +188,7 @@ def ship_learned_encoders(out_dir: str | Path, scenes: tuple[str, ...] | None = 
     from ..config import LocalizerConfig
     from ..datasets.native import SampleRoot
     from ..encoder_choice import learned_encoder, locate_learned, shipped_dir
-    from ..evaluate import pairings
+    from ..windows import pairings
     from ..learned import LearnedEncoderConfig
     from ..learned.encoder import cache_path
 

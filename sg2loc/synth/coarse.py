@@ -41,11 +41,6 @@ def srgb_encode(lin: np.ndarray) -> np.ndarray:
     return np.where(lin <= 0.0031308, 12.92 * lin, 1.055 * lin ** (1 / 2.4) - 0.055)
 
 
-def srgb_decode(s: np.ndarray) -> np.ndarray:
-    s = np.clip(np.asarray(s, np.float64), 0, 1)
-    return np.where(s <= 0.04045, s / 12.92, ((s + 0.055) / 1.055) ** 2.4)
-
-
 def mean_albedo(obj: DetailedObject, seeds: list[int], rng: np.random.Generator, n: int = 4000) -> np.ndarray:
     """Area-weighted mean textured albedo (3,) of an object (linear), from surface samples."""
     parts = obj.parts

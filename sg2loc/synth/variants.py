@@ -5,7 +5,7 @@ vocabulary, so that telling rooms apart is not trivial: every room here is furni
 same classes, builders and colour names as the sample scenes (beds, chairs, desks, ... in oak,
 walnut, white laminate ...), so two rooms share most of their object classes and many
 (class, colour) pairs; what separates them is which objects they hold and each object's
-instance component of the embedding (synth/embeddings.py).
+instance component of the embedding (sg2loc/object_embeddings.py).
 
 Each room ``room_KKK`` comes as two states, as in 3RScan and the paper's cross-temporal
 protocol: the reference map ``room_KKK`` (the database entry) and ``room_KKK_rescan`` (a few
@@ -34,13 +34,15 @@ import cv2
 import numpy as np
 
 from ..datasets.native import write_pose_file
+from ..object_embeddings import EMBED_DIM
+from ..odometry import simulate_odometry
 from ..raycast import Mesh, RayCaster
 from ..scene import SceneGraph, SceneObject, compute_edges
+from ..vocabulary import semantic_class
 from . import embeddings as E
 from . import furniture as F
-from . import sensors, trajectories as TR
+from . import trajectories as TR
 from .build import GENERATOR_VERSION, RGB_INTRINSICS, frame_id
-from .classes import semantic_class
 from .coarse import srgb_encode
 from .layouts import Placement, RoomSpec, _local_bounds, _Room, _world
 from .model import DetailedModel, DetailedObject, object_transform
@@ -200,7 +202,7 @@ def map_graph(model: DetailedModel, emb: dict[int, np.ndarray], seed: int) -> Sc
                                    attributes={"color_name": p.color_name, "kind": p.kind}))
     meta = {"generator": "sg2loc.synth.variants", "generator_version": GENERATOR_VERSION, "seed": int(seed),
             "room_size": [spec.sx, spec.sy, spec.height], "rescan_of": spec.rescan_of, "synthetic": True,
-            "embedding_dim": E.EMBED_DIM, "variant": True,
+            "embedding_dim": EMBED_DIM, "variant": True,
             "queries": "flat-colour primitive casts for retrieval; not a localization benchmark"}
     if spec.rescan_of:
         meta["reference_from_scan"] = np.eye(4).tolist()
@@ -223,7 +225,7 @@ def _write_sequences(model: DetailedModel, out: Path, seed: int, index: int, n_s
         tr = TR.plan_trajectory(model, fs, tree, rng, n_frames, starts, scene=vscene)
         starts.append(tr.xyz[0, :2])
         poses = tr.world_from_cam.astype(np.float64)
-        odo = sensors.simulate_odometry(poses, np.random.default_rng([seed, 7004, index, s]))
+        odo = simulate_odometry(poses, np.random.default_rng([seed, 7004, index, s]))
         sdir = out / "sequences" / f"seq{s}"
         for sub in ("rgb", "depth", "labels"):
             (sdir / sub).mkdir(parents=True, exist_ok=True)
