@@ -56,6 +56,21 @@ def server():
     srv.stop()
 
 
+@contextlib.contextmanager
+def viewed(server, root, spec):
+    """A session on ``root`` with a Viewer on ``server``; both closed and the server's GUI and
+    scene cleared afterwards."""
+    s = Session(root, spec)
+    v = Viewer(server, s, client=None)
+    try:
+        yield s, v
+    finally:
+        v.close()
+        s.close()
+        server.gui.reset()
+        server.scene.reset()
+
+
 @pytest.fixture(scope="module")
 def refined(root, server):
     """A refined session run to the end, with a viewer on the in-process viser server."""
@@ -152,9 +167,8 @@ def test_inspector_depth_refine_from_a_particle(refined):
 
 
 def test_refinement_off_is_a_one_line_message(root, server):
-    s = Session(root, SessionSpec(scene="tiny", length=4, preset="ci", overrides={"refine.enabled": False}))
-    v = Viewer(server, s, client=None)
-    try:
+    with viewed(server, root, SessionSpec(scene="tiny", length=4, preset="ci",
+                                          overrides={"refine.enabled": False})) as (s, v):
         s.step("frame").result(timeout=60)
         wait_for(lambda: v._shown is not None and v._shown[1] is s.latest(), what="a draw")
         v.depth.last = None
@@ -164,11 +178,6 @@ def test_refinement_off_is_a_one_line_message(root, server):
         assert msg.startswith("depth refinement is off") and "'refined' preset" in msg and "\n" not in msg
         assert v.inspector.md.content == f"**cannot depth-refine:** {msg}"
         assert not v.depth.before.visible and not v.depth.after.visible
-    finally:
-        v.close()
-        s.close()
-        server.gui.reset()
-        server.scene.reset()
 
 
 @pytest.fixture(scope="module")
@@ -183,9 +192,8 @@ def nodepth_root(tmp_path_factory):
 
 
 def test_no_depth_in_the_sequence_is_a_one_line_message(nodepth_root, server):
-    s = Session(nodepth_root, SessionSpec(scene="tiny", length=5, preset="refined", overrides=dict(FAST)))
-    v = Viewer(server, s, client=None)
-    try:
+    with viewed(server, nodepth_root, SessionSpec(scene="tiny", length=5, preset="refined",
+                                                  overrides=dict(FAST))) as (s, v):
         assert s.window.depth_intrinsics is None
         with pytest.raises(Unavailable, match=r"^sequence 'walk' has no query depth in frames 1–5") as e:
             s.submit(lambda: depth_refine_from(s, s.latest(), "MLE")).result(timeout=30)
@@ -197,11 +205,6 @@ def test_no_depth_in_the_sequence_is_a_one_line_message(nodepth_root, server):
         assert "depth refine **refused** (no query depth)" in v.status.content
         assert "no query depth to draw" in v.depth.md.content
         assert not v.depth.before.visible and not v.depth.after.visible
-    finally:
-        v.close()
-        s.close()
-        server.gui.reset()
-        server.scene.reset()
 
 
 def test_rest_snapshot_and_depth_refine_route(tiny_root):  # noqa: F811
