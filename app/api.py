@@ -18,10 +18,10 @@ from fastapi import APIRouter, Path, Query, Request
 from fastapi.responses import Response
 from pydantic import BaseModel, ConfigDict, Field, StringConstraints
 
-from sg2loc.config import MAX_PARTICLES, field_docs
-from sg2loc.visualize import depth_image, label_image
+from sg2loc.core.config import MAX_PARTICLES, field_docs
+from sg2loc.io.visualize import depth_image, label_image
 
-from sg2loc.scene import SceneFormatError
+from sg2loc.core.scene import SceneFormatError
 
 from .session import SessionError, SessionSpec, flatten_config, predicted_confidence, snapshot_summary
 from .thumbnails import png_bytes
@@ -33,7 +33,7 @@ IMAGE_KINDS = ("query", "depth", "predicted_labels", "predicted_confidence", "re
 STEP_TIMEOUT_S = 600.0
 
 # Limits on every field of every request: strings, lists and maps are bounded, numbers
-# finite; the config's own validation (sg2loc.config.validate, MAX_PARTICLES) then checks values.
+# finite; the config's own validation (sg2loc.core.config.validate, MAX_PARTICLES) then checks values.
 Name = Annotated[str, StringConstraints(min_length=1, max_length=200)]
 SessionId = Annotated[str, Path(min_length=1, max_length=64, description="a session id (GET /api/sessions)")]
 OverrideKey = Annotated[str, StringConstraints(min_length=1, max_length=100)]

@@ -178,7 +178,7 @@ def build_feature_router(explorer) -> APIRouter:
            summary="Server-side render: png (snapshot k from above), gif or mp4 (the whole timeline)")
     def export(sid: str, fmt: str, k: int = Query(-1, ge=-1_000_000, le=1_000_000),
                fps: float = Query(4.0, gt=0, le=30)):
-        from sg2loc.export import ExportError, export_timeline, render_topdown
+        from sg2loc.io.export import ExportError, export_timeline, render_topdown
 
         from .thumbnails import png_bytes
 

@@ -24,15 +24,15 @@ def add_parser(subparsers) -> None:
 
 
 def cmd_serve(args) -> int:
-    from sg2loc.cli import _scene_folder
+    from sg2loc.cli.common import scene_folder
 
     from .server import serve
 
-    _scene_folder(args)
+    scene_folder(args)
     import os
     import sys
 
-    from sg2loc.encoder_choice import learned_config
+    from sg2loc.learned.choice import learned_config
 
     from .session import LearnedOptions
 

@@ -10,8 +10,8 @@ import tempfile
 import threading
 from pathlib import Path
 
-from sg2loc.config import preset as make_preset
-from sg2loc.recording import read_recording
+from sg2loc.core.config import preset as make_preset
+from sg2loc.io.recording import read_recording
 
 from .session import DEFAULT_PRESET, SessionError, SessionSpec, flatten_config
 

@@ -36,8 +36,8 @@ from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, Redirect
 from fastapi.staticfiles import StaticFiles
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from sg2loc.datasets.native import SampleRoot, default_root
-from sg2loc.scene import SceneFormatError
+from sg2loc.io.datasets.native import SampleRoot, default_root
+from sg2loc.core.scene import SceneFormatError
 
 from .session import DEFAULT_PRESET, LearnedOptions, SessionError, SessionManager, SessionSpec
 
@@ -112,7 +112,7 @@ class Explorer:
     # ---- scenes --------------------------------------------------------------------------
     def map_scene(self, name: str) -> str:
         if name not in self._maps:
-            from sg2loc.windows import pairings
+            from sg2loc.experiments.windows import pairings
 
             self._maps[name] = pairings(self.root, [name])[0].map_scene
         return self._maps[name]

@@ -8,7 +8,7 @@ between two steps, so it takes effect from the next step, and it is logged in th
 Callers (viewer callbacks, REST handlers) never block the worker: they enqueue a command and,
 if they want the outcome, wait on the returned future.
 
-The patch encoder is one of ``sg2loc.encoder_choice.ENCODER_KINDS``: simulated (default),
+The patch encoder is one of ``sg2loc.learned.choice.ENCODER_KINDS``: simulated (default),
 learned (the map's shipped or cached weights; when there are none, they are trained on a
 background thread while the filter keeps its current encoder, with "encoder" events reporting
 progress, and swapped in between two steps when ready), or precomputed (stored features). Listeners (the viewer) are called on
@@ -33,15 +33,15 @@ from typing import Any, Callable, Protocol
 
 import numpy as np
 
-from sg2loc.config import ConfigError, LocalizerConfig, preset as make_preset, with_overrides
-from sg2loc.datasets.native import SampleRoot
-from sg2loc.encoder_choice import ENCODER_KINDS
-from sg2loc.encoders import SimulatedEncoder, SimulatedEncoderConfig
-from sg2loc.filter import init_box_in_scene, init_uniform
-from sg2loc.geometry import yaw_of
-from sg2loc.localizer import Localizer, QueryWindow, Snapshot, check_strides
-from sg2loc.scene import SceneFormatError
-from sg2loc.windows import Pairing, make_window, pairings, seen_graph
+from sg2loc.core.config import ConfigError, LocalizerConfig, preset as make_preset, with_overrides
+from sg2loc.io.datasets.native import SampleRoot
+from sg2loc.learned.choice import ENCODER_KINDS
+from sg2loc.core.encoders import SimulatedEncoder, SimulatedEncoderConfig
+from sg2loc.core.filter import init_box_in_scene, init_uniform
+from sg2loc.core.geometry import yaw_of
+from sg2loc.core.localizer import Localizer, QueryWindow, Snapshot, check_strides
+from sg2loc.core.scene import SceneFormatError
+from sg2loc.experiments.windows import Pairing, make_window, pairings, seen_graph
 
 log = logging.getLogger("sg2loc.app")
 
@@ -253,7 +253,7 @@ class Session:
         return kind
 
     def _features_grid(self, scene: str, sequence: str) -> str:
-        from sg2loc.datasets.sgloc import read_native_features
+        from sg2loc.io.datasets.sgloc import read_native_features
 
         try:
             _, g = read_native_features(self._features_path(scene, sequence).parent)
@@ -267,7 +267,7 @@ class Session:
 
     def learned_ready(self, cfg: LocalizerConfig | None = None) -> bool:
         """Whether this map's learned encoder (for ``cfg``'s grid) is on disk: shipped or cached."""
-        from sg2loc.encoder_choice import locate_learned
+        from sg2loc.learned.choice import locate_learned
         from sg2loc.learned import LearnedEncoderConfig
 
         graph, folder, grid, cam = self._learned_args(cfg or self.config)
@@ -283,14 +283,14 @@ class Session:
         simulated one until training (_ensure_learned) has made it."""
         self.encoder_source = None
         if kind == "precomputed":
-            from sg2loc.datasets.sgloc import native_encoder
+            from sg2loc.io.datasets.sgloc import native_encoder
 
             try:
                 return native_encoder(self.root.root, [self.pairing.query_scene]), kind
             except Exception as e:  # noqa: BLE001
                 raise SessionError(f"cannot read the stored features: {e}") from None
         if kind == "learned" and self.learned_ready(cfg):
-            from sg2loc.encoder_choice import LearnedEncoderFactory
+            from sg2loc.learned.choice import LearnedEncoderFactory
 
             graph, _, grid, cam = self._learned_args(cfg)
             try:
@@ -319,7 +319,7 @@ class Session:
         self._emit("encoder", training=dict(self.encoder_training))
 
     def _train_learned(self, graph, folder, grid, cam) -> None:
-        from sg2loc.encoder_choice import learned_encoder
+        from sg2loc.learned.choice import learned_encoder
 
         last = [0.0]
         name = graph.name
@@ -996,8 +996,8 @@ class Session:
 
     def save_recording(self, path) -> Future:
         """Write every branch's snapshots (with their states), parameters and the scene
-        reference to ``path`` (sg2loc.recording format). The future gives the snapshot count."""
-        from sg2loc.recording import write_recording
+        reference to ``path`` (sg2loc.io.recording format). The future gives the snapshot count."""
+        from sg2loc.io.recording import write_recording
 
         def do():
             meta = self.recording_meta()

@@ -6,9 +6,9 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from sg2loc.geometry import Intrinsics, ray_bundle
-from sg2loc.raycast import RayCaster
-from sg2loc.scene import SceneGraph
+from sg2loc.core.geometry import Intrinsics, ray_bundle
+from sg2loc.core.raycast import RayCaster
+from sg2loc.core.scene import SceneGraph
 
 from .viewer.common import look_at
 

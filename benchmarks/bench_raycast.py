@@ -15,14 +15,14 @@ import time  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from sg2loc.config import InitConfig, ObservationConfig  # noqa: E402
-from sg2loc.datasets.native import SampleRoot, default_root  # noqa: E402
-from sg2loc.encoders import SimulatedEncoder  # noqa: E402
-from sg2loc.filter import init_uniform  # noqa: E402
-from sg2loc.geometry import pose_from_state, ray_bundle, tilt_matrix  # noqa: E402
-from sg2loc.observation import prepare_frame, score_poses  # noqa: E402
-from sg2loc.raycast import RayCaster  # noqa: E402
-from sg2loc.scene import SceneGraph  # noqa: E402
+from sg2loc.core.config import InitConfig, ObservationConfig  # noqa: E402
+from sg2loc.io.datasets.native import SampleRoot, default_root  # noqa: E402
+from sg2loc.core.encoders import SimulatedEncoder  # noqa: E402
+from sg2loc.core.filter import init_uniform  # noqa: E402
+from sg2loc.core.geometry import pose_from_state, ray_bundle, tilt_matrix  # noqa: E402
+from sg2loc.core.observation import prepare_frame, score_poses  # noqa: E402
+from sg2loc.core.raycast import RayCaster  # noqa: E402
+from sg2loc.core.scene import SceneGraph  # noqa: E402
 
 
 def main():

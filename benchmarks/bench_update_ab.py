@@ -14,9 +14,9 @@ for _v in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_v, "1")  # before numpy: no nested BLAS pools
 
 import sg2loc  # noqa: E402
-from sg2loc.bench import Bench, measure_config  # noqa: E402
-from sg2loc.config import preset  # noqa: E402
-from sg2loc.datasets.native import SampleRoot, default_root  # noqa: E402
+from sg2loc.experiments.bench import Bench, measure_config  # noqa: E402
+from sg2loc.core.config import preset  # noqa: E402
+from sg2loc.io.datasets.native import SampleRoot, default_root  # noqa: E402
 
 KEYS = ("raw_cast_s", "update_s", "ratio", "ratio_cpu")
 

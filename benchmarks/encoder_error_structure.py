@@ -40,8 +40,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from sg2loc.datasets.native import SampleRoot  # noqa: E402
-from sg2loc.encoders import SimulatedEncoder, SimulatedEncoderConfig, patch_majority  # noqa: E402
+from sg2loc.io.datasets.native import SampleRoot  # noqa: E402
+from sg2loc.core.encoders import SimulatedEncoder, SimulatedEncoderConfig, patch_majority  # noqa: E402
 from sg2loc.learned import LearnedEncoder, LearnedEncoderConfig, load_or_train  # noqa: E402
 
 # ScanNet: a cheaper encoder than benchmarks/learned_encoder_accuracy.py's (a loaded machine);

@@ -18,11 +18,11 @@ import tempfile  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
-from sg2loc.config import preset  # noqa: E402
-from sg2loc.datasets.native import SampleRoot, default_root  # noqa: E402
-from sg2loc.encoders import SimulatedEncoderConfig  # noqa: E402
-from sg2loc.engine import LocalEngine, RayEngine, SequentialEngine  # noqa: E402
-from sg2loc.evaluate import run_benchmark  # noqa: E402
+from sg2loc.core.config import preset  # noqa: E402
+from sg2loc.io.datasets.native import SampleRoot, default_root  # noqa: E402
+from sg2loc.core.encoders import SimulatedEncoderConfig  # noqa: E402
+from sg2loc.experiments.engine import LocalEngine, RayEngine, SequentialEngine  # noqa: E402
+from sg2loc.experiments.evaluate import run_benchmark  # noqa: E402
 
 
 def _strip(res):

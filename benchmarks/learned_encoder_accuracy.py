@@ -34,9 +34,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from sg2loc.datasets.native import SampleRoot  # noqa: E402
-from sg2loc.encoders import patch_majority  # noqa: E402
-from sg2loc.evaluate import pairings  # noqa: E402
+from sg2loc.io.datasets.native import SampleRoot  # noqa: E402
+from sg2loc.core.encoders import patch_majority  # noqa: E402
+from sg2loc.experiments.evaluate import pairings  # noqa: E402
 from sg2loc.learned import LearnedEncoderConfig, load_or_train  # noqa: E402
 
 TARGETS = {

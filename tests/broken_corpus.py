@@ -274,7 +274,7 @@ CASES: list[Case] = [
          argv=["--set", "observation.sigmaa=1"], api={"overrides": {"observation.sigmaa": 1}}, api_status=400),
 ]
 
-#: Recordings that ``sg2loc.recording.read_recording`` must refuse in one line.
+#: Recordings that ``sg2loc.io.recording.read_recording`` must refuse in one line.
 RECORDINGS = [
     ("recording_empty.sg2rec", "an empty recording (0 bytes)", "unreadable recording"),
     ("recording_truncated.sg2rec", "a recording cut off mid-write", "unreadable recording"),

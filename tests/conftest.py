@@ -13,7 +13,7 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 import trimesh  # noqa: E402
 
-from sg2loc.scene import SceneGraph, SceneObject, compute_edges  # noqa: E402
+from sg2loc.core.scene import SceneGraph, SceneObject, compute_edges  # noqa: E402
 
 
 def _obj(iid, label, cls, mesh, color, emb):
@@ -62,7 +62,7 @@ def build_tiny_root(root: Path, n_frames: int = 6) -> Path:
     """Write scene ``tiny`` (map + sequence ``walk`` of ``n_frames``) under ``root``, in the
     native layout, so ``SampleRoot`` reads it as it reads ``sample_scenes/``."""
     from render_fixture import INTR, render_frames
-    from sg2loc.datasets.native import write_pose_file
+    from sg2loc.io.datasets.native import write_pose_file
 
     root = Path(root)
     scene = make_tiny_scene()

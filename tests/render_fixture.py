@@ -4,9 +4,9 @@ detailed model)."""
 
 import numpy as np
 
-from sg2loc.datasets.native import Frame
-from sg2loc.geometry import Intrinsics, pose_from_state, ray_bundle, tilt_matrix
-from sg2loc.localizer import QueryWindow
+from sg2loc.io.datasets.native import Frame
+from sg2loc.core.geometry import Intrinsics, pose_from_state, ray_bundle, tilt_matrix
+from sg2loc.core.localizer import QueryWindow
 
 INTR = Intrinsics(160.0, 160.0, 159.5, 89.5, 320, 180)
 
@@ -49,7 +49,7 @@ def write_native_root(scene, root, n=6):
 
     import cv2
 
-    from sg2loc.datasets.native import write_pose_file
+    from sg2loc.io.datasets.native import write_pose_file
 
     root = Path(root)
     scene.save(root / scene.name / "map")

@@ -12,10 +12,10 @@ import cv2
 import numpy as np
 import trimesh
 
-from sg2loc.datasets import importers as I
-from sg2loc.datasets import scan3r as R3
-from sg2loc.geometry import Intrinsics, invert, ray_bundle
-from sg2loc.raycast import Mesh, RayCaster
+from sg2loc.io.datasets import importers as I
+from sg2loc.io.datasets import scan3r as R3
+from sg2loc.core.geometry import Intrinsics, invert, ray_bundle
+from sg2loc.core.raycast import Mesh, RayCaster
 
 REF = "0988ea72-eb32-2e61-8344-99e2283c2728"
 RES = "9766cbe5-6321-2e2f-8040-4e5b7a5d8ba1"

@@ -12,7 +12,7 @@ import pytest
 
 from app.server import BackgroundServer
 from app.session import LearnedOptions
-from sg2loc.encoder_choice import learned_config
+from sg2loc.learned.choice import learned_config
 
 from conftest import build_tiny_root
 
@@ -130,7 +130,7 @@ def test_reopening_keeps_the_encoder_settings_and_takes_the_new_query_graph():
     (a changed accuracy was lost), and kept the old scene's query graph (a rescan's), so the
     next encoder change on a same-scan scene aimed at the old scan's objects."""
     from app.session import Session, SessionSpec
-    from sg2loc.datasets.native import SampleRoot, default_root
+    from sg2loc.io.datasets.native import SampleRoot, default_root
 
     s = Session(SampleRoot(default_root()), SessionSpec(scene="studio_rescan", preset="ci", length=2))
     try:

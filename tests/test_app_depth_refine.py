@@ -21,8 +21,8 @@ from app.viewer import Viewer
 from app.viewer.inspector import inspect_snapshot
 from app.viewer.depth_refine import (INLIER_RAMP, OUTLIER_RAMP, UNMATCHED, Unavailable, decision_text,
                                      depth_refine_from, residual_colors, result_markdown)
-from sg2loc.datasets.native import SampleRoot
-from sg2loc.depth_refine import point_residuals
+from sg2loc.io.datasets.native import SampleRoot
+from sg2loc.core.depth_refine import point_residuals
 
 from conftest import build_tiny_root
 
@@ -127,7 +127,7 @@ def test_refine_snapshot_draws_points_before_and_after(refined):
 
 
 def test_residual_colours_separate_inliers_outliers_and_unmatched():
-    from sg2loc.depth_refine import PointResiduals
+    from sg2loc.core.depth_refine import PointResiduals
 
     r = np.array([0.0, 0.029, 0.031, 0.05, np.nan], np.float32)
     pr = PointResiduals(points=np.zeros((5, 3), np.float32), residual=r, inlier=np.abs(np.nan_to_num(r, nan=1)) < 0.03,

@@ -14,7 +14,7 @@ from app.session import Session, SessionError, SessionManager, SessionSpec
 from app.viewer import Viewer, history_text, status_text
 from app.viewer.common import colorbar, pose_to_viser, weight_values
 from app.viewer.plots import series_from_history
-from sg2loc.datasets.native import SampleRoot
+from sg2loc.io.datasets.native import SampleRoot
 
 
 

@@ -9,10 +9,10 @@ import pytest
 from app.session import Session, SessionError, SessionSpec
 from app.viewer.plots import add_cursor, compare_errors
 from app.viewer.teaching import LESSONS, distinct_particles, explain, weight_modes
-from sg2loc.config import ConfigError, preset, with_overrides
-from sg2loc.datasets.native import SampleRoot
-from sg2loc.geometry import relative_motion
-from sg2loc.inspect import inspect_pose, likelihood_rank
+from sg2loc.core.config import ConfigError, preset, with_overrides
+from sg2loc.io.datasets.native import SampleRoot
+from sg2loc.core.geometry import relative_motion
+from sg2loc.experiments.inspect import inspect_pose, likelihood_rank
 
 
 

@@ -8,12 +8,12 @@ import numpy as np
 import pytest
 
 from sg2loc.cli import main
-from sg2loc.config import ConfigError, preset, with_overrides
-from sg2loc.geometry import Intrinsics, pose_from_state, ray_bundle, tilt_matrix
-from sg2loc.observation import (SSIM_C1, SSIM_C2, _box, prepare_frame, score_poses, score_poses_cascade,
+from sg2loc.core.config import ConfigError, preset, with_overrides
+from sg2loc.core.geometry import Intrinsics, pose_from_state, ray_bundle, tilt_matrix
+from sg2loc.core.observation import (SSIM_C1, SSIM_C2, _box, prepare_frame, score_poses, score_poses_cascade,
                                 ssim_score, ssim_score_torch)
-from sg2loc import raycast
-from sg2loc.raycast import MISS, RayCaster, patch_labels
+from sg2loc.core import raycast
+from sg2loc.core.raycast import MISS, RayCaster, patch_labels
 
 K = Intrinsics(300, 300, 159.5, 89.5, 320, 180)
 
@@ -46,7 +46,7 @@ def test_bench_quick_json_schema(tmp_path, capsys):
     assert big["rays_per_particle"] == [1296, 8040, 32400]
     assert _finite_pos(big["schedule_s"]) and _finite_pos(big["schedule_2500_every_stride_s"])
     assert _finite_pos(res["encode_s"]) and ours["localize_particles_per_update"]
-    from sg2loc.observation import CASCADE_MIN_KEEP
+    from sg2loc.core.observation import CASCADE_MIN_KEEP
 
     for c in res["cascade"].values():  # the cascade's raw cast is its own rays (all fine below 64 particles)
         full = c["particles"] * c["rays_per_particle"]
@@ -58,8 +58,8 @@ def test_bench_quick_json_schema(tmp_path, capsys):
     loc = res["localize"]  # the PnP refinement is timed apart from the last round's filter steps
     assert _finite_pos(loc["refine_seconds"]) and isinstance(loc["refine_accepted"], bool)
     assert sum(loc["round_seconds"].values()) + loc["refine_seconds"] <= loc["seconds"] + 1e-6
-    from sg2loc.datasets.native import SampleRoot, default_root
-    from sg2loc.scene import SceneGraph
+    from sg2loc.io.datasets.native import SampleRoot, default_root
+    from sg2loc.core.scene import SceneGraph
 
     root = SampleRoot(default_root())
     assert set(res["mapping_s"]) == set(root.scenes) == set(res["storage_bytes"])
@@ -76,8 +76,8 @@ def test_bench_quick_json_schema(tmp_path, capsys):
 
 @pytest.fixture(scope="module")
 def studio_bench():
-    from sg2loc.bench import Bench
-    from sg2loc.datasets.native import SampleRoot, default_root
+    from sg2loc.experiments.bench import Bench
+    from sg2loc.io.datasets.native import SampleRoot, default_root
 
     return Bench(SampleRoot(default_root()), "studio")
 
@@ -86,7 +86,7 @@ def _spy_steps(monkeypatch, delay_update: float = 0.0) -> list:
     """Record the phase of every Localizer.step (sleeping ``delay_update`` s in update phases)."""
     import time
 
-    from sg2loc.localizer import Localizer
+    from sg2loc.core.localizer import Localizer
 
     phases, real = [], Localizer.step
 
@@ -101,8 +101,8 @@ def _spy_steps(monkeypatch, delay_update: float = 0.0) -> list:
 
 
 def test_bench_update_is_localizer_step_with_fresh_preparation(studio_bench, monkeypatch):
-    import sg2loc.localizer as L
-    from sg2loc.bench import measure_config
+    import sg2loc.core.localizer as L
+    from sg2loc.experiments.bench import measure_config
 
     phases = _spy_steps(monkeypatch)
     prepared, real_prepare = [], L.prepare_frame
@@ -122,7 +122,7 @@ def test_bench_update_is_localizer_step_with_fresh_preparation(studio_bench, mon
 
 def test_bench_ratio_is_update_over_raw(studio_bench, monkeypatch):
     """A delay inside Localizer.step lands in update_s and not in raw_cast_s."""
-    from sg2loc.bench import measure_config
+    from sg2loc.experiments.bench import measure_config
 
     _spy_steps(monkeypatch, delay_update=0.5)
     res = measure_config(studio_bench, 60, 20, "global", 1)
@@ -133,7 +133,7 @@ def test_bench_ratio_is_update_over_raw(studio_bench, monkeypatch):
 def test_bench_raw_cast_is_the_updates_rays_on_its_threads(studio_bench, monkeypatch):
     import threading
 
-    from sg2loc.bench import measure_config
+    from sg2loc.experiments.bench import measure_config
 
     phases = _spy_steps(monkeypatch)
     upd, raw = [], []  # (thread name, rays, ray origins)
@@ -171,7 +171,7 @@ def test_bench_raw_cast_is_the_updates_rays_on_its_threads(studio_bench, monkeyp
 @pytest.mark.parametrize("term,stage", [("lambda_depth", "depth"), ("lambda_rgb", "ssim")])
 def test_bench_stages_follow_the_config(studio_bench, term, stage):
     """A term switched off leaves its stage empty: the bench runs the configured update."""
-    from sg2loc.bench import measure_config
+    from sg2loc.experiments.bench import measure_config
 
     on = measure_config(studio_bench, 40, 8, "local", 1)["stages_thread_s"]
     off = measure_config(studio_bench, 40, 8, "local", 1,
@@ -288,7 +288,7 @@ def test_ssim_equals_plain_formula(C, w):
     hit = rng.random((6, 18, 32)) > 0.03
     hit[1] = False  # no full window: 0
     b = ray_bundle(Intrinsics(30, 30, 15.5, 8.5, 32, 18), 1, (4, 2))
-    from sg2loc.observation import FrameObservation
+    from sg2loc.core.observation import FrameObservation
 
     obs = FrameObservation(bundle=b, sims=np.zeros((8, 1), np.float32), pred=np.zeros(8, np.int32),
                            pred_sim=np.zeros(8, np.float32), valid=np.ones(8, bool), depth=None, rgb=y,
@@ -306,7 +306,7 @@ def test_ssim_equals_plain_formula(C, w):
 
 
 def test_cascade_keeps_fine_scores_for_the_best(tiny_scene):
-    from sg2loc.encoders import PatchEmbeddings
+    from sg2loc.core.encoders import PatchEmbeddings
 
     cfg = preset("paper").observation
     rng = np.random.default_rng(3)
@@ -358,7 +358,7 @@ def test_torch_backend_scores_match_numpy(tiny_scene):
     n = 40
     xyz = np.column_stack([rng.uniform(0.5, 3.5, n), rng.uniform(0.5, 2.5, n), np.full(n, 1.5)])
     T = pose_from_state(xyz, rng.uniform(-np.pi, np.pi, n), tilt_matrix(-0.1, 0.0))
-    from sg2loc.encoders import PatchEmbeddings
+    from sg2loc.core.encoders import PatchEmbeddings
 
     b = ray_bundle(K, 10, (16, 9))
     h = tiny_scene.caster.cast(T[:1], ray_bundle(K, 1, (16, 9)))
@@ -380,7 +380,7 @@ def test_torch_backend_scores_match_numpy(tiny_scene):
 
 def test_localize_with_cascade_end_to_end(tiny_scene, tmp_path, monkeypatch):
     """The localizer takes the cascade path exactly in its finer round, and still localizes."""
-    import sg2loc.localizer as L
+    import sg2loc.core.localizer as L
     from render_fixture import write_native_root
 
     root = write_native_root(tiny_scene, tmp_path / "scenes")

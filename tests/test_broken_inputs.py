@@ -19,9 +19,9 @@ import httpx
 import pytest
 
 from app.server import BackgroundServer, encode_open
-from sg2loc.atomic import TMP_PREFIX, atomic_open, write_text
+from sg2loc.io.atomic import TMP_PREFIX, atomic_open, write_text
 from sg2loc.cli import main
-from sg2loc.recording import read_recording
+from sg2loc.io.recording import read_recording
 
 from broken_corpus import CASES, DATA, RECORDINGS, build_corpus
 from conftest import build_tiny_root

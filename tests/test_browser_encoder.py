@@ -9,7 +9,7 @@ import pytest
 
 from app.server import BackgroundServer
 from app.session import LearnedOptions
-from sg2loc.encoder_choice import learned_config
+from sg2loc.learned.choice import learned_config
 
 from conftest import build_tiny_root
 from test_browser_explorer import ARTIFACTS, Page, browser_ctx, close_webgl_toast, poll, wait_viewer_ready  # noqa: F401

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from sg2loc.cli import main
-from sg2loc.recording import read_recording
+from sg2loc.io.recording import read_recording
 
 from render_fixture import write_native_root
 

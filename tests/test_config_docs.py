@@ -2,7 +2,7 @@
 
 import threading
 
-import sg2loc.config as C
+import sg2loc.core.config as C
 
 
 def test_every_preset_field_is_documented():

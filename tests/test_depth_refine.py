@@ -1,4 +1,4 @@
-"""Depth refinement (sg2loc/depth_refine.py): a perturbed pose is pulled back, a wrong basin is
+"""Depth refinement (sg2loc/core/depth_refine.py): a perturbed pose is pulled back, a wrong basin is
 refused, an object missing from the map does not pull the pose, and the refine phase carries the
 decision into the snapshot, a recording and the evaluation CSV."""
 
@@ -7,15 +7,15 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from sg2loc import depth_refine as D
-from sg2loc.config import ConfigError, preset, with_overrides
-from sg2loc.datasets.native import SampleRoot, default_root
-from sg2loc.encoders import SimulatedEncoder
-from sg2loc.evaluate import Pairing, make_window, refine_columns
-from sg2loc.geometry import pose_errors, pose_from_state, state_from_pose
-from sg2loc.localizer import FilterState, Localizer, QueryWindow
-from sg2loc.recording import read_recording, write_recording
-from sg2loc.scene import SceneGraph
+from sg2loc.core import depth_refine as D
+from sg2loc.core.config import ConfigError, preset, with_overrides
+from sg2loc.io.datasets.native import SampleRoot, default_root
+from sg2loc.core.encoders import SimulatedEncoder
+from sg2loc.experiments.evaluate import Pairing, make_window, refine_columns
+from sg2loc.core.geometry import pose_errors, pose_from_state, state_from_pose
+from sg2loc.core.localizer import FilterState, Localizer, QueryWindow
+from sg2loc.io.recording import read_recording, write_recording
+from sg2loc.core.scene import SceneGraph
 
 WARDROBE = 16  #: studio's wardrobe: 23 % of the last five frames of seq2@10
 
@@ -121,7 +121,7 @@ def test_without_depth_the_pose_is_kept(studio):
 def test_depth_points_normals_face_the_camera():
     """A fronto-parallel wall 2 m away: every point at z = 2 with normal (0, 0, -1); the depth
     edge of a step is dropped."""
-    from sg2loc.geometry import Intrinsics
+    from sg2loc.core.geometry import Intrinsics
 
     intr = Intrinsics(fx=200.0, fy=200.0, cx=63.5, cy=47.5, width=128, height=96)
     depth = np.full((96, 128), 2.0, np.float32)

@@ -15,7 +15,7 @@ import sys
 
 import numpy as np
 
-from sg2loc.recording import read_recording
+from sg2loc.io.recording import read_recording
 
 
 SKIP = {"timings"}  #: wall-clock seconds: the only field allowed to differ

@@ -1,11 +1,11 @@
 import numpy as np
 import pytest
 
-from sg2loc.config import ObservationConfig
-from sg2loc.encoders import (PrecomputedEncoder, SimulatedEncoder, SimulatedEncoderConfig,
+from sg2loc.core.config import ObservationConfig
+from sg2loc.core.encoders import (PrecomputedEncoder, SimulatedEncoder, SimulatedEncoderConfig,
                              patch_majority, to_image_layout)
-from sg2loc.geometry import ray_bundle
-from sg2loc.observation import prepare_frame, score_poses
+from sg2loc.core.geometry import ray_bundle
+from sg2loc.core.observation import prepare_frame, score_poses
 
 from render_fixture import INTR, tiny_window
 
@@ -101,8 +101,8 @@ def test_same_class_confusion(tiny_scene):
 
 
 def _sample_rescan():
-    from sg2loc.datasets.native import SampleRoot, default_root
-    from sg2loc.evaluate import pairings
+    from sg2loc.io.datasets.native import SampleRoot, default_root
+    from sg2loc.experiments.evaluate import pairings
 
     root = SampleRoot(default_root())
     pr = pairings(root, ["studio_rescan"])[0]
@@ -155,10 +155,10 @@ def _captured_encoder(monkeypatch, module):
 def test_evaluation_and_cli_give_a_rescan_query_its_own_objects(monkeypatch):
     """run_window (every engine) and `sg2loc localize` build the rescan query's encoder with
     the rescan's own scene graph; a same-scan window keeps the plain map encoder."""
-    import sg2loc.evaluate as ev
-    import sg2loc.localizer as lz
+    import sg2loc.experiments.evaluate as ev
+    import sg2loc.core.localizer as lz
     from sg2loc.cli import main
-    from sg2loc.config import preset
+    from sg2loc.core.config import preset
 
     root, pr, studio, rescan = _sample_rescan()
     cfg = preset("ci")
@@ -194,7 +194,7 @@ def test_evaluation_and_cli_give_a_rescan_query_its_own_objects(monkeypatch):
 def _old_independent_encode(enc, frame, key):
     """A frozen copy of the independent mode's algorithm before errors="structured" existed."""
     import zlib
-    from sg2loc.encoders import patch_majority
+    from sg2loc.core.encoders import patch_majority
     c = enc.config
     rng = np.random.default_rng([c.seed, zlib.crc32(key.encode())])
     ids, share = patch_majority(frame.labels, enc.grid)

@@ -6,11 +6,11 @@ import pickle
 
 import pytest
 
-from sg2loc.config import preset, with_overrides
-from sg2loc.datasets.native import SampleRoot, default_root
-from sg2loc.encoders import SimulatedEncoderConfig
-from sg2loc.engine import LocalEngine, clean_copy, make_engine, ray_available
-from sg2loc.evaluate import run_benchmark
+from sg2loc.core.config import preset, with_overrides
+from sg2loc.io.datasets.native import SampleRoot, default_root
+from sg2loc.core.encoders import SimulatedEncoderConfig
+from sg2loc.experiments.engine import LocalEngine, clean_copy, make_engine, ray_available
+from sg2loc.experiments.evaluate import run_benchmark
 
 TIMED = {"sec_per_frame"}
 

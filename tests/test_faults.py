@@ -17,7 +17,7 @@ import httpx
 import pytest
 
 from app.server import BackgroundServer, encode_open, host_warning
-from sg2loc.recording import read_recording
+from sg2loc.io.recording import read_recording
 
 from viser_client import ViewerClient, wait_for
 

@@ -2,8 +2,8 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from sg2loc.config import InitConfig, MotionConfig, ResampleConfig
-from sg2loc.filter import (ParticleSet, init_uniform, kld_count, kld_resample, predict,
+from sg2loc.core.config import InitConfig, MotionConfig, ResampleConfig
+from sg2loc.core.filter import (ParticleSet, init_uniform, kld_count, kld_resample, predict,
                            stratified_indices, top_modes, uniform, update)
 
 

@@ -3,7 +3,7 @@ import math
 import numpy as np
 from hypothesis import given, settings, strategies as st
 
-from sg2loc.geometry import (
+from sg2loc.core.geometry import (
     Intrinsics, gravity_in_camera, invert, oplus, pose_from_state, ray_bundle, relative_motion,
     rotation_error_deg, state_from_pose, tilt_from_gravity, tilt_matrix, wrap_angle, yaw_of,
 )

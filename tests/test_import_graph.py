@@ -17,11 +17,9 @@ ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("sg2loc", "app")
 # What the library must never import (the app, the web stack, the 3D viewer).
 FORBIDDEN_IN_LIBRARY = ("app", "viser", "fastapi", "uvicorn", "starlette")
-# The method itself (docs/architecture.md): it imports nothing from the experiments, the I/O
-# or the CLI built on top of it.
-CORE = {f"sg2loc.{m}" for m in ("config", "geometry", "scene", "raycast", "encoders", "observation",
-                                "filter", "localizer", "refine", "depth_refine")}
-
+# The library's layers, bottom first (docs/architecture.md, "Folders"): a module may import its
+# own layer and the layers below it, never one above. `core` is the method itself.
+LAYERS = ("core", "sim", "io", "learned", "experiments", "synth", "cli")
 
 def _module_name(path: Path, root: Path) -> str:
     parts = list(path.relative_to(root).with_suffix("").parts)
@@ -136,7 +134,7 @@ def upward_imports(modules: dict[str, Path]) -> list[str]:
 @pytest.fixture(scope="module")
 def modules() -> dict[str, Path]:
     mods = collect_modules()
-    assert "sg2loc.localizer" in mods and "app.session" in mods, sorted(mods)[:5]
+    assert "sg2loc.core.localizer" in mods and "app.session" in mods, sorted(mods)[:5]
     return mods
 
 
@@ -151,12 +149,52 @@ def test_library_never_imports_app_or_web_stack(modules):
     assert not bad, "upward imports from sg2loc/:\n" + "\n".join(bad)
 
 
-def test_core_method_imports_only_the_core(modules):
+def layer_of(mod: str) -> int | None:
+    """Index in LAYERS of an sg2loc module's subpackage (None: the top-level package)."""
+    parts = mod.split(".")
+    if parts[0] != "sg2loc" or len(parts) < 2:
+        return None
+    if parts[1] not in LAYERS:
+        raise AssertionError(f"{mod} lies in no layer: put it in one of {LAYERS} (docs/architecture.md)")
+    return LAYERS.index(parts[1])
+
+
+def layer_violations(graph: dict[str, set[str]]) -> list[str]:
+    """`module -> dependency` lines where a library module imports a layer above its own."""
+    bad = []
+    for mod in sorted(graph):
+        own = layer_of(mod)
+        if own is None:
+            continue
+        for dep in sorted(graph[mod]):
+            theirs = layer_of(dep)
+            if theirs is not None and theirs > own:
+                bad.append(f"{mod} ({LAYERS[own]}) -> {dep} ({LAYERS[theirs]})")
+    return bad
+
+
+def test_every_library_module_lies_in_a_layer_and_imports_only_downwards(modules):
     graph = import_graph(modules)
-    assert CORE <= set(graph), sorted(CORE - set(graph))
-    bad = [f"{m} -> {d}" for m in sorted(CORE) for d in sorted(graph[m]) if d not in CORE and d != "sg2loc"]
+    assert {f"sg2loc.{layer}" for layer in LAYERS} <= set(graph), sorted(graph)[:10]
+    bad = layer_violations(graph)
+    assert not bad, "imports that point up the layers:\n" + "\n".join(bad)
+
+
+def test_the_core_method_imports_only_the_core(modules):
+    graph = import_graph(modules)
+    core = sorted(m for m in graph if m.startswith("sg2loc.core."))
+    assert {"sg2loc.core.localizer", "sg2loc.core.filter", "sg2loc.core.raycast"} <= set(core)
+    bad = [f"{m} -> {d}" for m in core for d in sorted(graph[m])
+           if not d.startswith("sg2loc.core") and d != "sg2loc"]
     assert not bad, "the core method imports experiments or I/O:\n" + "\n".join(bad)
 
+
+def test_the_layer_check_catches_an_upward_import():
+    graph = {"sg2loc.core.filter": {"sg2loc.experiments.evaluate"}, "sg2loc.experiments.evaluate": {"sg2loc.core.filter"},
+             "sg2loc.io.recording": {"sg2loc.core.filter", "sg2loc.sim.odometry"}}
+    assert layer_violations(graph) == ["sg2loc.core.filter (core) -> sg2loc.experiments.evaluate (experiments)"]
+    with pytest.raises(AssertionError, match="lies in no layer"):
+        layer_of("sg2loc.misc.helpers")
 
 def test_the_walker_sees_function_level_and_relative_imports(tmp_path):
     pkg = tmp_path / "sg2loc"

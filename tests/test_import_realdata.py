@@ -9,10 +9,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sg2loc.datasets import scannet as S
-from sg2loc.datasets.native import SampleRoot
-from sg2loc.evaluate import pairings
-from sg2loc.geometry import invert, ray_bundle
+from sg2loc.io.datasets import scannet as S
+from sg2loc.io.datasets.native import SampleRoot
+from sg2loc.experiments.evaluate import pairings
+from sg2loc.core.geometry import invert, ray_bundle
 
 REAL = Path(__file__).resolve().parents[2] / "shared" / "realdata" / "scannet_scene0000"
 pytestmark = pytest.mark.skipif(not REAL.is_dir(), reason=f"{REAL} not present (research-licensed real data)")

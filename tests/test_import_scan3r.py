@@ -7,14 +7,14 @@ import numpy as np
 import pytest
 
 from scan3r_fixture import COLOR_K, DEPTH_K, OBJ, REF, RES, T_RR, appearance, geometry, make_3rscan, write_refined_obj
-from sg2loc.datasets import importers as I
-from sg2loc.datasets import scan3r as R3
-from sg2loc.datasets.native import SampleRoot
-from sg2loc.evaluate import make_window, pairings
-from sg2loc.geometry import (Intrinsics, gravity_in_camera, invert, ray_bundle, state_from_pose,
+from sg2loc.io.datasets import importers as I
+from sg2loc.io.datasets import scan3r as R3
+from sg2loc.io.datasets.native import SampleRoot
+from sg2loc.experiments.evaluate import make_window, pairings
+from sg2loc.core.geometry import (Intrinsics, gravity_in_camera, invert, ray_bundle, state_from_pose,
                              rotation_from_yaw_tilt)
-from sg2loc.observation import sample_depth
-from sg2loc.raycast import Mesh, RayCaster
+from sg2loc.core.observation import sample_depth
+from sg2loc.core.raycast import Mesh, RayCaster
 
 
 @pytest.fixture(scope="module")

@@ -11,13 +11,13 @@ import numpy as np
 import pytest
 import trimesh
 
-from sg2loc.datasets import importers as I
-from sg2loc.datasets import scannet as S
-from sg2loc.datasets.native import SampleRoot
-from sg2loc.evaluate import pairings
-from sg2loc.geometry import Intrinsics, invert, pose_from_state, ray_bundle, rot_z, tilt_matrix
-from sg2loc.observation import sample_depth
-from sg2loc.raycast import Mesh, RayCaster
+from sg2loc.io.datasets import importers as I
+from sg2loc.io.datasets import scannet as S
+from sg2loc.io.datasets.native import SampleRoot
+from sg2loc.experiments.evaluate import pairings
+from sg2loc.core.geometry import Intrinsics, invert, pose_from_state, ray_bundle, rot_z, tilt_matrix
+from sg2loc.core.observation import sample_depth
+from sg2loc.core.raycast import Mesh, RayCaster
 
 Q, M = "scene0131_00", "scene0131_01"
 COLOR_K = Intrinsics(1170.187988, 1170.187988, 647.75, 483.75, 1296, 968)
@@ -303,7 +303,7 @@ def test_gravity_along_camera_y(imported):
     out, _, _ = imported
     root = SampleRoot(out)
     seq = root.sequence(Q, root.scenes[Q].sequences[0])
-    from sg2loc.geometry import gravity_in_camera
+    from sg2loc.core.geometry import gravity_in_camera
 
     g_odo = gravity_in_camera(seq.odometry)
     g_gt = gravity_in_camera(seq.gt_poses)

@@ -9,11 +9,11 @@ import warnings
 import numpy as np
 import pytest
 
-from sg2loc.datasets import importers as I
-from sg2loc.datasets import scan3r as R3
-from sg2loc.datasets import sgloc as G
-from sg2loc.datasets.native import SampleRoot
-from sg2loc.encoders import patch_majority
+from sg2loc.io.datasets import importers as I
+from sg2loc.io.datasets import scan3r as R3
+from sg2loc.io.datasets import sgloc as G
+from sg2loc.io.datasets.native import SampleRoot
+from sg2loc.core.encoders import patch_majority
 
 from scan3r_fixture import REF, RES, make_3rscan
 
@@ -231,7 +231,7 @@ def test_eval_with_precomputed_features_and_grid_hint(tmp_path, capsys):
     --set grid that contradicts the stored features is a one-line error."""
     from sg2loc.cli import main
 
-    from sg2loc.evaluate import pairings
+    from sg2loc.experiments.evaluate import pairings
 
     out, _ = _import_with_features(tmp_path)
     # every scan's queries meet the other scan's map, never the one built from their own patches

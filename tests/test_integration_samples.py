@@ -4,12 +4,12 @@ cross-temporal (studio_rescan queries against the studio map), simulated 60 % en
 import numpy as np
 import pytest
 
-from sg2loc.config import preset, with_overrides
-from sg2loc.datasets.native import SampleRoot, default_root
-from sg2loc.encoders import SimulatedEncoder
-from sg2loc.evaluate import make_window, pairings
-from sg2loc.geometry import pose_errors
-from sg2loc.localizer import Localizer
+from sg2loc.core.config import preset, with_overrides
+from sg2loc.io.datasets.native import SampleRoot, default_root
+from sg2loc.core.encoders import SimulatedEncoder
+from sg2loc.experiments.evaluate import make_window, pairings
+from sg2loc.core.geometry import pose_errors
+from sg2loc.core.localizer import Localizer
 
 ROOT = default_root()
 pytestmark = pytest.mark.skipif(not (ROOT / "studio_rescan").is_dir(), reason="sample scenes not built")

@@ -11,7 +11,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from sg2loc.datasets.native import Frame, SampleRoot, default_root
+from sg2loc.io.datasets.native import Frame, SampleRoot, default_root
 from sg2loc.learned import LearnedEncoder, LearnedEncoderConfig, load_or_train, preset, train_encoder
 from sg2loc.learned import config as config_module
 from sg2loc.learned.encoder import cache_key, map_content_hash

@@ -13,8 +13,8 @@ from pathlib import Path
 import pytest
 
 from sg2loc.cli import main
-from sg2loc.datasets.native import SampleRoot
-from sg2loc.encoder_choice import (LearnedEncoderFactory, learned_config, learned_encoder, locate_learned,
+from sg2loc.io.datasets.native import SampleRoot
+from sg2loc.learned.choice import (LearnedEncoderFactory, learned_config, learned_encoder, locate_learned,
                                    shipped_dir)
 
 from conftest import build_tiny_root
@@ -122,8 +122,8 @@ def test_localize_with_the_learned_encoder(root, cache, tmp_path, capsys):
 def test_factory_pickles_and_gives_each_window_its_maps_encoder(root, cache):
     """What the process and Ray engines rely on: the factory travels as its config and the
     window's encoder is the map's learned one (the same rows as a fixed encoder)."""
-    from sg2loc.config import preset
-    from sg2loc.evaluate import WindowTask, make_window, pairings, run_window
+    from sg2loc.core.config import preset
+    from sg2loc.experiments.evaluate import WindowTask, make_window, pairings, run_window
 
     r = SampleRoot(root)
     pr = pairings(r)[0]

@@ -18,8 +18,8 @@ import pytest
 
 from app.session import Session
 from app.viewer.teaching import LESSON_BY_KEY, distinct_particles, weight_modes
-from sg2loc.datasets.native import SampleRoot, default_root
-from sg2loc.geometry import wrap_angle
+from sg2loc.io.datasets.native import SampleRoot, default_root
+from sg2loc.core.geometry import wrap_angle
 
 ROOT = default_root()
 pytestmark = pytest.mark.skipif(not (ROOT / "office").is_dir(), reason="sample scenes not built")

@@ -1,10 +1,10 @@
 import numpy as np
 import pytest
 
-from sg2loc.config import preset, with_overrides
-from sg2loc.encoders import SimulatedEncoder, SimulatedEncoderConfig
-from sg2loc.geometry import pose_errors, state_from_pose
-from sg2loc.localizer import Localizer
+from sg2loc.core.config import preset, with_overrides
+from sg2loc.core.encoders import SimulatedEncoder, SimulatedEncoderConfig
+from sg2loc.core.geometry import pose_errors, state_from_pose
+from sg2loc.core.localizer import Localizer
 
 from render_fixture import tiny_window
 

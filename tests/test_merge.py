@@ -7,14 +7,14 @@ import pytest
 
 import dataclasses
 
-from sg2loc import merge
+from sg2loc.experiments import merge
 from sg2loc.cli import main
-from sg2loc.config import preset, with_overrides
-from sg2loc.datasets.native import SampleRoot, default_root
-from sg2loc.encoders import SimulatedEncoder, SimulatedEncoderConfig
-from sg2loc.evaluate import pairings
-from sg2loc.merge import evaluate_merged, merge_scenes, merged_table
-from sg2loc.scene import SceneGraph
+from sg2loc.core.config import preset, with_overrides
+from sg2loc.io.datasets.native import SampleRoot, default_root
+from sg2loc.core.encoders import SimulatedEncoder, SimulatedEncoderConfig
+from sg2loc.experiments.evaluate import pairings
+from sg2loc.experiments.merge import evaluate_merged, merge_scenes, merged_table
+from sg2loc.core.scene import SceneGraph
 
 ROOMS = ["studio", "office", "symmetric"]
 

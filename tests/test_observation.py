@@ -1,10 +1,10 @@
 import numpy as np
 import pytest
 
-from sg2loc.config import ObservationConfig
-from sg2loc.encoders import PatchEmbeddings
-from sg2loc.geometry import Intrinsics, ray_bundle
-from sg2loc.observation import (FrameObservation, combine, depth_score, prepare_frame, s_max_of,
+from sg2loc.core.config import ObservationConfig
+from sg2loc.core.encoders import PatchEmbeddings
+from sg2loc.core.geometry import Intrinsics, ray_bundle
+from sg2loc.core.observation import (FrameObservation, combine, depth_score, prepare_frame, s_max_of,
                                 sample_depth, semantic_score, ssim_score)
 
 K = Intrinsics(100, 100, 31.5, 15.5, 64, 32)

@@ -3,8 +3,8 @@ import pytest
 import trimesh
 from trimesh.ray.ray_triangle import RayMeshIntersector
 
-from sg2loc.geometry import Intrinsics, pose_from_state, ray_bundle, tilt_matrix
-from sg2loc.raycast import MISS, RayCaster, patch_labels
+from sg2loc.core.geometry import Intrinsics, pose_from_state, ray_bundle, tilt_matrix
+from sg2loc.core.raycast import MISS, RayCaster, patch_labels
 
 K = Intrinsics(300, 300, 159.5, 89.5, 320, 180)
 
@@ -45,7 +45,7 @@ def test_golden_first_hits_match_trimesh(tiny_scene):
 def test_rgb_is_barycentric_blend():
     tri = trimesh.Trimesh(np.array([[2, -1, -1], [2, 1, -1], [2, 0, 1]], np.float32), np.array([[0, 1, 2]]),
                           process=False)
-    from sg2loc.raycast import Mesh
+    from sg2loc.core.raycast import Mesh
     colors = np.array([[255, 0, 0], [0, 255, 0], [0, 0, 255]], np.uint8)
     c = RayCaster([Mesh(tri.vertices.astype(np.float32), tri.faces.astype(np.int32), colors)])
     b = ray_bundle(Intrinsics(10, 10, 4.5, 4.5, 10, 10), 1)
@@ -168,9 +168,9 @@ def test_cast_and_score_reraises_and_the_caster_keeps_working(tiny_scene):
 
 def test_threaded_scoring_equals_one_thread(tiny_scene):
     """The cast/score pipeline on two threads gives bit-identical scores and labels."""
-    from sg2loc.config import preset
-    from sg2loc.encoders import PatchEmbeddings
-    from sg2loc.observation import prepare_frame, score_poses
+    from sg2loc.core.config import preset
+    from sg2loc.core.encoders import PatchEmbeddings
+    from sg2loc.core.observation import prepare_frame, score_poses
 
     cfg = preset("paper").observation
     b = ray_bundle(K, 4, (16, 9))

@@ -14,9 +14,9 @@ from PIL import Image
 from app.replay import RecordingStore
 from app.server import BackgroundServer
 from app.session import Session, SessionError, SessionSpec
-from sg2loc.datasets.native import SampleRoot
-from sg2loc.export import ExportError, export_timeline, render_topdown, write_animation
-from sg2loc.recording import read_recording
+from sg2loc.io.datasets.native import SampleRoot
+from sg2loc.io.export import ExportError, export_timeline, render_topdown, write_animation
+from sg2loc.io.recording import read_recording
 
 
 SPEC = dict(scene="tiny", length=4, preset="ci", overrides={"refine.enabled": False})

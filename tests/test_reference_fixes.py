@@ -10,9 +10,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sg2loc.datasets.importers import face_majority, pose_is_valid
-from sg2loc.geometry import Intrinsics, ray_bundle
-from sg2loc.observation import _cell_average
+from sg2loc.io.datasets.importers import face_majority, pose_is_valid
+from sg2loc.core.geometry import Intrinsics, ray_bundle
+from sg2loc.core.observation import _cell_average
 
 ROOT = Path(__file__).resolve().parents[1]
 REFERENCE = ROOT / "docs" / "reference.md"

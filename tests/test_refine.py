@@ -1,4 +1,4 @@
-"""PnP refinement (sg2loc/refine.py, docs/architecture.md): the rendered views, the correction
+"""PnP refinement (sg2loc/core/refine.py, docs/architecture.md): the rendered views, the correction
 of a known perturbation, the acceptance rule, and the choice and carry of the refined frame.
 
 The PnP tests use queries rendered from the sample studio map itself at the GT poses of
@@ -11,12 +11,12 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-import sg2loc.refine as refine
-from sg2loc.config import preset
-from sg2loc.datasets.native import SampleRoot, default_root
-from sg2loc.evaluate import make_window, pairings
-from sg2loc.geometry import pose_errors, pose_from_state, state_from_pose
-from sg2loc.refine import FrameRefinement, refine_frame, refine_window, render_view, view_pans
+import sg2loc.core.refine as refine
+from sg2loc.core.config import preset
+from sg2loc.io.datasets.native import SampleRoot, default_root
+from sg2loc.experiments.evaluate import make_window, pairings
+from sg2loc.core.geometry import pose_errors, pose_from_state, state_from_pose
+from sg2loc.core.refine import FrameRefinement, refine_frame, refine_window, render_view, view_pans
 
 from render_fixture import tiny_window
 

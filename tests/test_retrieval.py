@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 
 from sg2loc.cli import main
-from sg2loc.datasets.native import SampleRoot, default_root
-from sg2loc.encoders import PatchEmbeddings
-from sg2loc.retrieval import (QueryEncoder, RetrievalDatabase, candidate_indices, database_from_roots,
+from sg2loc.io.datasets.native import SampleRoot, default_root
+from sg2loc.core.encoders import PatchEmbeddings
+from sg2loc.experiments.retrieval import (QueryEncoder, RetrievalDatabase, candidate_indices, database_from_roots,
                               evaluate_retrieval, open_roots, rank_frames, ranking, retrieval_table)
-from sg2loc.vocabulary import CLASS_TABLE
+from sg2loc.sim.vocabulary import CLASS_TABLE
 from sg2loc.synth.variants import build_variants
 
 N_ROOMS = 6

@@ -3,7 +3,7 @@ import json
 import numpy as np
 import pytest
 
-from sg2loc.scene import SceneFormatError, SceneGraph
+from sg2loc.core.scene import SceneFormatError, SceneGraph
 
 
 def test_round_trip_and_storage(tiny_scene, tmp_path):

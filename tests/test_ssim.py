@@ -4,8 +4,8 @@ observation.py): an anti-correlated render scores 0, not a negative value, in bo
 import numpy as np
 import pytest
 
-from sg2loc.geometry import Intrinsics, ray_bundle
-from sg2loc.observation import FrameObservation, ssim_score, ssim_score_torch
+from sg2loc.core.geometry import Intrinsics, ray_bundle
+from sg2loc.core.observation import FrameObservation, ssim_score, ssim_score_torch
 
 
 def _obs(rgb: np.ndarray) -> FrameObservation:

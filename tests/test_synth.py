@@ -7,9 +7,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sg2loc.geometry import Intrinsics, gravity_in_camera, pose_from_state, state_from_pose, tilt_matrix
-from sg2loc.object_embeddings import EMBED_DIM
-from sg2loc.odometry import simulate_odometry
+from sg2loc.core.geometry import Intrinsics, gravity_in_camera, pose_from_state, state_from_pose, tilt_matrix
+from sg2loc.sim.object_embeddings import EMBED_DIM
+from sg2loc.sim.odometry import simulate_odometry
 from sg2loc.synth import coarse as C
 from sg2loc.synth import embeddings as E
 from sg2loc.synth import layouts as LY
@@ -48,7 +48,7 @@ def test_build_is_deterministic(sym_build):
 
 
 def test_built_scene_reads_back(sym_build):
-    from sg2loc.datasets.native import SampleRoot
+    from sg2loc.io.datasets.native import SampleRoot
     root = SampleRoot(sym_build[0])
     g = root.scene_graph("symmetric")
     assert len(g.objects) >= 25
@@ -67,7 +67,7 @@ def test_built_scene_reads_back(sym_build):
 
 def test_coarse_map_lines_up_with_query(sym_build, sym_model):
     """At the GT pose the coarse map shows the same geometry as the query (just coarser)."""
-    from sg2loc.datasets.native import SampleRoot
+    from sg2loc.io.datasets.native import SampleRoot
     root = SampleRoot(sym_build[0])
     g = root.scene_graph("symmetric")
     s = root.sequence("symmetric", "seq0")
@@ -109,8 +109,8 @@ def test_coarse_meshes_are_coarse_and_close(sym_model):
 
 def test_coarse_room_is_closed_in_a_rotated_frame(sym_model):
     """Walls, floor and ceiling of the coarse map leave no gaps, also for a scene stored rotated."""
-    from sg2loc.geometry import ray_bundle
-    from sg2loc.raycast import Mesh, RayCaster
+    from sg2loc.core.geometry import ray_bundle
+    from sg2loc.core.raycast import Mesh, RayCaster
     T = np.linalg.inv(LY.reference_from_scan_transform())
     cm = C.coarse_map(transform_model(sym_model, T), 0)
     caster = RayCaster([Mesh(c.vertices, c.faces, c.colors) for c in cm.values()])

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sg2loc.visualize import render_map
+from sg2loc.io.visualize import render_map
 
 from .common import BOX_COLOR, GT_COLOR, MLE_COLOR, pose_to_viser, resize_width
 

@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import viser.transforms as vtf
 
-from sg2loc.visualize import instance_color
+from sg2loc.io.visualize import instance_color
 
 GT_COLOR = (30, 170, 60)  #: ground truth: green everywhere (frustum, path, plots)
 MLE_COLOR = (40, 100, 235)  #: estimate: blue everywhere

@@ -17,7 +17,7 @@ import numpy as np
 import viser
 from scipy.stats import norm
 
-from sg2loc.config import PRESETS, field_docs
+from sg2loc.core.config import PRESETS, field_docs
 
 from ..session import SessionError
 

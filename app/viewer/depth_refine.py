@@ -5,7 +5,7 @@ pose before, and the decision in the status line (:func:`decision_text`). The in
 "Depth refine from this particle" runs the stage from any pose of a snapshot
 (:func:`depth_refine_from`, on the session's worker) and draws the same.
 
-The points and residuals are the solver's own (``sg2loc.depth_refine.point_residuals``),
+The points and residuals are the solver's own (``sg2loc.core.depth_refine.point_residuals``),
 under the session's current ``depth_refine`` parameters; docs/explorer.md, "Depth refinement".
 """
 
@@ -17,8 +17,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from sg2loc.depth_refine import DRAW_POINTS, PointResiduals, point_residuals, refine_depth_window, refine_frames
-from sg2loc.geometry import oplus, pose_errors, pose_from_state, state_from_pose
+from sg2loc.core.depth_refine import DRAW_POINTS, PointResiduals, point_residuals, refine_depth_window, refine_frames
+from sg2loc.core.geometry import oplus, pose_errors, pose_from_state, state_from_pose
 
 from .common import pose_to_viser
 from .inspector import select_pose

@@ -1,7 +1,7 @@
 """Control folders for the teaching mode and lessons, kidnap and relocalisation (teleport the
 query, global re-initialisation, a pose estimate by transform gizmo, augmented MCL), and
 recordings and exports (session file, current view PNG, timeline GIF/MP4 rendered on the
-server with :mod:`sg2loc.export`)."""
+server with :mod:`sg2loc.io.export`)."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import viser
 
-from sg2loc.export import ExportError, export_timeline, render_topdown
+from sg2loc.io.export import ExportError, export_timeline, render_topdown
 
 from .common import pose_to_viser
 from .teaching import LESSON_BY_TITLE, LESSONS, explain, weight_modes

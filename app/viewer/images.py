@@ -10,7 +10,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from sg2loc.visualize import depth_image
+from sg2loc.io.visualize import depth_image
 
 from ..session import predicted_confidence
 from .common import hex_color, instance_color, patch_grid_image, resize_width, upscale_nearest

@@ -2,7 +2,7 @@
 single-frame likelihood) next to the query, term by term, with its weight and likelihood rank.
 
 The scoring runs on the session's worker (:func:`inspect_snapshot`, via ``session.submit``)
-with :func:`sg2loc.inspect.inspect_pose`: the same functions the filter scores particles with,
+with :func:`sg2loc.experiments.inspect.inspect_pose`: the same functions the filter scores particles with,
 under the session's current parameters.
 **Depth refine from this particle** runs the depth refinement from the chosen pose
 (app/viewer/depth_refine.py).
@@ -12,10 +12,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from sg2loc.geometry import pose_from_state, pose_errors
-from sg2loc.inspect import inspect_pose, likelihood_rank
-from sg2loc.observation import score_poses
-from sg2loc.visualize import depth_image
+from sg2loc.core.geometry import pose_from_state, pose_errors
+from sg2loc.experiments.inspect import inspect_pose, likelihood_rank
+from sg2loc.core.observation import score_poses
+from sg2loc.io.visualize import depth_image
 
 from .common import patch_grid_image, upscale_nearest
 from .images import PANEL_WIDTH, blank

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sg2loc.geometry import pose_from_state
+from sg2loc.core.geometry import pose_from_state
 
 from .common import colorbar, colorize, weight_values
 

@@ -1,5 +1,5 @@
 """The "Scene retrieval" panel: which scene graph of the dataset the query sequence so far is
-from, by sequential SceneGraphLoc (sg2loc/retrieval.py, paper Sec. 4).
+from, by sequential SceneGraphLoc (sg2loc/experiments/retrieval.py, paper Sec. 4).
 
 The database is the session's dataset's reference scenes (no rescans); the frames are the
 window's frames up to the one on screen, embedded by the retrieval's query encoder (the
@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import logging
 
-from sg2loc.retrieval import QueryEncoder, RetrievalDatabase, rank_frames
+from sg2loc.experiments.retrieval import QueryEncoder, RetrievalDatabase, rank_frames
 
 log = logging.getLogger("sg2loc.app")
 TOP = 6

@@ -9,7 +9,7 @@ import struct
 
 import numpy as np
 
-from sg2loc.scene import STRUCTURE_LABELS, SceneGraph
+from sg2loc.core.scene import STRUCTURE_LABELS, SceneGraph
 
 from .common import class_color, instance_color
 

@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from sg2loc.filter import top_modes
+from sg2loc.core.filter import top_modes
 
 
 def _err(s) -> str:
@@ -31,7 +31,7 @@ def _spread(s) -> float | None:
 
 
 def weight_modes(ps, sep: float = 1.0, min_mass: float = 0.1) -> list[tuple[int, float]]:
-    """The separated modes of a particle set's weights: greedy clusters (``sg2loc.filter.top_modes``,
+    """The separated modes of a particle set's weights: greedy clusters (``sg2loc.core.filter.top_modes``,
     ``sep`` m apart, any heading) holding at least ``min_mass`` of the weight. -> [(index, mass)]."""
     if ps is None or len(ps) == 0:
         return []

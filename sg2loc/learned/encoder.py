@@ -26,10 +26,10 @@ from typing import Callable
 import numpy as np
 import torch
 
-from ..atomic import atomic_path
-from ..encoders import PatchEmbeddings
-from ..geometry import Intrinsics
-from ..scene import SceneGraph, _savez_deterministic
+from sg2loc.io.atomic import atomic_path
+from sg2loc.core.encoders import PatchEmbeddings
+from sg2loc.core.geometry import Intrinsics
+from sg2loc.core.scene import SceneGraph, _savez_deterministic
 from .config import LearnedEncoderConfig
 from .model import PatchNet
 from .train import build_net, patch_accuracy, prepare_input, resize_depth, resize_rgb, torch_threads, train_net

@@ -13,10 +13,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..encoders import patch_majority
-from ..filter import above_geometry, inside_objects
-from ..geometry import Intrinsics, ray_bundle, rot_z, tilt_matrix
-from ..scene import SceneGraph
+from sg2loc.core.encoders import patch_majority
+from sg2loc.core.filter import above_geometry, inside_objects
+from sg2loc.core.geometry import Intrinsics, ray_bundle, rot_z, tilt_matrix
+from sg2loc.core.scene import SceneGraph
 from .config import LearnedEncoderConfig
 
 #: Share of a patch that its majority object must cover (observation.patch_min_fraction).

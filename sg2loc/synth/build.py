@@ -2,7 +2,7 @@
 
     build_samples(out_dir, seed=0)
 
-writes the native layout (sg2loc/datasets/native.py) for the scenes in layouts.SCENE_NAMES.
+writes the native layout (sg2loc/io/datasets/native.py) for the scenes in layouts.SCENE_NAMES.
 Deterministic: every random draw comes from a Generator seeded by (seed, scene, sequence, frame,
 stream), frames are rendered independently (in threads) and written in order, encoders are
 deterministic, so two builds with the same seed are byte-identical.
@@ -25,12 +25,12 @@ from typing import Callable
 import cv2
 import numpy as np
 
-from ..datasets.native import write_pose_file
-from ..geometry import Intrinsics
-from ..object_embeddings import EMBED_DIM
-from ..odometry import simulate_odometry
-from ..scene import SceneGraph, SceneObject, compute_edges
-from ..vocabulary import semantic_class
+from sg2loc.io.datasets.native import write_pose_file
+from sg2loc.core.geometry import Intrinsics
+from sg2loc.sim.object_embeddings import EMBED_DIM
+from sg2loc.sim.odometry import simulate_odometry
+from sg2loc.core.scene import SceneGraph, SceneObject, compute_edges
+from sg2loc.sim.vocabulary import semantic_class
 from . import coarse as C
 from . import embeddings as E
 from . import layouts as LY
@@ -183,12 +183,12 @@ def ship_learned_encoders(out_dir: str | Path, scenes: tuple[str, ...] | None = 
 
     An up-to-date shipped file is kept; one already in the cache (same key) is copied.
     ``config``: a LearnedEncoderConfig (default: sg2loc.learned's). ``progress(map, stage,
-    done, total)``. -> one record per encoder (sg2loc.encoder_choice.LearnedSource).
+    done, total)``. -> one record per encoder (sg2loc.learned.choice.LearnedSource).
     """
-    from ..config import LocalizerConfig
-    from ..datasets.native import SampleRoot
-    from ..encoder_choice import learned_encoder, locate_learned, shipped_dir
-    from ..windows import pairings
+    from sg2loc.core.config import LocalizerConfig
+    from sg2loc.io.datasets.native import SampleRoot
+    from sg2loc.learned.choice import learned_encoder, locate_learned, shipped_dir
+    from sg2loc.experiments.windows import pairings
     from ..learned import LearnedEncoderConfig
     from ..learned.encoder import cache_path
 

@@ -1,4 +1,4 @@
-"""The sample scenes' object embeddings (the scheme: sg2loc/object_embeddings.py).
+"""The sample scenes' object embeddings (the scheme: sg2loc/sim/object_embeddings.py).
 
 Rescans keep an object's embedding up to small noise; the symmetric room's twins share theirs up
 to even smaller noise (that is what makes the room ambiguous).
@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..object_embeddings import RESCAN_COS, TWIN_COS, object_embedding, perturb, unit_vector
+from sg2loc.sim.object_embeddings import RESCAN_COS, TWIN_COS, object_embedding, perturb, unit_vector
 
 
 def scene_embeddings(spec, seed: int) -> dict[int, np.ndarray]:

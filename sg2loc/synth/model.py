@@ -13,7 +13,7 @@ import trimesh
 from embreex import rtcore_scene as rtcs
 from embreex.mesh_construction import TriangleMesh
 
-from ..raycast import Mesh
+from sg2loc.core.raycast import Mesh
 from . import furniture as F
 from .layouts import Placement, RoomSpec
 from .materials import MATERIAL_INDEX

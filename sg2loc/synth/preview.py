@@ -12,7 +12,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from ..datasets.native import SampleRoot
+from sg2loc.io.datasets.native import SampleRoot
 from .render import render_map_view
 
 

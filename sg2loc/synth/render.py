@@ -13,8 +13,8 @@ import numpy as np
 from embreex import rtcore_scene as rtcs
 from embreex.mesh_construction import TriangleMesh
 
-from ..geometry import Intrinsics, ray_bundle
-from ..raycast import RayCaster
+from sg2loc.core.geometry import Intrinsics, ray_bundle
+from sg2loc.core.raycast import RayCaster
 from . import materials as MAT
 from . import sensors
 from .model import NO_SHADOW_MATERIALS, DetailedModel

@@ -1,5 +1,5 @@
 """Sensor models: a Kinect-like depth camera and the colour camera's imaging pipeline (blur,
-vignetting, noise, auto-exposure, tone curve, sRGB). The drifting odometry is sg2loc/odometry.py."""
+vignetting, noise, auto-exposure, tone curve, sRGB). The drifting odometry is sg2loc/sim/odometry.py."""
 from __future__ import annotations
 
 import cv2

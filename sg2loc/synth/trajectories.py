@@ -15,7 +15,7 @@ from scipy import ndimage, sparse
 from scipy.sparse.csgraph import dijkstra
 from scipy.spatial import cKDTree
 
-from ..geometry import pose_from_state, tilt_matrix
+from sg2loc.core.geometry import pose_from_state, tilt_matrix
 from .model import DetailedModel
 
 CELL = 0.05               # occupancy grid resolution (m)

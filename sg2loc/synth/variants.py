@@ -5,7 +5,7 @@ vocabulary, so that telling rooms apart is not trivial: every room here is furni
 same classes, builders and colour names as the sample scenes (beds, chairs, desks, ... in oak,
 walnut, white laminate ...), so two rooms share most of their object classes and many
 (class, colour) pairs; what separates them is which objects they hold and each object's
-instance component of the embedding (sg2loc/object_embeddings.py).
+instance component of the embedding (sg2loc/sim/object_embeddings.py).
 
 Each room ``room_KKK`` comes as two states, as in 3RScan and the paper's cross-temporal
 protocol: the reference map ``room_KKK`` (the database entry) and ``room_KKK_rescan`` (a few
@@ -33,12 +33,12 @@ from typing import Callable
 import cv2
 import numpy as np
 
-from ..datasets.native import write_pose_file
-from ..object_embeddings import EMBED_DIM
-from ..odometry import simulate_odometry
-from ..raycast import Mesh, RayCaster
-from ..scene import SceneGraph, SceneObject, compute_edges
-from ..vocabulary import semantic_class
+from sg2loc.io.datasets.native import write_pose_file
+from sg2loc.sim.object_embeddings import EMBED_DIM
+from sg2loc.sim.odometry import simulate_odometry
+from sg2loc.core.raycast import Mesh, RayCaster
+from sg2loc.core.scene import SceneGraph, SceneObject, compute_edges
+from sg2loc.sim.vocabulary import semantic_class
 from . import embeddings as E
 from . import furniture as F
 from . import trajectories as TR

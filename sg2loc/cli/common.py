@@ -1,0 +1,119 @@
+"""What every command group shares: the one-line UserError, scene/root lookup, run configs,
+atomic output files, progress bars, the common options."""
+
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+
+
+class UserError(Exception):
+    """An error the user can fix; printed as one line, no traceback."""
+
+
+def scene_folder(args) -> None:
+    """Let --scene name a folder: a scene folder (<dir>/map/graph.json) sets --root to its
+    parent and the scene to its name; a dataset folder (e.g. from `sg2loc import`) becomes the
+    root, with its first scene."""
+    scene = getattr(args, "scene", None)
+    if not scene or not Path(scene).is_dir():
+        return
+    p = Path(scene).resolve()
+    if (p / "map" / "graph.json").is_file():
+        args.root, args.scene = str(p.parent), p.name
+        return
+    scenes = sorted(d.name for d in p.iterdir() if (d / "map" / "graph.json").is_file())
+    if not scenes:
+        raise UserError(f"{scene}: neither a scene folder nor a folder of scenes")
+    args.root, args.scene = str(p), scenes[0]
+
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
+
+
+def write_output(path: Path, data: bytes) -> None:
+    """Write an output file atomically (sg2loc.io.atomic); an unwritable path is a UserError."""
+    from sg2loc.io.atomic import write_bytes
+
+    try:
+        write_bytes(path, data)
+    except OSError as e:
+        raise UserError(f"{path}: cannot write ({e.strerror or e})") from None
+
+
+def root_of(args):
+    from sg2loc.io.datasets.native import SampleRoot, default_root
+
+    return SampleRoot(getattr(args, "root_dataset", None) or args.root or os.environ.get("SG2LOC_SCENES")
+                      or default_root())
+
+
+def run_config(args):
+    from sg2loc.core.config import parse_set_args, preset, with_overrides
+    from sg2loc.learned.choice import split_learned_overrides
+
+    cfg = preset(args.preset)
+    over, learned = split_learned_overrides(parse_set_args(args.set))
+    if learned and getattr(args, "encoder", None) != "learned":
+        raise UserError(f"--set learned.{next(iter(learned))}: learned encoder settings need --encoder learned")
+    if args.seed is not None:
+        over["seed"] = str(args.seed)
+    return with_overrides(cfg, over)
+
+
+def learned_config_of(args, bare_keys: bool = False):
+    """The learned encoder config of --encoder-preset and --set learned.KEY=VALUE (bare
+    KEY=VALUE too for train-encoder, whose --set only sets the encoder)."""
+    from sg2loc.core.config import parse_set_args
+    from sg2loc.learned.choice import learned_config, split_learned_overrides
+
+    over = parse_set_args(args.set)
+    _, learned = split_learned_overrides(over) if not bare_keys else ({}, over)
+    return learned_config(args.encoder_preset, learned)
+
+
+def train_progress(quiet: bool):
+    """progress(map, stage, done, total) as one tqdm bar per map and stage on stderr."""
+    if quiet:
+        return None
+    from tqdm import tqdm
+
+    bars: dict = {}
+
+    def cb(map_name: str, stage: str, done: int, total: int) -> None:
+        key = (map_name, stage)
+        if key not in bars:
+            for b in bars.values():
+                b.close()
+            bars.clear()
+            what = ("rendering training views", "view") if stage == "render" else ("training", "step")
+            bars[key] = tqdm(total=total, desc=f"learned encoder {map_name}: {what[0]}", unit=what[1],
+                             file=sys.stderr, leave=True)
+        b = bars[key]
+        b.update(max(0, done - b.n))
+        if done >= total:
+            b.close()
+
+    return cb
+
+
+def describe_learned(src) -> str:
+    acc = "-" if src.held_out_accuracy is None else f"{src.held_out_accuracy:.1%}"
+    how = {"shipped": "loaded the shipped", "cache": "loaded the cached", "trained": "trained a"}[src.source]
+    return (f"{how} learned encoder for map {src.map} in {src.seconds:.2f} s (held-out render accuracy {acc}): "
+            f"{src.path}")
+
+
+def add_run_options(sp) -> None:
+    """--preset, --set KEY=VALUE and --seed."""
+    sp.add_argument("--preset", default="paper")
+    sp.add_argument("--set", action="append", metavar="KEY=VALUE",
+                    help="override a config field (repeatable); learned.FIELD=V sets the learned encoder's")
+    sp.add_argument("--seed", type=int)
+
+
+def add_learned_options(sp) -> None:
+    """--encoder-preset."""
+    sp.add_argument("--encoder-preset", default="default", metavar="NAME",
+                    help="learned encoder config preset: default, or tiny (seconds; tests)")

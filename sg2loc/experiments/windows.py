@@ -1,0 +1,71 @@
+"""Query windows of a native benchmark: which map each query scene is localised against, the
+paper's evaluation windows, and the :class:`~sg2loc.core.localizer.QueryWindow` of one of them.
+
+Pairing is cross-temporal where a rescan exists: a rescan's queries are localised against the
+original's map and the original's queries against the rescan's map (the stored
+``reference_from_scan`` alignment brings GT into the map frame); other scenes use their own
+map. Shared by the evaluation (evaluate.py), scene retrieval, the merged-map experiment, the
+CLI and the explorer, so none of them imports another for it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from sg2loc.io.datasets.native import SampleRoot
+from sg2loc.core.geometry import invert
+from sg2loc.core.localizer import QueryWindow
+
+
+@dataclass(frozen=True)
+class Pairing:
+    """A query scene and the map it is localised against (GT brought into that map's frame)."""
+
+    query_scene: str
+    map_scene: str
+    map_from_query: np.ndarray
+
+
+def pairings(root: SampleRoot, scenes: list[str] | None = None) -> list[Pairing]:
+    names = scenes or list(root.scenes)
+    out = []
+    for name in names:
+        info = root._check(name)
+        if info.rescan_of and info.rescan_of in root.scenes:
+            m, T = root.map_for(name)
+            out.append(Pairing(name, m, T))
+            continue
+        rescans = [s for s, i in root.scenes.items() if i.rescan_of == name]
+        if rescans:
+            T = np.asarray(root.scene_graph(rescans[0]).meta.get("reference_from_scan", np.eye(4)), float)
+            out.append(Pairing(name, rescans[0], invert(T)))
+        else:
+            out.append(Pairing(name, name, np.eye(4)))
+    return out
+
+
+def window_starts(n_frames: int, length: int, limit: int | None = None) -> list[int]:
+    """Start frames of the non-overlapping windows of ``length`` in a sequence of ``n_frames``
+    (the paper's evaluation windows), the first ``limit`` of them if given."""
+    return list(range(0, n_frames - length + 1, length))[:limit]
+
+
+def make_window(root: SampleRoot, pairing: Pairing, seq: str, start: int, length: int) -> QueryWindow:
+    s = root.sequence(pairing.query_scene, seq)
+    if start < 0 or length < 1 or start + length > len(s):
+        raise ValueError(f"{pairing.query_scene}/{seq} has {len(s)} frames; cannot take {length} from frame {start}")
+    frames = tuple(s.frame(k) for k in range(start, start + length))
+    keys = tuple(f"{pairing.query_scene}/{seq}/{f.frame_id}" for f in frames)
+    return QueryWindow(frames=frames, keys=keys, intrinsics=s.intrinsics,
+                       depth_intrinsics=s.depth_intrinsics, map_from_query=pairing.map_from_query)
+
+
+def seen_graph(root: SampleRoot, pairing: Pairing):
+    """The query scan's own scene graph when its map is another scan (a rescan pairing), else
+    None: the simulated encoder aims at the objects as the query's scan shows them
+    (``SimulatedEncoder(seen=...)``, docs/scale.md), as scene retrieval does."""
+    if pairing.query_scene == pairing.map_scene:
+        return None
+    return root.scene_graph(pairing.query_scene)
