@@ -133,7 +133,10 @@ def window_loc(tiny_scene):
     """A rendered window whose odometry is exact up to a fixed rigid offset (odom_from_cam =
     G @ world_from_cam_gt), so the poses refine_window must produce are known in closed form."""
     win = tiny_window(tiny_scene, n=4)
-    cfg = dataclasses.replace(preset("paper"), refine=dataclasses.replace(CFG, frames="all"), seed=0)
+    # No semantic check here: these fakes test the choice and the carry (a stand-in caster
+    # cannot cast); the check has its own tests below, on a real localizer.
+    cfg = dataclasses.replace(preset("paper"), refine=dataclasses.replace(CFG, frames="all", semantic_check=False),
+                              seed=0)
     caster = SimpleNamespace(threads=1)
     return SimpleNamespace(config=cfg, window=win, caster=caster)
 
@@ -182,3 +185,68 @@ def test_refine_window_keeps_the_filter_pose_when_nothing_is_accepted(monkeypatc
     last = _perturbed(win.gt(len(win) - 1), 0.2, 4.0)
     out = refine_window(loc, SimpleNamespace(round_mles=[last]))
     assert not out.accepted and out.best_frame == -1 and np.array_equal(out.world_from_cam, last)
+
+
+@pytest.fixture(scope="module")
+def studio_loc():
+    """A real localizer on studio/seq2@10 (L=10; simulated encoder, exact labels), PnP on all frames."""
+    from sg2loc.core.encoders import SimulatedEncoder
+    from sg2loc.core.localizer import Localizer
+    from sg2loc.experiments.windows import Pairing
+
+    root = SampleRoot(ROOT)
+    sg = root.scene_graph("studio")
+    win = make_window(root, Pairing("studio", "studio", np.eye(4)), "seq2", 10, 10)
+    cfg = dataclasses.replace(preset("paper"), refine=dataclasses.replace(CFG, frames="all"), seed=0)
+    return Localizer(sg, win, SimulatedEncoder(sg, (16, 9)), cfg)
+
+
+def _off(T, shift, yaw_deg):
+    p, y, tilt = state_from_pose(T)
+    return pose_from_state((p + np.asarray(shift, float))[None], [y + np.radians(yaw_deg)], tilt)[0].astype(float)
+
+
+def _semantic_outcomes(loc, wrong_frames, right_frame):
+    """PnP stand-ins for every frame: ``wrong_frames`` return the true pose moved 0.3 m and
+    8° (a wrong basin that SIFT could match on a repetitive map) with many inliers;
+    ``right_frame`` returns the true pose with fewer; the rest are rejected."""
+    win = loc.window
+    out = {j: (5, False, lambda T: T) for j in range(len(win))}
+    for j in wrong_frames:
+        out[j] = (300 + j, True, lambda T, j=j: _off(win.gt(j), (0.21, -0.21, 0.0), 8.0))
+    if right_frame is not None:
+        out[right_frame] = (60, True, lambda T, j=right_frame: win.gt(j))
+    return out
+
+
+def test_pnp_pose_that_explains_the_labels_worse_is_refused(monkeypatch, studio_loc):
+    """The accepted PnP frame with the most inliers carries a pose 0.3 m / 8° off: the window's
+    semantic score falls, so the next accepted frame (the true pose, fewer inliers) wins; with
+    the check off the wrong pose would win (the failure this rule exists for)."""
+    loc = studio_loc
+    L = len(loc.window)
+    last = _off(loc.window.gt(L - 1), (0.035, 0.035, 0.0), 1.0)  # the filter: 5 cm, 1° off
+    monkeypatch.setattr(refine, "refine_frame", _fake_refine(_semantic_outcomes(loc, [3, 5], L - 1), {}))
+    out = refine_window(loc, SimpleNamespace(round_mles=[last]))
+    assert out.accepted and out.best_frame == L - 1 and out.inliers == 60, out.reason
+    pe, re = pose_errors(out.world_from_cam, loc.window.gt(L - 1))
+    assert pe < 1e-4 and re < 1e-3
+    assert out.semantic_after >= out.semantic_before - CFG.semantic_tolerance
+    assert "2 frame(s) with more inliers lowered it" in out.reason
+
+    off = loc.with_config(dataclasses.replace(loc.config, refine=dataclasses.replace(loc.config.refine,
+                                                                                    semantic_check=False)))
+    plain = refine_window(off, SimpleNamespace(round_mles=[last]))
+    assert plain.accepted and plain.best_frame == 5
+    assert pose_errors(plain.world_from_cam, loc.window.gt(L - 1))[0] > 0.25
+    assert np.isnan(plain.semantic_before)
+
+
+def test_pnp_keeps_the_filter_pose_when_every_accepted_pose_lowers_the_score(monkeypatch, studio_loc):
+    loc = studio_loc
+    L = len(loc.window)
+    last = _off(loc.window.gt(L - 1), (0.035, 0.035, 0.0), 1.0)
+    monkeypatch.setattr(refine, "refine_frame", _fake_refine(_semantic_outcomes(loc, [2, 7], None), {}))
+    out = refine_window(loc, SimpleNamespace(round_mles=[last]))
+    assert not out.accepted and out.best_frame == -1 and np.array_equal(out.world_from_cam, last)
+    assert "semantic score fell" in out.reason and out.semantic_after < out.semantic_before - CFG.semantic_tolerance

@@ -179,6 +179,14 @@ class RefineConfig:
     frames: str = "all"
     """"all": refine every frame (MLE back-propagated through odometry) and keep the one with
     the most inliers, as the paper; "last": only the last frame."""
+    semantic_check: bool = True
+    """Acceptance (not in the paper): the window's mean semantic score (the observation model,
+    last round's rays, every frame carried from the pose by the odometry) at the PnP pose must
+    not fall below the filter pose's by more than ``semantic_tolerance``; else the accepted
+    frame with the next most inliers is tried (sg2loc/core/window_semantics.py)."""
+    semantic_tolerance: float = 0.01
+    """Allowed drop of that mean semantic score (range 0..2); the depth refinement's value
+    (``depth_refine.semantic_tolerance``), not tuned for PnP."""
 
 
 @dataclass(frozen=True)
@@ -454,6 +462,7 @@ def validate(cfg: LocalizerConfig) -> None:
         (len(cfg.patch_grid) == 2 and min(cfg.patch_grid) >= 1, "patch_grid must be (cols, rows) >= 1"),
         (cfg.refine.n_views >= 1, "refine.n_views must be >= 1"),
         (cfg.refine.frames in ("all", "last"), "refine.frames must be 'all' or 'last'"),
+        (cfg.refine.semantic_tolerance >= 0, "refine.semantic_tolerance must be >= 0"),
     ]
     P = MAX_PARTICLES
     checks += [

@@ -43,8 +43,9 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .config import DepthRefineConfig
-from .geometry import Intrinsics, oplus, pose_from_state, rot_z, state_from_pose, wrap_angle
+from .geometry import Intrinsics, pose_from_state, rot_z, state_from_pose, wrap_angle
 from .scene import STRUCTURE_LABELS, SceneGraph
+from .window_semantics import window_semantic
 
 
 # ------------------------------------------------------------------------------------------
@@ -480,35 +481,6 @@ def accept(before: PoseQuality, after: PoseQuality, dyaw_deg: float, dt: float,
     return True, "accepted"
 
 
-def frame_poses(window, key_pose: np.ndarray, frames) -> np.ndarray:
-    """(len(frames), 4, 4) poses of window frames carried from the key (last) frame's pose by
-    the odometry, each with its own tilt (as the PnP stage carries them)."""
-    L = len(window)
-    xyz, yaw, _ = state_from_pose(key_pose)
-    out = []
-    for j in frames:
-        if j == L - 1:
-            out.append(np.asarray(key_pose, float))
-            continue
-        xj, yj = oplus(xyz[None], np.array([yaw]), window.motion_between(L - 1, j))
-        out.append(pose_from_state(xj, yj, window.tilt(j))[0].astype(float))
-    return np.stack(out)
-
-
-def semantic_of(loc, poses: np.ndarray, frames, round_: int) -> np.ndarray:
-    """Semantic score (paper Sec. 3.3, the localizer's observation model on the last round's
-    rays) of each pose (n, 4, 4) of ``frames`` (n,) -> (n,). Labels only: no colour or depth."""
-    from .observation import semantic_score
-    from .raycast import patch_labels
-
-    obs = [loc.observation(j, round_) for j in frames]
-    b = obs[0].bundle
-    hits = loc.caster.cast(np.asarray(poses, np.float32), b, rgb=False)
-    lab = patch_labels(hits.mesh_index, b, loc.n_objects, loc.config.observation.patch_min_fraction)
-    top1 = loc.config.observation.semantic_top1
-    return np.array([semantic_score(lab[i:i + 1], o, top1)[0] for i, o in enumerate(obs)])
-
-
 def refine_depth_window(loc, start_pose: np.ndarray) -> DepthRefineSummary:
     """Refine the last frame's ``start_pose`` (4, 4) with the window's depth (module docstring).
     Pure: reads the localizer's window, map and caches; returns a frozen summary."""
@@ -554,9 +526,7 @@ def refine_depth_window(loc, start_pose: np.ndarray) -> DepthRefineSummary:
     ok, reason = accept(qb, qa, dyaw, dt, None, None, cfg)
     if ok and cfg.semantic_check:
         rnd = loc.n_rounds - 1
-        both = np.concatenate([frame_poses(win, T0, range(L)), frame_poses(win, T1, range(L))])
-        sem = semantic_of(loc, both, list(range(L)) * 2, rnd)
-        sb, sa = float(sem[:L].mean()), float(sem[L:].mean())
+        sb, sa = window_semantic(loc, [T0, T1], rnd)
         ok, reason = accept(qb, qa, dyaw, dt, sb, sa, cfg)
     return summary(T1 if ok else T0, ok, reason, qb, qa, dyaw, dt, sb, sa, pts, al, improved, solved=T1)
 

@@ -6,7 +6,9 @@ each with the query image, lift the render keypoints to 3D with the rendered ray
 ray-mesh intersection per pixel, vectorised), pool the 2D-3D matches of all views and solve
 RANSAC PnP with pycolmap. Of the frames whose refined pose is accepted (below), the one with
 the most inliers wins; its pose is carried to the last frame with the odometry. No accepted
-frame: the filter pose is kept.
+frame: the filter pose is kept. A PnP pose must also explain the query's semantic labels over
+the window about as well as the filter pose (``refine.semantic_check``), else the accepted frame
+with the next most inliers is tried.
 
 Matcher: RoMa v2 weights cannot be downloaded here, so OpenCV SIFT with a ratio test stands in
 (docs/reference.md, S1). The coarse map has only flat per-vertex colours, so matches are scarce; a refined
@@ -25,6 +27,7 @@ import numpy as np
 from .config import RefineConfig
 from .geometry import Intrinsics, invert, oplus, pose_from_state, ray_bundle, state_from_pose
 from .raycast import RayCaster
+from .window_semantics import window_semantic
 
 
 @dataclass(frozen=True, eq=False)
@@ -38,6 +41,8 @@ class RefineSummary:
     matches: int
     reason: str
     per_frame: tuple = ()  #: (frame, inliers, matches, accepted) per refined frame
+    semantic_before: float = float("nan")  #: window mean semantic score at the filter pose
+    semantic_after: float = float("nan")  #: ... at the refined pose considered (nan: check off)
 
 
 @dataclass(frozen=True)
@@ -187,19 +192,40 @@ def refine_window(loc, state):
             results = list(pool.map(one, frames))
     else:
         results = [one(j) for j in frames]
-    per, best = [], None
-    for j, fr in zip(frames, results):
-        per.append((j, fr.inliers, fr.matches, fr.accepted))
-        if fr.accepted and (best is None or fr.inliers > best[1].inliers):
-            best = (j, fr)
-    if best is None:
+    per = [(j, fr.inliers, fr.matches, fr.accepted) for j, fr in zip(frames, results)]
+    # Accepted frames, most inliers first (ties: the earlier frame, as before).
+    order = sorted((k for k, fr in enumerate(results) if fr.accepted), key=lambda k: -results[k].inliers)
+    if not order:
         reasons = "; ".join(f"frame {j}: {m} matches, {i} inliers" for j, i, m, _ in per[-3:])
         return RefineSummary(world_from_cam=last, accepted=False, best_frame=-1, inliers=0,
                              matches=int(sum(p[2] for p in per)), reason=f"kept filter pose ({reasons})",
                              per_frame=tuple(per))
-    j, fr = best
     # Carry the refined pose of frame j to the last frame with the full odometry motion.
     O = [np.asarray(f.odom_from_cam, float) for f in win.frames]
-    T_last = fr.world_from_cam @ invert(O[j]) @ O[L - 1]
-    return RefineSummary(world_from_cam=T_last, accepted=True, best_frame=j, inliers=fr.inliers,
-                         matches=fr.matches, reason=fr.reason, per_frame=tuple(per))
+    carried = [results[k].world_from_cam @ invert(O[frames[k]]) @ O[L - 1] for k in order]
+    sem_before = sem_after = float("nan")
+    chosen = 0
+    if cfg.semantic_check:
+        sem = window_semantic(loc, [last] + carried, loc.n_rounds - 1)
+        sem_before = sem[0]
+        ok = [i for i in range(len(carried)) if sem[1 + i] >= sem_before - cfg.semantic_tolerance]
+        if not ok:
+            best = results[order[0]]
+            return RefineSummary(
+                world_from_cam=last, accepted=False, best_frame=-1, inliers=0,
+                matches=int(sum(p[2] for p in per)), per_frame=tuple(per), semantic_before=sem_before,
+                semantic_after=sem[1],
+                reason=(f"kept filter pose (PnP of frame {frames[order[0]]}: {best.inliers} inliers, but the "
+                        f"semantic score fell {sem_before:.3f} -> {sem[1]:.3f}"
+                        + (f"; {len(carried) - 1} other accepted frames too" if len(carried) > 1 else "") + ")"))
+        chosen = ok[0]
+        sem_after = sem[1 + chosen]
+    k = order[chosen]
+    fr = results[k]
+    reason = fr.reason
+    if cfg.semantic_check:
+        reason += f" (semantic {sem_before:.3f} -> {sem_after:.3f}"
+        reason += f"; {chosen} frame(s) with more inliers lowered it)" if chosen else ")"
+    return RefineSummary(world_from_cam=carried[chosen], accepted=True, best_frame=frames[k], inliers=fr.inliers,
+                         matches=fr.matches, reason=reason, per_frame=tuple(per),
+                         semantic_before=sem_before, semantic_after=sem_after)
