@@ -1,9 +1,12 @@
 """Shared fixtures: the tiny room (``tiny_scene``) and a native scene root holding it as a map
 with one query sequence rendered from it (``tiny_root``, for the explorer, API and CLI tests).
 Helpers that tests call with their own arguments are imported from here
-(``from conftest import build_tiny_root, make_tiny_scene``)."""
+(``from conftest import build_tiny_root, make_tiny_scene, wait_for, quiet_viser_server``)."""
+import contextlib
+import io
 import json
 import os
+import time
 from pathlib import Path
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
@@ -89,3 +92,30 @@ def build_tiny_root(root: Path, n_frames: int = 6) -> Path:
 @pytest.fixture(scope="session")
 def tiny_root(tmp_path_factory) -> Path:
     return build_tiny_root(tmp_path_factory.mktemp("scenes"))
+
+
+def wait_for(pred, timeout: float = 30.0, what: str = "condition", poll: float = 0.02) -> None:
+    """Poll ``pred()`` until it is true; AssertionError naming ``what`` after ``timeout`` s."""
+    t0 = time.time()
+    while time.time() - t0 < timeout:
+        if pred():
+            return
+        time.sleep(poll)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def quiet_viser_server():
+    """A viser server on 127.0.0.1 at a free port, its start-up banner swallowed; the caller
+    stops it (``srv.stop()``)."""
+    import viser
+
+    with contextlib.redirect_stdout(io.StringIO()):
+        return viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+
+
+@pytest.fixture(scope="module")
+def viser_server():
+    """One quiet viser server per test module (explorer tests without a browser)."""
+    srv = quiet_viser_server()
+    yield srv
+    srv.stop()

@@ -6,10 +6,8 @@ messages when refinement is off or the sequence has no depth; the REST snapshot 
 from __future__ import annotations
 
 import contextlib
-import io
 import json
 import shutil
-import time
 
 import httpx
 import numpy as np
@@ -24,21 +22,13 @@ from app.viewer.depth_refine import (INLIER_RAMP, OUTLIER_RAMP, UNMATCHED, Unava
 from sg2loc.io.datasets.native import SampleRoot
 from sg2loc.core.depth_refine import point_residuals
 
-from conftest import build_tiny_root
+from conftest import build_tiny_root, wait_for
 
 # The refined preset at the ci preset's sizes (a seconds-long run on the tiny room), PnP off.
 FAST = {"init.cell_size": 0.3, "init.heights": "1.6", "init.samples_per_cell": 2, "observation.ssim_gray": True,
         "resample.min_particles": 150, "resample.max_particles": 600, "rounds.strides": "20,10",
         "rounds.box_sizes": "1.2", "rounds.yaw_sigmas": "0.2", "refine.enabled": False, "display_cap": 600}
 
-
-def wait_for(pred, timeout=30.0, what="condition"):
-    t0 = time.time()
-    while time.time() - t0 < timeout:
-        if pred():
-            return
-        time.sleep(0.02)
-    raise AssertionError(f"timed out waiting for {what}")
 
 
 @pytest.fixture(scope="module")
@@ -47,13 +37,8 @@ def root(tiny_root):  # noqa: F811
 
 
 @pytest.fixture(scope="module")
-def server():
-    import viser
-
-    with contextlib.redirect_stdout(io.StringIO()):
-        srv = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
-    yield srv
-    srv.stop()
+def server(viser_server):
+    return viser_server
 
 
 @contextlib.contextmanager

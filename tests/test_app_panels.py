@@ -4,7 +4,6 @@ viewer built on the server itself (as a client would get it), handles checked af
 from __future__ import annotations
 
 import contextlib
-import io
 import time
 
 import numpy as np
@@ -16,15 +15,9 @@ from app.viewer.common import colorbar, pose_to_viser, weight_values
 from app.viewer.plots import series_from_history
 from sg2loc.io.datasets.native import SampleRoot
 
+from conftest import wait_for
 
 
-def wait_for(pred, timeout=20.0, what="condition"):
-    t0 = time.time()
-    while time.time() - t0 < timeout:
-        if pred():
-            return
-        time.sleep(0.02)
-    raise AssertionError(f"timed out waiting for {what}")
 
 
 @pytest.fixture(scope="module")
@@ -33,13 +26,8 @@ def root(tiny_root):  # noqa: F811
 
 
 @pytest.fixture(scope="module")
-def server():
-    import viser
-
-    with contextlib.redirect_stdout(io.StringIO()):
-        srv = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
-    yield srv
-    srv.stop()
+def server(viser_server):
+    return viser_server
 
 
 @pytest.fixture
