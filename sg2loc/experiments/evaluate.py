@@ -167,18 +167,7 @@ def run_benchmark(root: SampleRoot, cfg: LocalizerConfig, lengths: list[int], ou
     if not resume:
         (out_dir / "progress.jsonl").unlink(missing_ok=True)  # this run's windows only
     write_text(out_dir / "run.json", json.dumps(run_info, indent=2) + "\n")
-    # "semantic+depth+rgb" is the full run's filter pose before PnP: the refinement runs after
-    # the filter and draws no random numbers from it, so the same run gives both rows; the
-    # REFINE_VARIANTS rows are the full run's filter state refined by their stages.
-    # "full" runs first: an interrupted run still has the headline row in progress.jsonl.
-    variants = {"full": {}}
-    if ablation:
-        variants.update({k: v for k, v in ABLATIONS.items()
-                         if k not in ("semantic+depth+rgb", "full", *REFINE_VARIANTS)})
-    if ablation and ablation_lengths:
-        lengths_for = {k: (lengths if k == "full" else [L for L in lengths if L in ablation_lengths]) for k in variants}
-    else:
-        lengths_for = {k: lengths for k in variants}
+    variants, lengths_for = _variants(ablation, lengths, ablation_lengths)
     results: dict = {"preset": preset_name, "lengths": {}, "ablation": {}, "ablation_windows": ablation_windows,
                      "encoder": encoder_name, "patch_grid": list(cfg.patch_grid)}
     if factory:  # the learned encoder's config and, per map, its cache key and file
@@ -192,37 +181,11 @@ def run_benchmark(root: SampleRoot, cfg: LocalizerConfig, lengths: list[int], ou
         vcfg = with_overrides(cfg, ov)
         per_len, per_len_coarse = {}, {}
         for L in lengths_for[vname]:
-            rows = []
-            tasks = []
-            for pr in pairings(root, scenes):
-                for seq in root.scenes[pr.query_scene].sequences:
-                    n = len(root.sequence(pr.query_scene, seq))
-                    starts = window_starts(n, L, windows_per_sequence)
-                    extra = tuple(REFINE_VARIANTS) if (ablation and vname == "full") else ()
-                    tasks += [WindowTask(pr, seq, start, L, extra) for start in starts]
-            tasks = tasks[:max_sequences]
+            extra = tuple(REFINE_VARIANTS) if (ablation and vname == "full") else ()
+            tasks = window_tasks(root, scenes, L, windows_per_sequence, extra)[:max_sequences]
             if vname != "full" and ablation_windows is not None:
                 tasks = tasks[:ablation_windows]  # ablation rows on the first K windows only
-            # engine (sg2loc/experiments/engine.py): in this process, a process pool or Ray; rows in task order
-            # A reused row lacking a refinement row's columns (run before --ablation) is recomputed.
-            def _reuse(t):
-                r = reused.get(_window_key(vname, t))
-                ok = r is not None and all(f"{REFINE_VARIANTS[n]}_PositionError" in r for n in t.refine_variants)
-                return r if ok else None
-            todo = [t for t in tasks if _reuse(t) is None]
-            computed = iter(engine.map_windows(root, vcfg, todo, encoder, encoder_cfg) if engine else
-                            (run_window(root, t, vcfg, encoder, encoder_cfg) for t in todo))
-            for task in tasks:
-                pr, seq, start = task.pairing, task.seq, task.start
-                row = _reuse(task)
-                if row is None:
-                    row = next(computed)
-                    with open(out_dir / "progress.jsonl", "a") as fh:  # survives an interrupted run
-                        fh.write(json.dumps({"variant": vname, **row}) + "\n")
-                rows.append(row)
-                if progress:
-                    progress(f"{vname} L={L} {pr.query_scene}/{seq}@{start}: {row['PositionError']:.2f} m "
-                             f"{row['RotationError']:.1f}° ({row['Seconds']:.1f} s)")
+            rows = _run_rows(root, vcfg, vname, tasks, reused, out_dir, encoder, encoder_cfg, engine, progress)
             per_len[str(L)], per_len_coarse[str(L)] = _summaries(rows, L)
             if vname == "full" and ablation_windows is not None:
                 # the ablation table compares every row on the same windows
@@ -248,6 +211,71 @@ def run_benchmark(root: SampleRoot, cfg: LocalizerConfig, lengths: list[int], ou
                     if ablation_windows is not None else per_len
             else:
                 results["ablation"][vname] = per_len
+    _write_outputs(out_dir, results, per_seq_rows, cdf, lengths, preset_name, ablation)
+    return results
+
+
+def _variants(ablation: bool, lengths: list[int], ablation_lengths: list[int] | None) -> tuple[dict, dict]:
+    """-> (variant name -> config overrides, variant name -> its lengths), "full" first.
+
+    "semantic+depth+rgb" is the full run's filter pose before PnP: the refinement runs after
+    the filter and draws no random numbers from it, so the same run gives both rows; the
+    REFINE_VARIANTS rows are the full run's filter state refined by their stages. "full" runs
+    first: an interrupted run still has the headline row in progress.jsonl."""
+    variants = {"full": {}}
+    if ablation:
+        variants.update({k: v for k, v in ABLATIONS.items()
+                         if k not in ("semantic+depth+rgb", "full", *REFINE_VARIANTS)})
+    if ablation and ablation_lengths:
+        return variants, {k: (lengths if k == "full" else [L for L in lengths if L in ablation_lengths])
+                          for k in variants}
+    return variants, {k: lengths for k in variants}
+
+
+def window_tasks(root: SampleRoot, scenes: list[str] | None, length: int, windows_per_sequence: int | None,
+                 refine_variants: tuple = ()) -> list[WindowTask]:
+    """Every evaluation window of ``length`` frames, pairing by pairing and sequence by sequence
+    (the first ``windows_per_sequence`` of each sequence, if given), in a fixed order."""
+    tasks = []
+    for pr in pairings(root, scenes):
+        for seq in root.scenes[pr.query_scene].sequences:
+            n = len(root.sequence(pr.query_scene, seq))
+            tasks += [WindowTask(pr, seq, start, length, refine_variants)
+                      for start in window_starts(n, length, windows_per_sequence)]
+    return tasks
+
+
+def _run_rows(root, vcfg, vname: str, tasks: list[WindowTask], reused: dict, out_dir: Path, encoder, encoder_cfg,
+              engine, progress) -> list[dict]:
+    """The result rows of ``tasks`` in task order: reused from an interrupted run where it left
+    a complete row, else computed by ``engine`` (sg2loc/experiments/engine.py: this process, a
+    process pool or Ray) and appended to ``progress.jsonl`` as each arrives."""
+    def reuse(t):
+        # a reused row lacking a refinement row's columns (run before --ablation) is recomputed
+        r = reused.get(_window_key(vname, t))
+        ok = r is not None and all(f"{REFINE_VARIANTS[n]}_PositionError" in r for n in t.refine_variants)
+        return r if ok else None
+
+    todo = [t for t in tasks if reuse(t) is None]
+    computed = iter(engine.map_windows(root, vcfg, todo, encoder, encoder_cfg) if engine else
+                    (run_window(root, t, vcfg, encoder, encoder_cfg) for t in todo))
+    rows = []
+    for task in tasks:
+        row = reuse(task)
+        if row is None:
+            row = next(computed)
+            with open(out_dir / "progress.jsonl", "a") as fh:  # survives an interrupted run
+                fh.write(json.dumps({"variant": vname, **row}) + "\n")
+        rows.append(row)
+        if progress:
+            progress(f"{vname} L={task.length} {task.pairing.query_scene}/{task.seq}@{task.start}: "
+                     f"{row['PositionError']:.2f} m {row['RotationError']:.1f}° ({row['Seconds']:.1f} s)")
+    return rows
+
+
+def _write_outputs(out_dir: Path, results: dict, per_seq_rows: dict, cdf: dict, lengths: list[int],
+                   preset_name: str, ablation: bool) -> None:
+    """results.json, one CSV per variant and length, table.md and error_cdf.png."""
     write_text(out_dir / "results.json", json.dumps(results, indent=2) + "\n")
     for key, rows in per_seq_rows.items():
         if rows:
@@ -261,7 +289,6 @@ def run_benchmark(root: SampleRoot, cfg: LocalizerConfig, lengths: list[int], ou
         table_rows = {name: results["ablation"][name] for name in ABLATIONS if name in results["ablation"]}
     write_text(out_dir / "table.md", markdown_table(table_rows, lengths))
     plot_cdfs(cdf, out_dir / "error_cdf.png")
-    return results
 
 
 def _variant_row(row: dict, prefix: str) -> dict:
