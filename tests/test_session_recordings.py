@@ -1,0 +1,104 @@
+"""app.session.recordings: the Recordings collaborator (branch table, save, load, the window
+of teleported segments), driven directly on the session's worker."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from app.session import Session, SessionError, SessionSpec
+from sg2loc.io.datasets.native import SampleRoot
+from sg2loc.io.recording import read_recording
+
+SPEC = dict(scene="tiny", length=4, preset="ci", overrides={"refine.enabled": False})
+
+
+@pytest.fixture(scope="module")
+def root(tiny_root):
+    return SampleRoot(tiny_root)
+
+
+@pytest.fixture
+def session(root):
+    s = Session(root, SessionSpec(**SPEC))
+    yield s
+    s.close()
+
+
+def on_worker(s, fn):
+    return s.submit(fn).result(timeout=60)
+
+
+def same(a, b) -> bool:
+    return (a.step == b.step and a.phase == b.phase and np.array_equal(a.xyz, b.xyz)
+            and np.array_equal(a.weight, b.weight))
+
+
+def branched(s):
+    """A: to the end; B: forked at snapshot 3 with another sigma, teleported, one frame on."""
+    s.step("all").result()
+    s.fork(3, overrides={"observation.sigma": 0.4}).result()
+    s.teleport(1).result()
+    s.step("frame").result()
+
+
+def test_meta_lists_each_branch_with_its_own_snapshots_and_parameters(session):
+    s = session
+    branched(s)
+    meta = on_worker(s, s.recordings.meta)
+    assert meta["kind"] == "sg2loc-session" and meta["current"] == 1 and meta["compare"] is None
+    a, b = meta["branches"]
+    assert a["own"] == len(s.branches[0].snapshots) and a["overrides"] == {"refine.enabled": False}
+    assert b["own"] == s.n_snapshots - 4 and b["fork_index"] == 3 and b["parent"] == 0
+    assert b["overrides"]["observation.sigma"] == 0.4 and b["segments"] == [list(x) for x in s.segments]
+    assert len(b["segments"]) == 2 and a["segments"] == [["walk", 0, 4]]
+
+
+def test_a_recording_round_trips_branches_segments_and_state(session, root, tmp_path):
+    s = session
+    branched(s)
+    n = on_worker(s, lambda: s.recordings.save(tmp_path / "r.sg2rec"))
+    snaps, meta = read_recording(tmp_path / "r.sg2rec")
+    assert n == len(snaps) == len(s.branches[0].snapshots) + s.n_snapshots - 4
+    r = Session(root, SessionSpec(**SPEC), recording=(snaps, meta))
+    try:
+        assert r.branch_id == 1 and sorted(r.branches) == [0, 1] and r.segments == s.segments
+        assert r.window.keys == s.window.keys  # rebuilt from the segments (the teleport included)
+        assert all(same(x, y) for x, y in zip(r.snapshots(), s.snapshots()))
+        assert r.branches[1].snapshots[3] is r.branches[0].snapshots[3]  # the shared prefix
+        assert r.state.step_index == s.state.step_index and r.config.observation.sigma == 0.4
+        assert same(r.step("phase").result(), s.step("phase").result())  # resumes exactly
+    finally:
+        r.close()
+
+
+def test_a_plain_localize_recording_opens_as_one_branch(session, root):
+    s = session
+    s.step("frame").result()
+    snaps = s.snapshots()
+    r = Session(root, SessionSpec(**SPEC), recording=(snaps, {"kind": "localize"}))
+    try:
+        assert r.n_snapshots == len(snaps) and r.state is snaps[-1].state and len(r.branch_list()) == 1
+    finally:
+        r.close()
+
+
+def test_a_recording_without_its_main_branch_is_refused(root):
+    meta = {"kind": "sg2loc-session", "branches": [{"id": 1, "name": "B", "own": 0}]}
+    with pytest.raises(SessionError, match="the recording has no main branch"):
+        Session(root, SessionSpec(**SPEC), recording=([], meta))
+
+
+def test_saving_where_nothing_can_be_written_says_so(session, tmp_path):
+    with pytest.raises(SessionError, match="cannot write the recording"):
+        on_worker(session, lambda: session.recordings.save(tmp_path))  # a folder, not a file
+
+
+def test_segments_window_joins_the_parts_as_a_teleport_does(session, root):
+    s = session
+    s.step("frame").result()
+    s.teleport(2).result()
+    win = s.recordings.segments_window(s.segments)
+    assert win.keys == s.window.keys and len(win) == 4
+    for a, b in zip(win.frames, s.window.frames):
+        assert np.allclose(a.odom_from_cam, b.odom_from_cam) and np.array_equal(a.world_from_cam_gt, b.world_from_cam_gt)
