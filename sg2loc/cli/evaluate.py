@@ -112,6 +112,8 @@ def cmd_bench(args) -> int:
     root._check(args.scene)
     if args.repeats is not None and args.repeats < 1:
         raise UserError("--repeats must be >= 1")
+    if args.runs < 1:
+        raise UserError("--runs must be >= 1")
     for opt, path in (("--json", args.json), ("--plot", args.plot)):
         if path:  # fail now, not after minutes of measuring
             parent = Path(path).resolve().parent
@@ -125,9 +127,16 @@ def cmd_bench(args) -> int:
     def progress(msg):
         print(f"bench: {msg}", file=sys.stderr, flush=True)
 
-    res = run_bench(root, args.scene, quick=args.quick, repeats=args.repeats, plot=args.plot,
-                    progress=None if args.quiet else progress)
-    print(format_table(res))
+    if args.kernels == "compare":
+        from sg2loc.experiments.bench import compare_kernels, format_kernels_table
+
+        res = compare_kernels(root, args.scene, quick=args.quick, repeats=args.repeats, runs=args.runs,
+                              progress=None if args.quiet else progress)
+        print(format_kernels_table(res))
+    else:
+        res = run_bench(root, args.scene, quick=args.quick, repeats=args.repeats, plot=args.plot,
+                        progress=None if args.quiet else progress, kernels=args.kernels)
+        print(format_table(res))
     if args.json:
         Path(args.json).write_text(json.dumps(res, indent=1) + "\n")
         print(f"wrote {args.json}")
@@ -195,5 +204,9 @@ def add_parsers(sub) -> None:
     s.add_argument("--plot", help="write the scaling plot (PNG)")
     s.add_argument("--quick", action="store_true", help="scaled-down particle counts (a smoke run, seconds)")
     s.add_argument("--repeats", type=int, help="timed repeats per measurement (median; default 5, quick 2)")
+    s.add_argument("--kernels", choices=["numba", "numpy", "compare"],
+                   help="observation.kernels for every configuration (default: the presets'); 'compare': "
+                        "only the schedule, teaching and L=10 with numpy and numba interleaved (docs/performance.md)")
+    s.add_argument("--runs", type=int, default=3, help="interleaved rounds of --kernels compare (default 3)")
     s.add_argument("--quiet", action="store_true")
     s.set_defaults(fn=cmd_bench)

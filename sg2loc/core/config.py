@@ -86,6 +86,12 @@ class ObservationConfig:
     CPU, measured by `sg2loc bench`) or "torch" (torch, on CUDA when available, else on
     the CPU; 20x slower than numpy on a 2-core CPU). Same values up to float32 rounding
     (SSIM within ~3e-4 on flat renders, where the box variances cancel). Not a paper setting."""
+    kernels: str = "numba"
+    """Per-chunk scoring (patch vote, semantic, depth, SSIM): "numba" (compiled kernels that
+    release the GIL, so both caster threads score at once; sg2loc/core/kernels.py) or "numpy"
+    (the reference). Labels, semantic and depth scores are bit-identical, SSIM equal to float32
+    rounding (docs/performance.md). "numba" falls back to "numpy" with one warning when numba
+    is not importable; with ``backend = "torch"`` the SSIM stays torch's. Not a paper setting."""
 
 
 @dataclass(frozen=True)
@@ -444,6 +450,7 @@ def validate(cfg: LocalizerConfig) -> None:
         (o.ssim_window >= 3 and o.ssim_window % 2 == 1, "observation.ssim_window must be odd and >= 3"),
         (0 < o.patch_min_fraction <= 1, "observation.patch_min_fraction must be in (0, 1]"),
         (o.backend in ("numpy", "torch"), "observation.backend must be 'numpy' or 'torch'"),
+        (o.kernels in ("numba", "numpy"), "observation.kernels must be 'numba' or 'numpy'"),
         (len(r.strides) >= 1 and all(s >= 1 for s in r.strides), "rounds.strides must be >= 1"),
         (len(r.box_sizes) >= len(r.strides) - 1, "rounds.box_sizes needs one size per round after the first"),
         (len(r.yaw_sigmas) >= len(r.strides) - 1, "rounds.yaw_sigmas needs one value per round after the first"),

@@ -22,6 +22,7 @@ from typing import Iterator
 
 import numpy as np
 
+from . import kernels
 from .config import LocalizerConfig
 from .depth_refine import DepthRefineSummary, refine_depth_window
 from .encoders import PatchEmbeddings, PatchEncoder
@@ -165,6 +166,8 @@ class Localizer:
         self._obs: dict[tuple[int, int], FrameObservation] = {}
         self.n_objects = len(scene.objects)
         self.caster = scene.caster
+        if self.config.observation.kernels == "numba":  # compile / load while the frame is prepared
+            kernels.warm_up_in_background()
 
     # ---- configuration-dependent caches ---------------------------------------------------
     @property

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from . import kernels
 from .config import ObservationConfig
 from .encoders import PatchEmbeddings
 from .geometry import Intrinsics, RayBundle
@@ -53,6 +54,36 @@ class FrameObservation:
             return None
         idx = np.flatnonzero(np.isfinite(self.depth))
         return idx, self.depth[idx], self.bundle.z_factor[idx]
+
+    @functools.cached_property
+    def kernel_inputs(self) -> dict:
+        """The query side as the compiled kernels take it (sg2loc/core/kernels.py), once per
+        frame and stride: C-contiguous, writable arrays of fixed dtypes (numba compiles one
+        machine-code version per argument type, so every call must pass the same types)."""
+        b = self.bundle
+
+        def arr(a, dt):
+            return np.array(a, dtype=dt, order="C", copy=True)
+
+        out = {"patch_order": arr(b.patch_order, np.int64),
+               "patch_start": arr(np.concatenate([[0], np.cumsum(b.patch_counts)]), np.int64),
+               "pred": arr(self.pred, np.int32), "pred_sim": arr(self.pred_sim, np.float32),
+               "sims": arr(self.sims, np.float32), "valid": arr(self.valid, np.bool_),
+               "rgb": arr(self.rgb, np.float32)}
+        if self.depth_support is not None:
+            idx, qd, zf = self.depth_support
+            out.update(depth_idx=arr(idx, np.int64), depth_q=arr(qd, np.float32), depth_zf=arr(zf, np.float32))
+        return out
+
+    def box_moments(self, window: int) -> tuple[np.ndarray, np.ndarray]:
+        """The query's SSIM box mean and corrected variance (rows-2h, cols-2h, C) at ``window``:
+        the precomputed ones when the window matches, else computed as :func:`ssim_score` does."""
+        if self.rgb_mean is not None and self.ssim_window == window:
+            return self.rgb_mean, self.rgb_var
+        y = self.rgb
+        my = _box(y[None], window)[0]
+        syy = (_box((y * y)[None], window)[0] - my * my) * (window * window / (window * window - 1.0))
+        return my, syy
 
 
 @dataclass(frozen=True, eq=False)
@@ -365,6 +396,13 @@ def score_poses(caster: RayCaster, world_from_cam: np.ndarray, obs: FrameObserva
     if table is not None and obs.ssim_gray:
         table = to_gray(table)  # per object: the same values as to_gray of the gathered render
     cast_rgb = use_rgb and table is None
+    compiled = kernels.resolve(cfg.kernels) == "numba"
+    # The compiled SSIM unless torch's is asked for; only when every term is compiled does
+    # scoring release the GIL, so both threads may score at once.
+    compiled_ssim = compiled and cfg.backend != "torch"
+    kin = obs.kernel_inputs if compiled else None
+    if compiled:
+        kernels.warm_up()  # a no-op once done (or loaded from the cache: docs/performance.md)
     if chunk is None:
         chunk = caster.update_chunk(b.n_rays)
 
@@ -379,6 +417,60 @@ def score_poses(caster: RayCaster, world_from_cam: np.ndarray, obs: FrameObserva
         hits = caster.cast_chunk(T[a:e], b, rgb=cast_rgb)
         add("raycast", t0)
         return hits
+
+    if compiled_ssim and use_rgb and b.rows >= cfg.ssim_window and b.cols >= cfg.ssim_window:
+        my, syy = obs.box_moments(cfg.ssim_window)
+        # channel-major (C, rows-2h, cols-2h): the kernel walks contiguous rows of one channel
+        k_my, k_syy = (np.array(np.moveaxis(m, -1, 0), np.float32, order="C") for m in (my, syy))
+        C = k_my.shape[0]
+        k_table = np.array(table, np.float32, order="C") if table is not None else np.zeros((1, C), np.float32)
+        k_no_render = np.zeros((1, 1, C), np.float32)  # the render argument when the table is used
+    depth_cap32 = np.float32(cfg.depth_cap)
+
+    def score_compiled(a: int, e: int, hits) -> None:
+        t = [time.perf_counter()]
+
+        def lap(name):
+            t[0] = add(name, t[0])
+
+        mesh = _kernel_array(hits.mesh_index, np.int32)
+        lab = labels_out[a:e] if labels_out is not None else np.empty((e - a, b.n_patches), np.int32)
+        kernels.labels_semantic(mesh, kin["patch_order"], kin["patch_start"], n_objects,
+                                float(cfg.patch_min_fraction), kin["pred"], kin["pred_sim"], kin["sims"],
+                                kin["valid"], bool(cfg.semantic_top1), lab, sem[a:e])
+        lap("semantic")
+        if dep is not None:
+            if len(kin["depth_idx"]) == 0:
+                dep[a:e] = 0.0
+            else:
+                kernels.depth_scores(_kernel_array(hits.range, np.float32), kin["depth_idx"], kin["depth_q"],
+                                     kin["depth_zf"], depth_cap32, cfg.depth_mode == "reference", dep[a:e])
+            lap("depth")
+        if col is not None:
+            if not compiled_ssim:
+                col[a:e] = cfg.rgb_scale * _ssim_numpy(a, e, hits)
+            elif b.rows < cfg.ssim_window or b.cols < cfg.ssim_window:
+                col[a:e] = 0.0
+            else:
+                render = (k_no_render if table is not None
+                          else _kernel_array(_render_of(a, e, hits).reshape(e - a, b.n_rays, C), np.float32))
+                kernels.ssim_scores(mesh, k_table, render, table is not None, b.rows, b.cols, kin["rgb"],
+                                    k_my, k_syy, int(cfg.ssim_window), col[a:e])
+                if cfg.rgb_scale != 1.0:
+                    col[a:e] *= np.float32(cfg.rgb_scale)  # as rgb_scale * ssim: float32 product
+            lap("ssim")
+
+    def _render_of(a: int, e: int, hits) -> np.ndarray:
+        if table is not None:
+            return np.take(table, hits.mesh_index, axis=0, mode="wrap").reshape(e - a, b.rows, b.cols, -1)
+        img = hits.rgb.reshape(e - a, b.rows, b.cols, 3)
+        return to_gray(img) if obs.ssim_gray else img
+
+    def _ssim_numpy(a: int, e: int, hits) -> np.ndarray:
+        img = _render_of(a, e, hits)
+        hit = (hits.mesh_index >= 0).reshape(e - a, b.rows, b.cols)
+        ssim = ssim_score_torch if cfg.backend == "torch" else ssim_score
+        return ssim(img, hit, obs, cfg.ssim_window)
 
     def score(a: int, e: int, hits) -> None:
         t = [time.perf_counter()]
@@ -395,24 +487,27 @@ def score_poses(caster: RayCaster, world_from_cam: np.ndarray, obs: FrameObserva
             dep[a:e] = depth_score(hits.range, obs, cfg)
             lap("depth")
         if col is not None:
-            if table is not None:
-                img = np.take(table, hits.mesh_index, axis=0, mode="wrap").reshape(e - a, b.rows, b.cols, -1)
-            else:
-                img = hits.rgb.reshape(e - a, b.rows, b.cols, 3)
-                if obs.ssim_gray:
-                    img = to_gray(img)
-            hit = (hits.mesh_index >= 0).reshape(e - a, b.rows, b.cols)
-            ssim = ssim_score_torch if cfg.backend == "torch" else ssim_score
-            col[a:e] = cfg.rgb_scale * ssim(img, hit, obs, cfg.ssim_window)
+            col[a:e] = cfg.rgb_scale * _ssim_numpy(a, e, hits)
             lap("ssim")
 
-    caster.cast_and_score(cast, score, N, chunk)
+    if compiled:
+        caster.cast_and_score(cast, score_compiled, N, chunk, concurrent=compiled_ssim or not use_rgb)
+    else:
+        caster.cast_and_score(cast, score, N, chunk)
     if timings is not None:
         timings.update(stage)
         timings["score_wall"] = time.perf_counter() - t_wall
     combined, loglik, smax = combine(sem, dep, col, cfg)
     return Scores(semantic=sem, depth=dep, rgb=col, combined=combined, log_likelihood=loglik,
                   s_max=smax), labels_out
+
+
+def _kernel_array(a: np.ndarray, dtype) -> np.ndarray:
+    """``a`` as the kernels take it: C-contiguous, writable, of ``dtype`` (a copy only when
+    needed; a read-only array would make numba compile another version)."""
+    if a.dtype == dtype and a.flags.c_contiguous and a.flags.writeable:
+        return a
+    return np.array(a, dtype=dtype, order="C", copy=True)
 
 
 CASCADE_MIN_KEEP = 64  #: the cascade re-scores at least this many particles at the fine stride

@@ -169,9 +169,12 @@ class RayCaster:
             for a, b in spans:
                 fn(a, b)
 
-    def cast_and_score(self, cast, score, n: int, chunk: int, max_pending: int = 4) -> None:
+    def cast_and_score(self, cast, score, n: int, chunk: int, max_pending: int = 4,
+                       concurrent: bool = False) -> None:
         """Run ``cast(start, stop) -> hits`` over [0, n) in chunks and ``score(start, stop, hits)``
-        on every result, on the caster's threads, with at most one thread scoring at a time.
+        on every result, on the caster's threads, with at most one thread scoring at a time
+        (``concurrent=False``) or each thread scoring the chunks it cast (``concurrent=True``:
+        for a ``score`` that releases the GIL, the compiled kernels of sg2loc/core/kernels.py).
 
         Why: numpy work on two threads at once serialises on the GIL, with a costly hand-off
         at every operation (two threads each scoring the same chunks took 1.6-4.6x as long
@@ -184,6 +187,9 @@ class RayCaster:
         if self._pool is None or len(spans) < 2:
             for a, b in spans:
                 score(a, b, cast(a, b))
+            return
+        if concurrent:
+            self.map_chunks(lambda a, b: score(a, b, cast(a, b)), n, chunk)
             return
         state = threading.Lock()  # guards `todo`, `pending` and `failed`
         scorer = threading.Lock()

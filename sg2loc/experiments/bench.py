@@ -13,6 +13,9 @@ Everything is measured in one process, after a warm-up, as the median of repeate
   rays generated beforehand: the floor;
 - ``ratio = update_s / raw_cast_s`` and the per-stage breakdown the step's snapshot carries.
 
+``compare_kernels`` (``sg2loc bench --kernels compare``) measures the schedule and the teaching
+preset with the numpy reference and the compiled kernels (``observation.kernels``) back to back.
+
 On a machine shared with other jobs absolute seconds move; the ratio is what compares.
 Benchmarks are not tests: nothing here asserts on time.
 """
@@ -309,8 +312,9 @@ def mapping_seconds(root: SampleRoot, scene: str, repeats: int) -> dict:
 
 
 def ssim_backends_ms(bench: Bench, stride: int = 20, repeats: int = 5) -> dict:
-    """Milliseconds of one update chunk's SSIM (the numpy/OpenCV kernel against the torch
-    backend on the CPU, and on CUDA when there is one), best of ``repeats``."""
+    """Milliseconds of one update chunk's SSIM (the numpy/OpenCV kernel against the compiled
+    one, ``observation.kernels = "numba"``, and the torch backend on the CPU, and on CUDA when
+    there is one), best of ``repeats``."""
     from sg2loc.core.observation import ssim_score, ssim_score_torch
 
     rcfg, r = bench.round_of(stride)
@@ -333,6 +337,17 @@ def ssim_backends_ms(bench: Bench, stride: int = 20, repeats: int = 5) -> dict:
         return 1000 * min(ts)
 
     out = {"particles": n, "stride": stride, "numpy": best(lambda: ssim_score(img, hit, obs, 7))}
+    from sg2loc.core import kernels
+
+    if kernels.load():  # the compiled kernel on the same render (not the flat-colour lookup)
+        kernels.warm_up()
+        C = img.shape[-1]
+        my, syy = (np.array(np.moveaxis(m, -1, 0), np.float32, order="C") for m in obs.box_moments(7))
+        mesh = np.ascontiguousarray(h.mesh_index, np.int32)
+        render = np.ascontiguousarray(img.reshape(n, b.n_rays, C), np.float32)
+        res = np.empty(n, np.float32)
+        out["numba"] = best(lambda: kernels.ssim_scores(mesh, np.zeros((1, C), np.float32), render, False,
+                                                        b.rows, b.cols, obs.kernel_inputs["rgb"], my, syy, 7, res))
     try:
         import torch
     except ImportError:  # torch is a dependency, but the harness should not need it
@@ -375,11 +390,13 @@ def _setup(bench: Bench, configs: dict, cfg: LocalizerConfig) -> dict:
 
 
 def run_bench(root: SampleRoot, scene: str = "studio", quick: bool = False, repeats: int | None = None,
-              plot: str | Path | None = None, progress: Callable[[str], None] | None = None) -> dict:
-    """The whole harness; returns the JSON-able result (see docs/performance.md for keys)."""
+              plot: str | Path | None = None, progress: Callable[[str], None] | None = None,
+              kernels: str | None = None) -> dict:
+    """The whole harness; returns the JSON-able result (see docs/performance.md for keys).
+    ``kernels``: every configuration with ``observation.kernels`` set to it (None: the presets')."""
     say = progress or (lambda m: None)
     rep = repeats or (2 if quick else 5)
-    cfg = preset("paper")
+    cfg = preset("paper") if kernels is None else with_kernels(preset("paper"), kernels)
     bench = Bench(root, scene, cfg)
     t_all = time.perf_counter()
     # Quick mode: the same code paths on fewer particles (the numbers are then not the
@@ -417,7 +434,7 @@ def run_bench(root: SampleRoot, scene: str = "studio", quick: bool = False, repe
     encode_s = bench.encode_seconds(rep)
 
     say("teaching preset")
-    tcfg = preset("teaching")
+    tcfg = preset("teaching") if kernels is None else with_kernels(preset("teaching"), kernels)
     tb = Bench(root, scene, tcfg)
     teach = measure_config(tb, np_(1000), None, "global", rep, cfg=tcfg)
 
@@ -431,6 +448,7 @@ def run_bench(root: SampleRoot, scene: str = "studio", quick: bool = False, repe
     say("localization")
     if quick:
         lcfg = replace(preset("ci"), refine=replace(preset("ci").refine, enabled=True))
+        lcfg = lcfg if kernels is None else with_kernels(lcfg, kernels)
         loc = localize_seconds(root, _query_scene(root, scene), 2, lcfg)
     else:
         loc = localize_seconds(root, _query_scene(root, scene), 10, cfg)
@@ -493,6 +511,111 @@ def run_bench(root: SampleRoot, scene: str = "studio", quick: bool = False, repe
         scaling_plot(out, plot)
         out["plot"] = str(plot)
     return out
+
+
+def with_kernels(cfg: LocalizerConfig, kernels: str) -> LocalizerConfig:
+    """``cfg`` with ``observation.kernels = kernels`` ("numba" or "numpy")."""
+    from sg2loc.core.config import validate
+
+    out = replace(cfg, observation=replace(cfg.observation, kernels=kernels))
+    validate(out)
+    return out
+
+
+KERNEL_KINDS = ("numpy", "numba")
+
+
+def compare_kernels(root: SampleRoot, scene: str = "studio", quick: bool = False, repeats: int | None = None,
+                    runs: int = 3, localize: bool = True, progress: Callable[[str], None] | None = None,
+                    first_run: int = 0) -> dict:
+    """The numpy reference against the compiled kernels (``observation.kernels``) in one
+    process: ``runs`` rounds, each measuring every SCHEDULE configuration and the teaching
+    preset with both kernels back to back (the order alternating from round to round, so
+    drifting background load hits both alike), and, unless ``localize`` is False, one L=10
+    paper-preset localization with each. Every measurement carries the load average at its
+    start (``first_run``: the index of the first round, for a series split over processes).
+    -> {"runs": [{kind: {config: measure_config result, "teaching": ..., "localize": ...}}],
+    "summary": {kind: {config: {"ratio": [...], "ratio_cpu": [...], "update_s": [...]}, ...}}, ...}."""
+    from sg2loc.core import kernels as K
+
+    say = progress or (lambda m: None)
+    rep = repeats or (2 if quick else 5)
+    scale = 0.08 if quick else 1.0
+
+    def np_(n):
+        return max(16, int(round(n * scale)))
+
+    t_load = time.perf_counter()
+    warm_s = K.warm_up()  # compile, or load from the cache (docs/performance.md)
+    warm_s = warm_s or (time.perf_counter() - t_load)
+    cfg = preset("paper")
+    tcfg = preset("teaching")
+    bench = Bench(root, scene, cfg)
+    tb = Bench(root, scene, tcfg)
+    qscene = _query_scene(root, scene)
+    out_runs = []
+    summary: dict = {k: {} for k in KERNEL_KINDS}
+    t_all = time.perf_counter()
+    for r in range(runs):
+        order = KERNEL_KINDS if (r + first_run) % 2 == 0 else KERNEL_KINDS[::-1]
+        one: dict = {k: {} for k in KERNEL_KINDS}
+        keys = [(key, n, st, where, box, bench, cfg) for key, n, st, where, box in SCHEDULE]
+        keys.append(("teaching", 1000, None, "global", 1.6, tb, tcfg))
+        for key, n, st, where, box, b, c in keys:
+            for kind in order:
+                say(f"run {r + 1}/{runs} {key} {kind}")
+                load = os.getloadavg()[0]
+                m = measure_config(b, np_(n), st, where, rep if st != 4 else max(2, rep - 2),
+                                   cfg=with_kernels(c, kind), box=box)
+                m["load_avg_1min"] = load
+                one[kind][key] = m
+                s = summary[kind].setdefault(key, {"ratio": [], "ratio_cpu": [], "update_s": [], "raw_cast_s": []})
+                for f in s:
+                    s[f].append(m[f])
+        if localize:
+            for kind in order:
+                say(f"run {r + 1}/{runs} localization L=10 {kind}")
+                load = os.getloadavg()[0]
+                lc = with_kernels(cfg, kind) if not quick else with_kernels(
+                    replace(preset("ci"), refine=replace(preset("ci").refine, enabled=True)), kind)
+                loc = localize_seconds(root, qscene, 2 if quick else 10, lc)
+                loc["load_avg_1min"] = load
+                one[kind]["localize"] = loc
+                summary[kind].setdefault("localize_s", []).append(loc["seconds"])
+        for kind in KERNEL_KINDS:
+            summary[kind].setdefault("teaching_updates_per_s", []).append(1.0 / one[kind]["teaching"]["update_s"])
+        out_runs.append(one)
+    return {"runs": out_runs, "summary": summary, "warm_up_s": warm_s, "scene": scene, "quick": quick,
+            "repeats": rep, "threads": bench.caster.threads, "cpu_count": os.cpu_count(),
+            "load_avg_end": list(os.getloadavg()), "bench_seconds": time.perf_counter() - t_all}
+
+
+def format_kernels_table(res: dict) -> str:
+    """The human-readable table of a :func:`compare_kernels` result."""
+    s = res["summary"]
+    runs = len(res["runs"])
+    lines = [f"scene {res['scene']}, {res['threads']} threads, median of {res['repeats']}, {runs} interleaved runs"
+             f"{' (QUICK)' if res['quick'] else ''}; kernels warm-up {res['warm_up_s']:.2f} s; load avg at the end "
+             f"{res['load_avg_end'][0]:.2f}", "",
+             f"{'config':<10}{'kernels':>8}  {'ratio, runs':<24}{'ratio_cpu, runs':<24}{'update_s, runs':<30}load"]
+    keys = [k for k in s["numpy"] if isinstance(s["numpy"][k], dict)]
+    for key in keys:
+        for kind in KERNEL_KINDS:
+            d = s[kind][key]
+            loads = [r[kind][key]["load_avg_1min"] for r in res["runs"]]
+            lines.append(f"{key:<10}{kind:>8}  {' / '.join(f'{v:.2f}' for v in d['ratio']):<24}"
+                         f"{' / '.join(f'{v:.2f}' for v in d['ratio_cpu']):<24}"
+                         f"{' / '.join(f'{v:.3f}' for v in d['update_s']):<30}"
+                         f"{min(loads):.1f}-{max(loads):.1f}")
+    for kind in KERNEL_KINDS:
+        lines.append(f"teaching updates/s ({kind}): "
+                     + " / ".join(f"{v:.1f}" for v in s[kind]["teaching_updates_per_s"]))
+    for kind in KERNEL_KINDS:
+        if "localize_s" in s[kind]:
+            errs = [(r[kind]["localize"]["position_error_m"], r[kind]["localize"]["rotation_error_deg"]) for r in res["runs"]]
+            lines.append(f"localization ({kind}): " + " / ".join(f"{v:.2f} s" for v in s[kind]["localize_s"])
+                         + "; errors " + ", ".join(f"{e[0] * 100:.2f} cm {e[1]:.3f} deg" for e in errs))
+    return "\n".join(lines)
 
 
 def _query_scene(root: SampleRoot, scene: str) -> str:
