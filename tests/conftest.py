@@ -119,3 +119,23 @@ def viser_server():
     srv = quiet_viser_server()
     yield srv
     srv.stop()
+
+
+TINY_SPEC = dict(scene="tiny", length=4, preset="ci", overrides={"refine.enabled": False})
+"""An explorer session on the tiny room: 4 frames, the ci preset, PnP off (seconds a run)."""
+
+
+@pytest.fixture
+def tiny_session(tiny_root):
+    """A fresh explorer Session on ``tiny_root`` with TINY_SPEC; closed after the test."""
+    from app.session import Session, SessionSpec
+    from sg2loc.io.datasets.native import SampleRoot
+
+    s = Session(SampleRoot(tiny_root), SessionSpec(**TINY_SPEC))
+    yield s
+    s.close()
+
+
+def on_worker(session, fn, timeout: float = 60):
+    """Run ``fn`` on the session's worker thread (between steps) and return its result."""
+    return session.submit(fn).result(timeout=timeout)

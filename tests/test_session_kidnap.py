@@ -6,13 +6,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from app.session import Session, SessionError, SessionSpec
+from app.session import SessionError
 from app.session.kidnap import Kidnap, cut_segments, teleported_window
 from sg2loc.core.geometry import relative_motion
 from sg2loc.experiments.windows import make_window
 from sg2loc.io.datasets.native import SampleRoot
 
-SPEC = dict(scene="tiny", length=4, preset="ci", overrides={"refine.enabled": False})
+from conftest import on_worker
 
 
 @pytest.fixture(scope="module")
@@ -21,14 +21,8 @@ def root(tiny_root):
 
 
 @pytest.fixture
-def session(root):
-    s = Session(root, SessionSpec(**SPEC))
-    yield s
-    s.close()
-
-
-def on_worker(s, fn):
-    return s.submit(fn).result(timeout=60)
+def session(tiny_session):
+    return tiny_session
 
 
 def test_a_teleported_window_keeps_the_true_poses_and_hides_the_jump(session, root):

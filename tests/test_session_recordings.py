@@ -10,7 +10,7 @@ from app.session import Session, SessionError, SessionSpec
 from sg2loc.io.datasets.native import SampleRoot
 from sg2loc.io.recording import read_recording
 
-SPEC = dict(scene="tiny", length=4, preset="ci", overrides={"refine.enabled": False})
+from conftest import TINY_SPEC as SPEC, on_worker
 
 
 @pytest.fixture(scope="module")
@@ -19,14 +19,8 @@ def root(tiny_root):
 
 
 @pytest.fixture
-def session(root):
-    s = Session(root, SessionSpec(**SPEC))
-    yield s
-    s.close()
-
-
-def on_worker(s, fn):
-    return s.submit(fn).result(timeout=60)
+def session(tiny_session):
+    return tiny_session
 
 
 def same(a, b) -> bool:
