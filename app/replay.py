@@ -65,6 +65,19 @@ def summary(snaps: list, meta: dict) -> dict:
             "branches": len(branches) if branches else 1}
 
 
+def upload_error(message: str, path: Path, name: str | None) -> str:
+    """One clean line for a bad upload: the uploader's file name, not the server's temporary
+    path, and what is wrong in words, not the Python exception's text."""
+    shown = _clean_name(name) or "the uploaded file"
+    msg = message.replace(f"{path}: ", "").replace(str(path), shown)
+    low = msg.lower()
+    if "not a zip file" in low:
+        return f"{shown} is not an SG2Loc recording (a recording is a .sg2rec zip archive; this file is not one)"
+    if "no item named" in low:
+        return f"{shown} is not an SG2Loc recording (the archive has no meta.json)"
+    return f"{shown}: {msg}"
+
+
 class RecordingStore:
     def __init__(self):
         self._paths: dict[str, Path] = {}
@@ -92,9 +105,9 @@ class RecordingStore:
         p.write_bytes(data)
         try:
             return self.add_path(p, name=name)
-        except SessionError:
+        except SessionError as e:
             p.unlink(missing_ok=True)
-            raise
+            raise SessionError(upload_error(e.message, p, name), e.status) from None
 
     @staticmethod
     def _read(p: Path):

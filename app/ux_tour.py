@@ -38,6 +38,9 @@ ARGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run", "--
 # The viewer's status line (two lines: round/frame/phase, then N/ESS/error).
 STATUS_JS = r"""() => { const m = document.body.innerText.match(/round \d+\/\d+ · frame[^\n]*\n[^\n]*/);
                         return m ? m[0] : ''; }"""
+# The whole fixed-height status block's top: its first line (live / viewing / teleport notice) and the above.
+STATUS_BLOCK_JS = r"""() => { const m = document.body.innerText.match(/[^\n]*\nround \d+\/\d+ · frame[^\n]*\n[^\n]*/);
+                              return m ? m[0] : ''; }"""
 TIMELINE_JS = r"""() => { const m = document.body.innerText.match(/snapshot \d+ of \d+[^\n]*/); return m ? m[0] : ''; }"""
 BODY_JS = "() => document.body.innerText"
 
@@ -213,9 +216,11 @@ def visitor(t: Tour):
     p.screenshot(path=f"{t.prefix}_landing_{t.w}x{t.h}.png")
     links = p.evaluate("() => [...document.querySelectorAll('a')].map(a => a.textContent.trim())")
     ev["landing: 'Open in explorer' buttons"] = sum(x == "Open in explorer" for x in links)
+    card_links = p.evaluate("() => [...document.querySelectorAll('.card a')].map(a => a.textContent.trim())")
+    ev["landing: scene buttons / distinct texts"] = [len(card_links), len(set(card_links))]
     ev["landing: links mentioning lesson/teach"] = [x for x in links if re.search("lesson|teach", x, re.I)]
 
-    link = p.locator(".card a", has_text="Open in explorer").first
+    link = p.locator(".card a[data-scene]").first
     t0 = time.perf_counter()
     link.click()
     t.wait_ready()
@@ -251,6 +256,10 @@ def visitor(t: Tour):
     ev["converged: status"] = t.status()
     p.get_by_text(re.compile(r"^SG2Loc explorer · session")).first.evaluate("(e) => e.scrollIntoView({block: 'start'})")
     t.shot("visitor")
+    # The top-down 2D map mode (RViz/AMCL style) of the converged cloud.
+    td = t.button("Top-down map (2D)")
+    t.measure("Top-down map (2D)", td.click, BODY_JS, 10_000)
+    t.shot("visitor-topdown")
 
 
 def researcher(t: Tour):
@@ -360,7 +369,8 @@ def teacher(t: Tour):
     t.open_folder("Kidnap and relocalize", "open Kidnap folder")
     t.choose("teleport to sequence", "seq2")
     tp = t.button("Teleport the query")
-    t.measure("Teleport the query (status changes)", tp.click, STATUS_JS, 10_000)
+    t.measure("Teleport the query (status changes)", tp.click, STATUS_BLOCK_JS, 10_000)
+    ev["status block after teleport"] = p.evaluate(STATUS_BLOCK_JS)
     t.measure("Teleport: any text changes", lambda: None, BODY_JS, 3_000)
     gz = p.get_by_role("checkbox", name="pose estimate gizmo")
     gz.scroll_into_view_if_needed()

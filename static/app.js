@@ -1,5 +1,6 @@
 // Landing page: list the sample scenes from the API, each with its map thumbnail and an
-// "Open in explorer" button per query sequence.
+// "Open <scene>/<sequence> in the explorer" button per query sequence, and the lessons (each
+// link opens the lesson's window; the explorer then starts the lesson, teaching mode on).
 "use strict";
 
 function el(tag, attrs, ...children) {
@@ -11,10 +12,32 @@ function el(tag, attrs, ...children) {
   return e;
 }
 
-function viewerLink(scene, sequence) {
+function viewerLink(scene, sequence, extra) {
   const q = new URLSearchParams({ scene });
   if (sequence) q.set("sequence", sequence);
+  for (const [k, v] of Object.entries(extra || {})) q.set(k, String(v));
   return "/viewer/?" + q.toString();
+}
+
+// The lessons of app/viewer/teaching.py (LESSONS; tests/test_app_ux.py checks they agree).
+const LESSONS = [
+  { key: "depletion", title: "σ too small → particle depletion", scene: "office", sequence: "seq1", start: 21, length: 6 },
+  { key: "ambiguity", title: "encoder accuracy falls → ambiguity in the office", scene: "office", sequence: "seq2", start: 8, length: 8 },
+  { key: "symmetry", title: "symmetric room → two modes until a view breaks the tie", scene: "symmetric", sequence: "seq2", start: 0, length: 10 },
+];
+
+function listLessons(scenes) {
+  const ul = document.getElementById("lesson-list");
+  const have = new Set(scenes.map((s) => s.name));
+  for (const ls of LESSONS) {
+    if (!have.has(ls.scene)) continue;
+    ul.append(el("li", {},
+      el("span", { text: ls.title + " · " + ls.scene + "/" + ls.sequence }),
+      el("a", { class: "button primary small", "data-lesson": ls.key,
+                href: viewerLink(ls.scene, ls.sequence, { start: ls.start, length: ls.length, preset: "teaching" }),
+                text: "Start the lesson" })));
+  }
+  document.getElementById("lessons").hidden = ul.children.length === 0;
 }
 
 async function main() {
@@ -38,7 +61,8 @@ async function main() {
       seqs.append(el("li", {},
         el("span", { text: q.name + " · " + q.frames + " frames" }),
         el("a", { class: "button primary small", href: viewerLink(s.name, q.name),
-                  "data-scene": s.name, "data-sequence": q.name, text: "Open in explorer" })));
+                  "data-scene": s.name, "data-sequence": q.name,
+                  text: "Open " + s.name + "/" + q.name + " in the explorer" })));
     }
     const meta = "map: " + s.map_scene + " · " + s.objects + " objects" +
       (s.rescan_of ? " · rescan of " + s.rescan_of : "");
@@ -49,6 +73,7 @@ async function main() {
         el("div", { class: "meta", text: meta }),
         seqs)));
   }
+  listLessons(scenes);
 }
 
 async function listRecordings() {

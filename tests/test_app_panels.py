@@ -161,7 +161,7 @@ def test_viewer_draws_the_first_snapshot(viewer, session):
     assert f"showing **{len(snap.xyz)}** of **{snap.n_particles}**" in viewer.particles.count_md.content
     pos, wxyz = pose_to_viser(snap.gt_pose)
     assert np.allclose(viewer.cameras.gt_frustum.position, pos) and viewer.cameras.gt_frustum.visible
-    assert viewer.cameras.mle_frustum.visible
+    assert not viewer.cameras.mle_frustum.visible  # no estimate before the first update
     assert "phase **init**" in viewer.status.content
     n_obj = len(session.graph.objects)
     assert len(viewer.map.meshes) == n_obj
@@ -183,9 +183,9 @@ def test_viewer_updates_handles_in_place_on_steps(viewer, session):
     assert vals[0] == vals.max()
     assert np.allclose(viewer.cameras.mle_frustum.position, s.mle_pose[:3, 3])
     x = viewer.plots.errors.data[0]
-    assert len(x) == session.n_snapshots and np.allclose(viewer.plots.errors.data[1][-1], s.pos_error)
+    assert len(x) == sum(sn.phase == "update" for sn in session.snapshots()) and np.allclose(viewer.plots.errors.data[1][-1], s.pos_error)
     assert np.allclose(viewer.plots.particles.data[2][-1], s.ess)
-    assert viewer.images.mle.image.shape[1] == 320 and viewer.images.predicted.image.shape[1] == 320
+    assert viewer.images.mle.image.shape[1] == 320 and viewer.images.predicted.image.shape[1] == 320  # IMAGE_WIDTH
     assert "agreeing with the render" in viewer.images.stats.content
     assert "table #10" in viewer.images.legend.content
     assert viewer.cameras.gt_path.visible  # two GT positions by frame 1
@@ -200,8 +200,11 @@ def test_round_marks_and_search_box(viewer, session):
     box = viewer.cameras.box
     assert box.visible and np.allclose(box.dimensions, (1.2, 1.2, 1.2))
     assert np.allclose(box.position, s.box[0])
+    session.step("phase").result(timeout=30)  # round 2's first scored frame
+    wait_for(lambda: viewer.renders >= session.n_snapshots, what="render")
     shade = viewer.plots.errors.data[3]
-    assert shade[-1] == 1.0 and shade[0] == 0.0 and len(viewer.plots.errors.data[0]) == session.n_snapshots + 2
+    n_upd = sum(sn.phase == "update" for sn in session.snapshots())
+    assert shade[-1] == 1.0 and shade[0] == 0.0 and len(viewer.plots.errors.data[0]) == n_upd + 2
     session.step("all").result(timeout=60)
     wait_for(lambda: viewer.renders >= session.n_snapshots, what="render")
     assert not box.visible  # no search box once done
@@ -242,6 +245,7 @@ def test_buttons_and_sliders_drive_the_session(viewer, session):
     wait_for(lambda: session.spec.preset == "teaching", what="preset")
     wait_for(lambda: sigma.value == 0.2 and c.widgets["rounds.strides"].value == "20,12", what="sync")
     assert len(session.log) == n_log + 1
+    c.btn_reset.value = True  # Reset asks for a confirming second click
     c.btn_reset.value = True
     wait_for(lambda: session.n_snapshots == 1, what="reset")
 
@@ -297,9 +301,9 @@ def test_plot_series_mark_round_boundaries():
     snaps = [S(round=r, phase=p, pos_error=e, rot_error=2 * e, ess=10.0, n_particles=100, entropy=1.0)
              for r, p, e in [(0, "init", 1.0), (0, "update", 0.8), (1, "reinit", 0.6), (1, "update", 0.4)]]
     d = series_from_history(snaps)
-    assert list(d["x"]) == [0, 1, 1.5, 1.5, 2, 3]
-    assert list(d["shade"]) == [0, 0, 0, 1, 1, 1]
-    assert d["pos"][2] == pytest.approx(0.7)  # interpolated: the error line is unchanged
+    assert list(d["x"]) == [1, 1.5, 1.5, 2]  # one sample per scored frame (the updates)
+    assert list(d["shade"]) == [0, 0, 1, 1]
+    assert d["pos"][1] == pytest.approx(0.6)  # interpolated: the error line is unchanged
 
 
 def test_status_and_history_text(session):

@@ -111,10 +111,10 @@ def close_webgl_toast(page):
 
 @pytest.fixture(scope="module")
 def viewer(browser_ctx, srv, api):
-    """The explorer opened from the landing page's "Open in explorer" button."""
+    """The explorer opened from the landing page's "Open tiny/walk in the explorer" button."""
     p = Page(browser_ctx.new_page())
     p.page.goto(srv.url + "/")
-    p.page.locator(".card[data-scene='tiny'] a", has_text="Open in explorer").first.click()
+    p.page.locator(".card[data-scene='tiny'] a", has_text="in the explorer").first.click()
     p.page.wait_for_url(re.compile(r"/viewer/o/"), timeout=30_000)
     sid = wait_viewer_ready(p.page, srv)
     close_webgl_toast(p.page)
@@ -130,7 +130,7 @@ def test_landing_page_lists_scenes(browser_ctx, srv):
         card = p.page.locator(".card[data-scene='tiny']")
         card.wait_for(timeout=20_000)
         assert "walk · 6 frames" in card.inner_text()
-        link = card.get_by_role("link", name="Open in explorer")
+        link = card.get_by_role("link", name="Open tiny/walk in the explorer")  # each button names its window
         assert link.get_attribute("href") == "/viewer/?scene=tiny&sequence=walk"
         p.page.wait_for_function("() => document.querySelector('.card img').naturalWidth > 0", timeout=20_000)
         assert p.page.get_by_role("link", name=re.compile("OpenAPI")).get_attribute("href") == "/docs"

@@ -155,7 +155,8 @@ def test_export_and_api_upload(tiny_root, tmp_path):  # noqa: F811
             "name": "run 1.sg2rec", "scene": "tiny", "sequence": "walk", "branches": 2}
         assert listed[0]["snapshots"] == n_rec
         bad = c.post("/api/recordings", content=b"garbage")
-        assert bad.status_code == 400 and "unreadable recording" in bad.json()["detail"]
+        detail = bad.json()["detail"]  # one clean line: no server temp path, no Python message
+        assert bad.status_code == 400 and "is not an SG2Loc recording" in detail and "/tmp" not in detail
         png = c.get(f"/api/sessions/{sid}/export.png")
         assert png.status_code == 200 and Image.open(io.BytesIO(png.content)).size == (640, 520)
         n = c.get(f"/api/sessions/{sid}/state").json()["snapshots"]

@@ -12,6 +12,7 @@ import logging
 import threading
 import time
 
+import numpy as np
 import viser
 
 from ..session import Session, _short
@@ -30,6 +31,7 @@ from .scene import COLOR_MODES, WALL_MODES, MapView
 from .timeline import TimelineView
 
 log = logging.getLogger("sg2loc.app")
+PANEL_MARGIN = 40  #: px the docked image panel is wider than its images
 
 PHASE_TEXT = {
     "init": "init: particles spread uniformly over the floor",
@@ -51,28 +53,52 @@ def format_timings(t: dict) -> str:
     return f"{total * 1e3:.0f} ms" + (f" ({', '.join(parts)})" if parts else "")
 
 
-def status_text(session: Session, snap, draw_ms: float | None = None, live: bool = True) -> str:
-    """One status line (markdown): round, frame, phase, counts, errors, timings.
+STATUS_LINES = 6  #: the status block always has this many lines, so the controls below it never move
+BLANK_LINE = "&nbsp;"
+
+
+def has_estimate(snap) -> bool:
+    """False before the run's first update: at init every particle weighs the same, so the
+    "MLE" would only be particle 0 (often outside the room); nothing is drawn as an estimate."""
+    return snap is not None and snap.phase != "init"
+
+
+def fixed_lines(lines: list[str], n: int = STATUS_LINES) -> str:
+    """``lines`` padded with blank lines (or cut) to exactly ``n`` markdown lines."""
+    lines = [ln if ln else BLANK_LINE for ln in lines[:n]]
+    lines += [BLANK_LINE] * (n - len(lines))
+    return "  \n".join(lines)
+
+
+def status_text(session: Session, snap, draw_ms: float | None = None, live: bool = True,
+                head: str = "") -> str:
+    """The status block (markdown), always :data:`STATUS_LINES` lines: ``head`` (the timeline's
+    "viewing snapshot" line, or the live notice), round/frame/phase, counts and errors, the depth
+    refinement's decision (or blank), timings, and what the phase did.
 
     ``live``: ``snap`` is the newest snapshot, and "next" is the phase the session runs next;
     otherwise (the timeline is rewound) every field, "next" included, is the stored snapshot's."""
     if snap is None:
-        return "no step yet"
+        return fixed_lines([head, "no step yet"])
     L = len(session.window)
-    err = "" if snap.pos_error is None else f" · error **{snap.pos_error:.2f} m / {snap.rot_error:.1f}°**"
+    if not has_estimate(snap):
+        err = " · error – (no estimate before the first update)"
+    else:
+        err = "" if snap.pos_error is None else f" · error **{snap.pos_error:.2f} m / {snap.rot_error:.1f}°**"
     st = session.state if live else getattr(snap, "state", None)
     nxt = getattr(st, "next_phase", None)
     nxt = "" if nxt is None else (f" (next: {nxt})" if live else f" (then: {nxt})")
     t = format_timings(snap.timings)
     draw = "" if draw_ms is None else f" · draw {draw_ms:.0f} ms"
     dr = getattr(snap, "depth_refine", None)
-    depth = "" if dr is None else f"{decision_text(dr)}  \n"
-    return (f"round **{snap.round + 1}/{snap.n_rounds}** · frame **{snap.frame + 1}/{L}** · "
-            f"phase **{snap.phase}**{nxt} · stride {snap.stride}  \n"
-            f"N **{snap.n_particles}** · ESS {snap.ess:.1f} · entropy {snap.entropy:.2f}{err}  \n"
-            f"{depth}"
-            f"<small>step {snap.step}: filter {t}{draw}</small>  \n"
-            f"<small>{PHASE_TEXT.get(snap.phase, '')}</small>")
+    return fixed_lines([
+        head or "<small>live: the newest snapshot</small>",
+        f"round **{snap.round + 1}/{snap.n_rounds}** · frame **{snap.frame + 1}/{L}** · "
+        f"phase **{snap.phase}**{nxt} · stride {snap.stride}",
+        f"N **{snap.n_particles}** · ESS {snap.ess:.1f} · entropy {snap.entropy:.2f}{err}",
+        "" if dr is None else decision_text(dr),
+        f"<small>step {snap.step}: filter {t}{draw}</small>",
+        f"<small>{PHASE_TEXT.get(snap.phase, '')}</small>"])
 
 
 def history_text(entries: list[dict], n: int = 8) -> str:
@@ -124,9 +150,12 @@ class Viewer:
         self.last_draw_ms: float | None = None
         self.renders = 0
         self.pov: str | None = None  #: "mle" / "gt" while looking through that camera
+        self.map_mode = False  #: the top-down 2D map view is on (scene graph hidden)
+        self._camera_client = client  #: whose camera "follow the estimate" moves
         self.cursor: int | None = None  #: the timeline's snapshot index; None = live (the newest)
         self._shown = None  #: (index, snapshot) drawn last
         self.last_pick: int | None = None  #: particle index of the last 3D click (None: missed)
+        self._from_timeline = False  #: render() called by the timeline (scrub / Live), not a new step
         self._render_lock = threading.RLock()  #: render() runs on the worker and on GUI callback threads
         g = target.gui
         scenes = scenes or list(session.root.scenes)
@@ -136,20 +165,32 @@ class Viewer:
         self.cameras = CamerasView(target, session.window.intrinsics)
 
         self.header = g.add_markdown(self._header())
-        self.status = g.add_markdown("starting…")
+        self._teleport_frame: int | None = None  #: the frame after which the query was teleported
+        self.status_head = ""  #: a one-off first status line (a teleport's notice) until the next step
+        self.status = g.add_markdown(fixed_lines(["starting…"]))
         self.encoder_line = g.add_markdown("")  #: the learned encoder's training progress, while it trains
-        self.explain_md = g.add_markdown("")
         self.particles = ParticlesView(target)
         self.controls = Controls(self, scenes)
         self.controls.build_run()
-        self.timeline = TimelineView(self)
+        self.teaching = TeachingView(self)  # the lesson card right after the Run buttons
+        self.explain_md = self.teaching.explain_md
+        # viser 1.1.1 docks panels only at the left/right edges (or split in a side column): no
+        # full-width strip under the 3D view, so the plots come right after the Run buttons and
+        # the lesson card (Step stays above the fold at 1280x720).
         with g.add_folder("Plots", expand_by_default=True):
             self.plots = PlotsView(target)
+        with g.add_folder("Camera", expand_by_default=True):
+            self.btn_topdown = g.add_button("Top-down map (2D)", icon=viser.Icon.MAP,
+                                            hint="Straight above the room, scene graph hidden: the particle cloud "
+                                                 "and its modes read as on a map (RViz/AMCL)")
+            self.follow = g.add_checkbox("camera follows the estimate", initial_value=False,
+                                         hint="After each step the view moves with the MLE")
+            self.btn_view_home = g.add_button("Overview", icon=viser.Icon.HOME)
+        self.timeline = TimelineView(self)
         self.depth = DepthRefineView(self)
         self.controls.build_query()
         self.controls.build_params()
         self.compare = CompareView(self)
-        self.teaching = TeachingView(self)
         self.kidnap = KidnapView(self)
         self.recordings = RecordingsView(self)
         self.retrieval = RetrievalView(self)
@@ -164,7 +205,6 @@ class Viewer:
             self.point_size = g.add_slider("particle size", 0.01, 0.2, 0.01, 0.06)
             self.btn_view_mle = g.add_button("View from MLE camera", icon=viser.Icon.CAMERA)
             self.btn_view_gt = g.add_button("View from GT camera", icon=viser.Icon.CAMERA)
-            self.btn_view_home = g.add_button("Overview", icon=viser.Icon.HOME)
         with g.add_folder("History", expand_by_default=True):
             self.history = g.add_markdown(history_text([]))
 
@@ -178,15 +218,17 @@ class Viewer:
         self.btn_view_mle.on_click(lambda ev: self._view_from(ev, "mle"))
         self.btn_view_gt.on_click(lambda ev: self._view_from(ev, "gt"))
         self.btn_view_home.on_click(lambda ev: self._overview(ev))
+        self.btn_topdown.on_click(lambda ev: self.top_down(ev.client or self.client))
+        self.follow.on_update(lambda ev: self._follow_toggled(ev))
 
         self.image_panel = g.add_panel()
         with self.image_panel.add_tab("Query and patch labels", viser.Icon.PHOTO):
-            self.images = ImagesView(target, self._names())
+            self.images = ImagesView(target, self._names(), on_resize=self._images_resized)
         with self.image_panel.add_tab("Inspector", viser.Icon.ZOOM_IN):
             self.inspector = InspectorView(self)
         self.image_panel.dock_left()
         target.scene.on_click()(self._scene_click)
-        self.image_panel.set_width(320)
+        self.image_panel.set_width(self.images.width + PANEL_MARGIN)
 
         if set_camera:
             self.home_camera(client)
@@ -194,8 +236,14 @@ class Viewer:
         snap = session.latest()
         if snap is not None:
             self.render(snap)
+        self.teaching.autostart()
 
     # ---- helpers -------------------------------------------------------------------------
+    def _images_resized(self, width: int) -> None:
+        """The image size slider: widen the docked panel to fit, redraw the images."""
+        self.image_panel.set_width(width + PANEL_MARGIN)
+        self.redraw()
+
     def _header(self) -> str:
         s = self.session
         rep = getattr(s, "replayed", None)
@@ -251,14 +299,56 @@ class Viewer:
             return
         self.cameras.mle_frustum.visible = False  # both: they nearly coincide when converged
         self.cameras.gt_frustum.visible = False
+        self.cameras.show_inspected(None)
         self.particles.cloud.visible = False
         self.particles.ticks.visible = False
         m = self.map
         for h in [*m.nodes, *m.labels] + ([m.edges] if m.edges is not None else []):
             h.visible = False
 
+    def top_down(self, client) -> None:
+        """The 2D map mode: the camera straight above the room, looking down, and the scene
+        graph's nodes, labels and edges hidden, so the particle cloud and its modes read."""
+        if self.pov is not None:  # leave a camera's point of view first
+            self.pov = None
+        self.map_mode = True
+        self.map.set_graph_visible(False)
+        if client is not None:
+            fov = float(getattr(client.camera, "fov", None) or 0.9)
+            aspect = float(getattr(client.camera, "aspect", None) or 1.6)
+            pos, target = self.map.top_view(fov, aspect)
+            with client.atomic():
+                client.camera.up_direction = (0.0, 0.0, 1.0)
+                client.camera.position = tuple(float(v) for v in pos)
+                client.camera.look_at = tuple(float(v) for v in target)
+        self.redraw()
+        self.notify("Top-down map", "scene graph hidden; press Overview for the 3D view")
+
+    def _follow_toggled(self, ev) -> None:
+        if ev.client is not None:
+            self._camera_client = ev.client
+        if self.follow.value:
+            self._follow_estimate()
+
+    def _follow_estimate(self) -> None:
+        """Move the camera with the MLE, keeping its offset from what it looks at."""
+        c, T = self._camera_client, self.cameras.last_mle
+        if c is None or T is None or self.pov is not None:
+            return
+        try:
+            pos = np.asarray(c.camera.position, float)
+            look = np.asarray(c.camera.look_at, float)
+        except Exception:  # noqa: BLE001 - a client gone
+            return
+        d = np.array([T[0, 3] - look[0], T[1, 3] - look[1], 0.0])
+        with c.atomic():
+            c.camera.position = tuple(float(v) for v in pos + d)
+            c.camera.look_at = tuple(float(v) for v in look + d)
+
     def _overview(self, ev) -> None:
         self.pov = None
+        self.map_mode = False
+        self.map.show_graph = bool(self.show_graph.value)
         self.map.refresh()
         self.home_camera(ev.client or self.client)
         snap = self.session.latest()
@@ -293,7 +383,11 @@ class Viewer:
                     return
                 self.cursor = max(int(index), s.n_snapshots - len(s.snapshots()))
             if snap is not None:
-                self.render(snap, self.cursor)
+                self._from_timeline = True
+                try:
+                    self.render(snap, self.cursor)
+                finally:
+                    self._from_timeline = False
 
     def redraw(self) -> None:
         self.show_index(self.cursor)
@@ -321,6 +415,8 @@ class Viewer:
 
     def _render(self, snap, index: int | None) -> None:
         t0 = time.perf_counter()
+        if self._teleport_frame is not None and int(snap.frame) > self._teleport_frame:
+            self._clear_teleport()  # the filter has seen the jump: the GT camera is there now
         s = self.session
         n = s.n_snapshots
         idx = n - 1 if index is None else int(index)
@@ -338,9 +434,8 @@ class Viewer:
         bp = self.compare.prepare(idx)
         rp = self.retrieval.prepare(snap)
         dp = self.depth.prepare(s, snap)
-        status = status_text(s, snap, self.last_draw_ms, live=index is None)
-        if index is not None:
-            status = f"**viewing snapshot {idx} of {n - 1}** (timeline; **Live** returns to {n - 1})  \n" + status
+        head = "" if index is None else f"**viewing snapshot {idx} of {n - 1}** (timeline; **Live** returns to {n - 1})"
+        status = status_text(s, snap, self.last_draw_ms, live=index is None, head=self.status_head or head)
         prev = None
         if idx > 0 and self.teaching.on.value:
             try:
@@ -363,6 +458,9 @@ class Viewer:
             self._hide_for_pov()
         self._shown = (idx, snap)
         self.timeline.sync(idx, n, index is None)
+        self.inspector.follow(snap, rescore=self._from_timeline)
+        if self.follow.value:
+            self._follow_estimate()
         self.last_draw_ms = (time.perf_counter() - t0) * 1e3
         self.renders += 1
 
@@ -384,6 +482,8 @@ class Viewer:
             self.notify("Branches dropped",
                         f"{what} removed the other branches ({', '.join(dropped)}): a run starts with one "
                         f"branch. Save a recording first to keep them.")
+        if kind in ("opened", "reset", "branch"):
+            self._clear_teleport()
         if kind == "opened":
             self.cursor = None
             if info.get("map_changed"):
@@ -414,6 +514,8 @@ class Viewer:
             self.controls.sync_encoder()
         elif kind in ("branch", "compare", "teleport"):
             self.cursor = None
+            if kind == "teleport":
+                self._show_teleport(session, int(info.get("frame", 0)))
             if kind != "teleport":
                 self.controls.sync_from_session()
             self.images.reset()
@@ -426,6 +528,24 @@ class Viewer:
         elif kind == "playing":
             self.controls.set_playing(bool(info.get("playing")))
         self.history.content = history_text(session.log)
+
+    def _show_teleport(self, session: Session, k: int) -> None:
+        """Teleport (kidnap): say so in the status and draw where the query goes, at once."""
+        self._teleport_frame = k
+        seg = session.segments[-1] if getattr(session, "segments", None) else None
+        where = f" to {seg[0]} frame {seg[1]}" if seg else ""
+        self.status_head = (f"**teleported{where}:** from frame {k + 2} the query is there (thick green "
+                            "camera); the filter is not told")
+        T = session.window.gt(k + 1) if k + 1 < len(session.window) else None
+        with self.target.atomic():
+            self.cameras.show_teleport(T)
+        self.notify("Teleported", f"the query jumps{where} after frame {k + 1}; step to see whether the "
+                                  "filter notices")
+
+    def _clear_teleport(self) -> None:
+        self._teleport_frame = None
+        self.status_head = ""
+        self.cameras.show_teleport(None)
 
     @staticmethod
     def _encoder_line(session: Session) -> str:

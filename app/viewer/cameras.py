@@ -46,7 +46,7 @@ class CamerasView:
 
     def set_intrinsics(self, intr, scale: float = 0.5) -> None:
         """(Re)create the frustums for a camera model (on open / scene change)."""
-        for name in ("gt_frustum", "mle_frustum", "gt_path", "est_path", "box", "inspected"):
+        for name in ("gt_frustum", "mle_frustum", "gt_path", "est_path", "box", "inspected", "teleport"):
             h = getattr(self, name, None)
             if h is not None:
                 h.remove()
@@ -70,25 +70,31 @@ class CamerasView:
         self._frame_key = None
         self._box = None
         self.inspected = None
+        self.teleport = sc.add_camera_frustum("/cams/teleport", fov=fov, aspect=aspect, scale=scale, color=GT_COLOR,
+                                              thickness=0.04, cast_shadow=False, receive_shadow=False, visible=False)
+        self.teleport_label = sc.add_label("/cams/teleport/label", "the query after the teleport",
+                                           position=(0.0, 0.0, -0.1), font_screen_scale=1.0, visible=True)
 
     def prepare(self, session, snap) -> CameraPayload:
         win = session.window
         k = int(snap.frame)
+        # No estimate before the first update (uniform weights: the "MLE" would be particle 0).
+        mle_pose = snap.mle_pose if snap.phase != "init" else None
         gt = pose_to_viser(snap.gt_pose) if snap.gt_pose is not None else None
-        mle = pose_to_viser(snap.mle_pose) if snap.mle_pose is not None else None
+        mle = pose_to_viser(mle_pose) if mle_pose is not None else None
         self.last_gt = None if snap.gt_pose is None else np.asarray(snap.gt_pose, float)
-        self.last_mle = None if snap.mle_pose is None else np.asarray(snap.mle_pose, float)
+        self.last_mle = None if mle_pose is None else np.asarray(mle_pose, float)
         key = (id(win), k)
         gt_img = None
         if key != self._frame_key:
             gt_img = resize_width(np.asarray(win.frames[k].rgb), IMAGE_WIDTH)
             self._frame_key = key
         mle_img = None
-        if snap.mle_pose is not None:
-            rgb, _, _ = render_map(session.graph, snap.mle_pose, self._render_intr)
+        if mle_pose is not None:
+            rgb, _, _ = render_map(session.graph, mle_pose, self._render_intr)
             mle_img = rgb
         gts = [win.gt(j)[:3, 3] for j in range(k + 1) if win.gt(j) is not None]
-        est = [T[:3, 3] for r, f, T in snap.state.frame_mles if r == snap.round]
+        est = [T[:3, 3] for r, f, T in snap.state.frame_mles if r == snap.round] if mle_pose is not None else []
         if snap.box is not None:
             self._box = (snap.round, np.asarray(snap.box[0], float), float(snap.box[1]))
         box = None
@@ -136,6 +142,15 @@ class CamerasView:
             return
         self.inspected.position, self.inspected.wxyz = pose_to_viser(T)
         self.inspected.visible = True
+
+    def show_teleport(self, T) -> None:
+        """A thick green frustum where the query jumps to (the next frame's GT after a teleport),
+        drawn at once, before the filter sees that frame; None hides it."""
+        if T is None:
+            self.teleport.visible = False
+            return
+        self.teleport.position, self.teleport.wxyz = pose_to_viser(np.asarray(T, float))
+        self.teleport.visible = True
 
     def view_from(self, client, which: str) -> bool:
         """Move ``client``'s camera to the MLE or GT pose (False if there is none yet)."""

@@ -148,6 +148,8 @@ class Controls:
         self.session = viewer.session
         self._sync = threading.local()
         self.widgets: dict[str, Any] = {}
+        self._reset_lock = threading.Lock()
+        self._reset_timer: threading.Timer | None = None
 
         self.params = {p.key: p for p in (*FILTER_PARAMS, *ENCODER_PARAMS)}
         self._docs = field_docs()
@@ -172,7 +174,7 @@ class Controls:
         self.btn_round.on_click(lambda ev: self._call(self.session.step, "round"))
         self.btn_all.on_click(lambda ev: self._call(self.session.step, "all"))
         self.btn_play.on_click(lambda ev: self._toggle_play())
-        self.btn_reset.on_click(lambda ev: self._call(self.session.reset, int(self.seed.value)))
+        self.btn_reset.on_click(lambda ev: self._reset_clicked())
         self.speed.on_update(self._guard(lambda ev: self._call(self.session.set_speed, float(self.speed.value))))
         self.seed.on_update(self._guard(lambda ev: self._call(self.session.reset, int(self.seed.value))))
 
@@ -294,6 +296,37 @@ class Controls:
                 self.sync_from_session()
 
         fut.add_done_callback(done)
+
+    RESET_LABEL = "Reset"
+    CONFIRM_LABEL = "Confirm reset (click again)"
+    confirm_seconds = 4.0  #: how long the second click of a reset stays armed
+
+    def _reset_clicked(self) -> None:
+        """A reset wipes the run: the first click only arms it (the button asks to confirm for
+        :attr:`confirm_seconds`), the second resets; a click aimed elsewhere cannot wipe a run."""
+        with self._reset_lock:
+            armed = self._reset_timer is not None
+            if armed:
+                self._reset_timer.cancel()
+                self._reset_timer = None
+            else:
+                self._reset_timer = threading.Timer(self.confirm_seconds, self._disarm_reset)
+                self._reset_timer.daemon = True
+                self._reset_timer.start()
+        if armed:
+            self._show_reset(False)
+            self._call(self.session.reset, int(self.seed.value))
+        else:
+            self._show_reset(True)
+
+    def _disarm_reset(self) -> None:
+        with self._reset_lock:
+            self._reset_timer = None
+        self._show_reset(False)
+
+    def _show_reset(self, armed: bool) -> None:
+        self.btn_reset.label = self.CONFIRM_LABEL if armed else self.RESET_LABEL
+        self.btn_reset.color = "red" if armed else "gray"
 
     def _toggle_play(self) -> None:
         if self.session.playing:

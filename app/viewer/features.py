@@ -18,15 +18,46 @@ from .common import pose_to_viser
 from .teaching import LESSON_BY_TITLE, LESSONS, explain, weight_modes
 
 MAX_MODE_LABELS = 4
+GIZMO_ABOVE = 0.4  #: m the pose gizmo sits above the highest particle
+
+
+VIEW_KEY = ("**Key:** <span style='color:#1eaa3c'>■ green camera</span>: ground truth (GT, where the query "
+            "camera really was) · <span style='color:#2864eb'>■ blue camera</span>: the estimate (MLE) · "
+            "dots: particles, dark (light) → yellow (heavy)  \n"
+            "<small>**MLE**: the maximum-likelihood estimate, the pose of the heaviest particle. "
+            "**ESS**: effective sample size 1/Σw², how many particles really carry the weight "
+            "(N when all weigh the same, 1 when one has it all). "
+            "**stride**: the pixel spacing of the query rays scored this round (coarse rounds: large)."
+            "</small>")
+
+
+def lesson_for(spec):
+    """The lesson whose window and preset ``spec`` opens exactly (the landing page's lesson
+    links), or None."""
+    for ls in LESSONS:
+        if (spec.scene, spec.sequence, int(spec.start), int(spec.length or 0), spec.preset) == \
+                (ls.scene, ls.sequence, ls.start, ls.length, ls.preset) and not getattr(spec, "overrides", None):
+            return ls
+    return None
+
+
+def teaching_default(session) -> bool:
+    """Teaching mode starts on for the sample scenes the lessons use (a visitor's first view)."""
+    return session.spec.scene in {ls.scene for ls in LESSONS}
 
 
 class TeachingView:
+    """Built right after the Run buttons: the lesson card sits next to the buttons it refers to."""
+
     def __init__(self, viewer):
         self.viewer = viewer
         g = viewer.target.gui
-        with g.add_folder("Teaching", expand_by_default=False):
-            self.on = g.add_checkbox("teaching mode", initial_value=False,
+        on = teaching_default(viewer.session)
+        with g.add_folder("Teaching", expand_by_default=on):
+            self.on = g.add_checkbox("teaching mode", initial_value=on,
                                      hint="Explain each phase with its live numbers")
+            self.key_md = g.add_markdown(VIEW_KEY, visible=on)
+            self.explain_md = g.add_markdown("")
             self.lesson = g.add_dropdown("lesson", options=tuple(ls.title for ls in LESSONS),
                                          initial_value=LESSONS[0].title)
             self.btn_lesson = g.add_button("Start lesson", icon=viser.Icon.SCHOOL, color="violet")
@@ -38,9 +69,23 @@ class TeachingView:
         self.mode_labels = [viewer.target.scene.add_label(
             f"/teaching/mode_{i}", "", position=(0.0, 0.0, 0.0), visible=False, font_screen_scale=1.1)
             for i in range(MAX_MODE_LABELS)]
-        self.on.on_update(lambda ev: self.viewer.redraw())
+        self.on.on_update(lambda ev: self._toggled())
         self.btn_lesson.on_click(lambda ev: self.start_lesson(self.lesson.value))
         self.btn_contrast.on_click(lambda ev: self.compare_contrast())
+
+    def autostart(self) -> bool:
+        """A session opened at a lesson's exact window (a landing page lesson link): start it."""
+        s = self.viewer.session
+        ls = lesson_for(s.spec)
+        if ls is None or getattr(s, "replayed", None) or s.n_snapshots > 1:
+            return False
+        self.lesson.value = ls.title
+        self.start_lesson(ls.title)
+        return True
+
+    def _toggled(self) -> None:
+        self.key_md.visible = bool(self.on.value)
+        self.viewer.redraw()
 
     def modes(self, snap) -> list[tuple[np.ndarray, str]]:
         """(position, text) of the snapshot's weight modes while teaching mode is on (else [])."""
@@ -125,6 +170,7 @@ class KidnapView:
                                            min=0.0, max=0.99, step=0.01)
             self.btn_alpha = g.add_button("Apply α (augmented MCL)")
         self.gizmo = None
+        self._gizmo_dz = 0.0
         c = viewer.controls
         self.btn_teleport.on_click(lambda ev: c._call(viewer.session.teleport, int(self.start.value), self.seq.value))
         self.btn_global.on_click(lambda ev: c._call(viewer.session.reinit_global))
@@ -148,6 +194,10 @@ class KidnapView:
                 pos[2] = g.floor_z + 1.6
                 yaw = 0.0
             wxyz = (np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2))
+            pos = np.array(pos, float)
+            z = self.gizmo_height(pos[2])
+            self._gizmo_dz = z - pos[2]  # drawn higher; the estimate keeps the camera's height
+            pos[2] = z
             self.gizmo = v.target.scene.add_transform_controls(
                 "/pose_estimate", scale=0.8, position=tuple(float(x) for x in pos), wxyz=wxyz,
                 active_axes=(True, True, False), disable_rotations=False, depth_test=False)
@@ -155,19 +205,45 @@ class KidnapView:
             self.gizmo.remove()
             self.gizmo = None
 
+    def gizmo_height(self, z: float) -> float:
+        """The gizmo sits above the particle cloud (else the points hide its handles)."""
+        snap = self.viewer.displayed()
+        if snap is None or len(snap.xyz) == 0:
+            return float(z)
+        return max(float(z), float(np.max(np.asarray(snap.xyz)[:, 2])) + GIZMO_ABOVE)
+
     def gizmo_pose(self) -> tuple[np.ndarray, float] | None:
         if self.gizmo is None:
             return None
         w, x, y, z = (float(a) for a in self.gizmo.wxyz)
         yaw = float(np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)))  # the gizmo's +x heading
-        return np.asarray(self.gizmo.position, float), yaw
+        p = np.asarray(self.gizmo.position, float).copy()
+        p[2] -= self._gizmo_dz
+        return p, yaw
 
     def set_pose(self) -> None:
         gp = self.gizmo_pose()
         if gp is None:
             self.viewer.notify("Pose estimate", "tick 'pose estimate gizmo' and drag it first")
             return
-        self.viewer.controls._call(self.viewer.session.set_pose, gp[0], gp[1], float(self.edge.value))
+        v = self.viewer
+        xyz, yaw, edge = gp[0], gp[1], float(self.edge.value)
+        try:
+            fut = v.session.set_pose(xyz, yaw, edge)
+        except Exception as e:  # noqa: BLE001 - a bad pose or a closed session: one line
+            v.notify("Pose estimate not set", getattr(e, "message", str(e)), error=True)
+            return
+        v.notify("Setting the pose estimate", f"particles in a {edge:g} m cube around "
+                                              f"({xyz[0]:.2f}, {xyz[1]:.2f}), heading {np.degrees(yaw):.0f}°")
+
+        def done(f):
+            exc = f.exception()
+            if exc is not None:
+                v.notify("Pose estimate not set", getattr(exc, "message", str(exc)), error=True)
+            else:
+                v.notify("Pose estimate set", f"{f.result().n_particles} particles around "
+                                              f"({xyz[0]:.2f}, {xyz[1]:.2f}); step to see the filter refine it")
+        fut.add_done_callback(done)
 
 
 class RecordingsView:

@@ -15,12 +15,18 @@ from sg2loc.io.visualize import depth_image
 from ..session import predicted_confidence
 from .common import hex_color, instance_color, patch_grid_image, resize_width, upscale_nearest
 
-PANEL_WIDTH = 320  #: px; GUI images show at natural size up to the panel width
+PANEL_WIDTH = 320  #: px; the inspector's images (GUI images show at natural size up to the panel width)
+IMAGE_WIDTH = 320  #: px; the query and label images by default (the size slider changes it; 400+ squeezes the 3D view at 1280x720)
+WIDTH_RANGE = (240, 800)
+OVERLAY_ALPHA = 0.45  #: opacity of the predicted labels drawn over the query RGB
+AGREE_COLOR = (40, 200, 80)
+DISAGREE_COLOR = (230, 40, 40)
 
 
 @dataclass
 class ImagePayload:
-    query: np.ndarray | None  #: RGB | depth strip, only when the frame changed
+    query: np.ndarray | None  #: the query RGB (labels over it, if asked), only when it changed
+    depth: np.ndarray | None  #: the query depth (turbo), with the RGB
     predicted: np.ndarray | None
     mle: np.ndarray | None
     gt: np.ndarray | None
@@ -44,6 +50,37 @@ def query_strip(frame, width: int = PANEL_WIDTH) -> np.ndarray:
     dep = np.ascontiguousarray(cv2.resize(dep, (half, rgb.shape[0]), interpolation=cv2.INTER_NEAREST))
     gap = np.full((rgb.shape[0], width - 2 * half + 2, 3), 255, np.uint8)
     return np.ascontiguousarray(np.hstack([rgb[:, :-1], gap, dep[:, :-1]]))
+
+
+def label_overlay(rgb: np.ndarray, pred: np.ndarray, ref: np.ndarray | None = None,
+                  alpha: float = OVERLAY_ALPHA) -> np.ndarray:
+    """The query RGB (H, W, 3) uint8 with the predicted patch labels (rows, cols) blended over
+    it in instance colours (patches with no prediction left clear); with ``ref`` (the labels
+    rendered at the MLE), each predicted patch also gets a border: green where it agrees with
+    ``ref``, red where it does not."""
+    rgb = np.asarray(rgb, np.uint8)
+    H, W = rgb.shape[:2]
+    pred = np.asarray(pred)
+    rows, cols = pred.shape
+    lut = {int(i): instance_color(int(i)) for i in np.unique(pred)}
+    small = np.array([[lut[int(v)] for v in row] for row in pred], np.uint8).reshape(rows, cols, 3)
+    big = cv2.resize(small, (W, H), interpolation=cv2.INTER_NEAREST)
+    on = cv2.resize((pred > 0).astype(np.uint8), (W, H), interpolation=cv2.INTER_NEAREST).astype(bool)
+    out = rgb.astype(np.float32)
+    out[on] = (1 - alpha) * out[on] + alpha * big[on].astype(np.float32)
+    out = out.astype(np.uint8)
+    if ref is not None:
+        ref = np.asarray(ref)
+        t = max(1, min(H // rows, W // cols) // 8)
+        for r in range(rows):
+            for c in range(cols):
+                if pred[r, c] <= 0:
+                    continue
+                col = AGREE_COLOR if ref[r, c] == pred[r, c] else DISAGREE_COLOR
+                y0, y1 = r * H // rows, (r + 1) * H // rows - 1
+                x0, x1 = c * W // cols, (c + 1) * W // cols - 1
+                cv2.rectangle(out, (x0 + t // 2, y0 + t // 2), (x1 - t // 2, y1 - t // 2), col, t)
+    return np.ascontiguousarray(out)
 
 
 def match_stats(pred, mle, gt) -> str:
@@ -108,11 +145,21 @@ def legend_html(ids, names: dict[int, str]) -> str:
 class ImagesView:
     """Builds its GUI in the current GUI container (the viewer puts it in a docked panel)."""
 
-    def __init__(self, target, names: dict[int, str] | None = None):
+    def __init__(self, target, names: dict[int, str] | None = None, on_resize=None):
         self.target = target
         self.names = names or {}
+        self.width = IMAGE_WIDTH
+        self._on_resize = on_resize  #: called with the new width (the viewer widens its panel, redraws)
         g = target.gui
-        self.query = g.add_image(blank(aspect=32 / 9), label="query RGB | depth (turbo, 0–6 m)", format="jpeg")
+        self.size = g.add_slider("image width (px)", WIDTH_RANGE[0], WIDTH_RANGE[1], 40, IMAGE_WIDTH,
+                                 hint="The query and label images fill this width (the panel follows)")
+        self.overlay = g.add_checkbox("predicted labels over the query RGB", initial_value=False,
+                                      hint="The encoder's patch labels blended over the query image")
+        self.agreement = g.add_checkbox("agreement mask (vs the MLE render)", initial_value=False,
+                                        hint="A border per predicted patch: green where it names the object the "
+                                             "MLE's render sees there, red where not")
+        self.query = g.add_image(blank(self.width), label="query RGB", format="jpeg")
+        self.depth = g.add_image(blank(self.width), label="query depth (turbo, 0–6 m)", format="jpeg")
         self.predicted = g.add_image(blank(), label=predicted_title("simulated"), format="png")
         self.confidence = g.add_image(blank(), label="encoder confidence per patch (top object probability: "
                                                      "dark 0 … yellow 1)", format="png", visible=False)
@@ -124,6 +171,20 @@ class ImagesView:
         self._pred_key = None
         self._conf_key = None
         self._legend_ids: tuple = ()
+        self.size.on_update(lambda ev: self.set_width(int(self.size.value)))
+        self.overlay.on_update(lambda ev: self._options_changed())
+        self.agreement.on_update(lambda ev: self._options_changed())
+
+    def set_width(self, width: int) -> None:
+        self.width = int(np.clip(width, *WIDTH_RANGE))
+        self.reset()
+        if self._on_resize is not None:
+            self._on_resize(self.width)
+
+    def _options_changed(self) -> None:
+        self._frame_key = None
+        if self._on_resize is not None:
+            self._on_resize(self.width)
 
     def set_names(self, names: dict[int, str]) -> None:
         self.names = dict(names)
@@ -138,19 +199,36 @@ class ImagesView:
         win = session.window
         k = int(snap.frame)
         key = (id(win), k)
-        query = None
-        if key != self._frame_key:
-            query = query_strip(win.frames[k], PANEL_WIDTH)
-            self._frame_key = key
+        W = self.width
+        query = depth = None
+        pl = snap.predicted_labels
+        over = bool(self.overlay.value) and pl is not None
+        agree = bool(self.agreement.value) and pl is not None and snap.rendered_labels_mle is not None \
+            and snap.phase != "init"
+        qkey = (key, W, over, agree, None if not (over or agree) else (pl.tobytes(), None if not agree else
+                                                                       snap.rendered_labels_mle.tobytes()))
+        if qkey != self._frame_key:
+            fr = win.frames[k]
+            query = resize_width(np.asarray(fr.rgb), W)
+            if over or agree:
+                base = query if over else query.copy()
+                query = label_overlay(base, pl, snap.rendered_labels_mle if agree else None,
+                                      alpha=OVERLAY_ALPHA if over else 0.0)
+            d = fr.depth if fr.depth is not None else np.zeros(fr.rgb.shape[:2], np.float32)
+            depth = np.ascontiguousarray(cv2.resize(depth_image(d), (W, query.shape[0]),
+                                                    interpolation=cv2.INTER_NEAREST))
+            self._frame_key = qkey
         pred = mle = gt = None
-        pkey = (key, None if snap.predicted_labels is None else snap.predicted_labels.tobytes())
-        if snap.predicted_labels is not None and pkey != self._pred_key:
-            pred = patch_grid_image(snap.predicted_labels, PANEL_WIDTH)
+        pkey = (key, W, None if pl is None else pl.tobytes())
+        if pl is not None and pkey != self._pred_key:
+            pred = patch_grid_image(pl, W)
             self._pred_key = pkey
-        if snap.rendered_labels_mle is not None:
-            mle = patch_grid_image(snap.rendered_labels_mle, PANEL_WIDTH)
+        if snap.phase == "init":  # no estimate before the first update
+            mle = blank(W)
+        elif snap.rendered_labels_mle is not None:
+            mle = patch_grid_image(snap.rendered_labels_mle, W)
         if snap.rendered_labels_gt is not None:
-            gt = patch_grid_image(snap.rendered_labels_gt, PANEL_WIDTH)
+            gt = patch_grid_image(snap.rendered_labels_gt, W)
         ids = set()
         for a in (snap.predicted_labels, snap.rendered_labels_mle, snap.rendered_labels_gt):
             if a is not None:
@@ -161,17 +239,17 @@ class ImagesView:
         conf = predicted_confidence(session, snap)
         conf_img = None
         if conf is not None:
-            ckey = (key, conf.tobytes())
+            ckey = (key, W, conf.tobytes())
             if ckey != self._conf_key:
-                conf_img = confidence_grid_image(conf)
+                conf_img = confidence_grid_image(conf, W)
                 self._conf_key = ckey
         stats = match_stats(snap.predicted_labels, snap.rendered_labels_mle, snap.rendered_labels_gt)
         cstats = confidence_stats(conf, snap.predicted_labels)
-        return ImagePayload(query, pred, mle, gt, html, stats + ("  \n" + cstats if cstats else ""),
+        return ImagePayload(query, depth, pred, mle, gt, html, stats + ("  \n" + cstats if cstats else ""),
                             conf_img, conf is not None, predicted_title(getattr(session, "encoder_kind", "")))
 
     def apply(self, p: ImagePayload) -> None:
-        for h, img in ((self.query, p.query), (self.predicted, p.predicted),
+        for h, img in ((self.query, p.query), (self.depth, p.depth), (self.predicted, p.predicted),
                        (self.mle, p.mle), (self.gt, p.gt)):
             if img is not None:
                 h.image = img

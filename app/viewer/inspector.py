@@ -108,7 +108,8 @@ def inspect_snapshot(session, snap, which: str, rank: int = 1) -> dict:
     loc, k, r = session.loc, int(snap.frame), int(snap.round)
     ll, ll_src = particle_log_likelihoods(session, snap)
     pose, weight_rank, title = select_pose(session, snap, which, rank, ll)
-    out = {"which": which, "title": title, "frame": k, "round": r, "phase": snap.phase, "step": int(snap.step),
+    out = {"which": which, "rank": int(rank), "title": title, "frame": k, "round": r, "phase": snap.phase,
+           "step": int(snap.step),
            "ll_source": ll_src, "n": int(snap.n_particles), "shown": int(len(snap.xyz))}
     main = inspect_pose(loc, pose, k, r)
     rows = {"selected": (main, weight_rank, pose)}
@@ -135,31 +136,65 @@ def _fmt(v, f="{:.3f}") -> str:
     return "–" if v is None else f.format(v)
 
 
-def table_markdown(res: dict) -> str:
+TERMS = (("semantic", "observation.lambda_semantic", "lambda_semantic"),
+         ("depth", "observation.lambda_depth", "lambda_depth"), ("rgb", "observation.lambda_rgb", "lambda_rgb"))
+
+
+def deciding_term(res: dict, lambdas: dict[str, float] | None = None) -> str:
+    """Which term made the selected pose score differently from the MLE (or, for the MLE, from
+    GT): the largest λ-weighted difference. One markdown line ("" when there is nothing to compare)."""
+    t = res["table"]
+    lam = lambdas or {}
+    a = t["selected"]
+
+    def diffs(ref):
+        b = t[ref]
+        return {key: lam.get(name, 1.0) * (a[key] - b[key]) for key, _, name in TERMS
+                if a.get(key) is not None and b.get(key) is not None}
+
+    ref, parts = None, {}
+    for cand in ("MLE", "GT"):  # the MLE, unless the selected pose is the MLE itself
+        if cand in t:
+            ref, parts = cand, diffs(cand)
+            if any(abs(v) > 1e-9 for v in parts.values()):
+                break
+    if not parts or all(abs(v) <= 1e-9 for v in parts.values()):
+        return ""  # the same scores as every reference: nothing decided between them
+    b = t[ref]
+    key = max(parts, key=lambda k: abs(parts[k]))
+    ds = (a["combined"] or 0.0) - (b["combined"] or 0.0)
+    word = "higher" if parts[key] > 0 else "lower"
+    return (f"**decided by {key}**: its λ-weighted score is {abs(parts[key]):.3f} {word} than the {ref}'s "
+            f"(the weighted sum s differs by {ds:+.3f}; the likelihood grows with s)")
+
+
+def table_markdown(res: dict, lambdas: dict[str, float] | None = None) -> str:
     cols = list(res["table"])
     head = {"selected": res["title"]}
     lines = [f"**{res['title']}** · step {res['step']} ({res['phase']}), frame {res['frame'] + 1}, "
              f"round {res['round'] + 1}  ",
              "| | " + " | ".join(head.get(c, c) for c in cols) + " |",
              "|---|" + "---|" * len(cols)]
-    keys = (("semantic (0–2)", "semantic", "{:.3f}"), ("depth", "depth", "{:.3f}"), ("RGB (SSIM)", "rgb", "{:.3f}"),
-            ("weighted sum s", "combined", "{:.3f}"), ("log-likelihood", "log_likelihood", "{:.2f}"),
-            ("labels agreeing", None, None), ("weight rank", "weight_rank", "{:d}"),
-            ("likelihood rank", None, None), ("error to GT", None, None))
+    keys = (("semantic (0–2) ↑", "semantic", "{:.3f}"), ("depth ↑", "depth", "{:.3f}"),
+            ("RGB (SSIM) ↑", "rgb", "{:.3f}"),
+            ("weighted sum s ↑", "combined", "{:.3f}"), ("log-likelihood ↑", "log_likelihood", "{:.2f}"),
+            ("labels agreeing ↑", None, None), ("weight rank ↓", "weight_rank", "{:d}"),
+            ("likelihood rank ↓", None, None), ("error to GT ↓", None, None))
     for label, key, f in keys:
         vals = []
         for c in cols:
             d = res["table"][c]
-            if label == "labels agreeing":
+            if label.startswith("labels agreeing"):
                 vals.append(f"{d['agree']}/{d['valid']}")
-            elif label == "likelihood rank":
+            elif label.startswith("likelihood rank"):
                 vals.append("–" if d["likelihood_rank"] is None else f"{d['likelihood_rank']} of {d['of']}")
-            elif label == "error to GT":
+            elif label.startswith("error to GT"):
                 vals.append("–" if "pos_error" not in d else f"{d['pos_error']:.2f} m / {d['rot_error']:.0f}°")
             else:
                 vals.append(_fmt(d[key], f))
         lines.append(f"| {label} | " + " | ".join(vals) + " |")
-    lines.append(f"\n<small>s_max {res['table'][cols[0]]['s_max']:.2f}; likelihood ranks among the "
+    lines.append(f"\n{deciding_term(res, lambdas)}")
+    lines.append(f"\n<small>↑ better is higher, ↓ better is lower. s_max {res['table'][cols[0]]['s_max']:.2f}; likelihood ranks among the "
                  f"{res['shown']} shown particles ({res['ll_source']}); scored with the current parameters</small>")
     return "\n".join(lines)
 
@@ -209,6 +244,7 @@ class InspectorView:
         self.img_depth = g.add_image(blank(), label="depth: query | rendered (turbo, 0–6 m)", format="png")
         self.img_labels = g.add_image(blank(), label="patch labels: predicted | rendered", format="png")
         self.last: dict | None = None
+        self._busy = False  #: a scoring is queued on the worker
         self.btn.on_click(lambda ev: self.request())
         self.btn_depth.on_click(lambda ev: self.request_depth())
 
@@ -224,20 +260,44 @@ class InspectorView:
             return
         w, rk = self.which.value, int(self.rank.value)
         self.md.content = f"scoring the {w} pose…"
+        self._busy = True
         try:
             fut = v.session.submit(lambda: inspect_snapshot(v.session, snap, w, rk))
         except Exception as e:  # noqa: BLE001 - a closed session
+            self._busy = False
             v.notify("Inspector", str(e), error=True)
             return
 
         def done(f):
             exc = f.exception()
             if exc is not None:
+                self._busy = False
                 self.md.content = f"**cannot inspect:** {exc}"
                 return
-            self.show(f.result())
+            try:
+                self.show(f.result())
+            finally:
+                self._busy = False
+            shown = v.displayed()
+            if shown is not None and int(shown.step) != int(f.result()["step"]):
+                self.follow(shown, rescore=True)  # the timeline moved meanwhile
 
         fut.add_done_callback(done)
+
+    def follow(self, snap, rescore: bool) -> None:
+        """The view now shows ``snap``: re-score the same choice (the same weight rank) there
+        (``rescore``: the timeline moved), or mark the shown inspection stale (a new live step;
+        scoring every step would slow the run)."""
+        res = self.last
+        if res is None or snap is None or self._busy or int(res["step"]) == int(snap.step):
+            return
+        if rescore:
+            self.request(res["which"], res.get("rank"))
+            return
+        note = (f"**stale:** inspected at step {res['step']}; the view shows step {snap.step} "
+                "(press **Inspect**, or scrub the timeline, to re-score)  \n")
+        if not self.md.content.startswith("**stale:**"):
+            self.md.content = note + self.md.content
 
     def request_depth(self, which: str | None = None, rank: int | None = None) -> None:
         """Depth-refine from the chosen pose of the displayed snapshot (app/viewer/depth_refine.py)."""
@@ -247,15 +307,19 @@ class InspectorView:
             self.rank.value = int(rank)
         self.viewer.depth.request(self.which.value, int(self.rank.value), self.md)
 
+    def _lambdas(self) -> dict[str, float]:
+        o = self.viewer.session.config.observation
+        return {name: float(getattr(o, name)) for _, _, name in TERMS}
+
     def show(self, res: dict) -> None:
-        self.last = res
         rgb, dep, lab = images_of(res["inspection"])
         with self.viewer.target.atomic():
-            self.md.content = table_markdown(res)
+            self.md.content = table_markdown(res, self._lambdas())
             self.img_rgb.image = rgb
             self.img_depth.image = dep
             self.img_labels.image = lab
         self.viewer.cameras.show_inspected(res["pose"])
+        self.last = res  # last: everything above is drawn
 
 
 def viser_icon():

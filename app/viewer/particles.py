@@ -84,11 +84,10 @@ class ParticlesView:
         if p.legend is not None:
             self.legend.image = p.legend
             self._legend_key = p.legend_key
-        if p.shown < p.total:
-            self.count_md.content = (f"particles: showing **{p.shown}** of **{p.total}** "
-                                     f"(the {p.shown} heaviest; display cap)")
-        else:
-            self.count_md.content = f"particles: showing **{p.shown}** of **{p.total}**"
+        # Always two lines (the second blank when all are shown): a wrapping note would move
+        # the Run buttons below by a line whenever the count crosses the display cap.
+        note = f"<small>the {p.shown} heaviest (display cap)</small>" if p.shown < p.total else "&nbsp;"
+        self.count_md.content = f"particles: showing **{p.shown}** of **{p.total}**  \n{note}"
 
     def redraw(self) -> None:
         """Recolour the last snapshot (after a scale or tick toggle)."""

@@ -23,32 +23,71 @@ class PlotPayload:
     errors: tuple
     particles: tuple
     entropy: tuple
+    has_b: bool = False  #: the error columns carry run B's (A/B compare)
+
+
+SAMPLED_PHASES = ("update", "refine", "done")  #: one sample per scored frame (+ the final pose)
 
 
 def series_from_history(snaps) -> dict[str, np.ndarray]:
-    """Per-snapshot series; at each round change two extra samples at x = b - 0.5 (values
-    interpolated) carry the shading's step, so the data lines are unchanged."""
-    xs, pos, rot, ess, n, ent, shade = [], [], [], [], [], [], []
+    """One sample per scored frame: x counts the frames scored so far, over all rounds (the
+    update snapshots; a refine / done snapshot adds the final pose half a frame later), so ESS
+    is read once per frame (not at each phase: no saw-tooth) and nothing is plotted before the
+    first update (no estimate yet). ``index``: the snapshot each sample comes from. At each
+    round change two extra samples at x = b - 0.5 (values interpolated) carry the shading's
+    step, so the data lines are unchanged."""
+    xs, pos, rot, ess, n, ent, shade, index = [], [], [], [], [], [], [], []
     prev = None
     last_pe = last_re = 0.0
+    k = 0
     for i, s in enumerate(snaps):
+        if s.phase not in SAMPLED_PHASES:
+            continue
+        if s.phase == "update":
+            k += 1
+            x = float(k)
+        else:
+            x = k + 0.5
         pe = s.pos_error if s.pos_error is not None else last_pe
         re = s.rot_error if s.rot_error is not None else last_re
         last_pe, last_re = pe, re
-        cur = (float(i), float(pe), float(re), float(s.ess), float(s.n_particles), float(s.entropy))
+        cur = (x, float(pe), float(re), float(s.ess), float(s.n_particles), float(s.entropy))
         r = int(s.round) + (1 if s.phase in ("refine", "done") else 0)
         if prev is not None and r != prev[1]:
             mid = [(a + b) / 2 for a, b in zip(prev[0], cur)]
-            mid[0] = i - 0.5
+            mid[0] = x - 0.5 if s.phase == "update" else (prev[0][0] + x) / 2
             for par in (prev[1] % 2, r % 2):
                 xs.append(mid[0]); pos.append(mid[1]); rot.append(mid[2])
                 ess.append(mid[3]); n.append(mid[4]); ent.append(mid[5]); shade.append(float(par))
+                index.append(float(i))
         xs.append(cur[0]); pos.append(cur[1]); rot.append(cur[2])
         ess.append(cur[3]); n.append(cur[4]); ent.append(cur[5]); shade.append(float(r % 2))
+        index.append(float(i))
         prev = (cur, r)
     f = lambda a: np.asarray(a, np.float64)  # noqa: E731
     return {"x": f(xs), "pos": f(pos), "rot": f(rot), "ess": f(ess), "n": f(n), "entropy": f(ent),
-            "shade": f(shade)}
+            "shade": f(shade), "index": f(index)}
+
+
+def cursor_x(d: dict, snapshot_index: int | None) -> float | None:
+    """The plot x of timeline snapshot ``snapshot_index``: its frame's sample (the last
+    sample at or before it; 0 before the first update)."""
+    if snapshot_index is None:
+        return None
+    ok = np.flatnonzero(d["index"] <= snapshot_index)
+    return float(d["x"][ok[-1]]) if len(ok) else 0.0
+
+
+def compare_series(xs: np.ndarray, snaps_b) -> np.ndarray:
+    """Run B's position error at A's frame positions ``xs`` (B's series interpolated; NaN past
+    B's last scored frame)."""
+    b = series_from_history(snaps_b or [])
+    out = np.full(len(xs), np.nan)
+    if len(b["x"]) == 0:
+        return out
+    ok = np.asarray(xs) <= b["x"][-1]
+    out[ok] = np.interp(np.asarray(xs)[ok], b["x"], b["pos"])
+    return out
 
 
 CURSOR = "rgba(230, 120, 0, 0.9)"
@@ -100,10 +139,11 @@ class PlotsView:
         g = target.gui
         z = np.zeros(1)
         shade_scale = up.Scale(auto=False, range=(0.0, 1.0))
-        x_axis = up.Axis(label="step", size=30, labelSize=14)
+        x_axis = up.Axis(label="frames scored (all rounds)", size=30, labelSize=14)
+        self._shown_series: dict[str, tuple] = {}
         self.errors = g.add_uplot(
             data=(z, z, z, z, z, z),
-            series=(up.Series(label="step"),
+            series=(up.Series(label="frame"),
                     up.Series(label="position error (m)", scale="m", stroke=_css(MLE_COLOR), width=2,
                               points=up.Series_Points(show=False)),
                     up.Series(label="rotation error (°)", scale="deg", stroke="rgb(220, 60, 60)", width=1.5,
@@ -117,10 +157,10 @@ class PlotsView:
             axes=(x_axis, up.Axis(scale="m", label="m", size=40, labelSize=14),
                   up.Axis(scale="deg", side=1, label="°", size=36, labelSize=14, grid=up.Axis_Grid(show=False)),
                   up.Axis(scale="shade", show=False)),
-            title="pose error", aspect=2.2)
+            title="pose error", aspect=3.0)
         self.particles = g.add_uplot(
             data=(z, z, z, z, z),
-            series=(up.Series(label="step"),
+            series=(up.Series(label="frame"),
                     up.Series(label="particles", scale="n", stroke="rgb(90, 90, 90)", width=2,
                               points=up.Series_Points(show=False)),
                     up.Series(label="ESS", scale="n", stroke=_css(GT_COLOR), width=2,
@@ -129,32 +169,58 @@ class PlotsView:
             scales={"x": up.Scale(time=False, auto=True), "n": up.Scale(auto=True),
                     "shade": shade_scale},
             axes=(x_axis, up.Axis(scale="n", size=46), up.Axis(scale="shade", show=False)),
-            title="particle count and effective sample size", aspect=2.2)
+            title="particle count and effective sample size (per frame)", aspect=3.0)
         self.entropy = g.add_uplot(
             data=(z, z, z, z),
-            series=(up.Series(label="step"),
+            series=(up.Series(label="frame"),
                     up.Series(label="weight entropy (nats)", scale="h", stroke="rgb(160, 60, 200)", width=2,
                               points=up.Series_Points(show=False)),
                     _shade_series(), _cursor_series()),
             scales={"x": up.Scale(time=False, auto=True), "h": up.Scale(auto=True),
                     "shade": shade_scale},
             axes=(x_axis, up.Axis(scale="h", size=40), up.Axis(scale="shade", show=False)),
-            title="weight entropy", aspect=3.0)
+            title="weight entropy", aspect=3.6)
+
+        # The full series lists; a plot shows B's series only in an A/B compare and the
+        # timeline's cursor only while rewound (else their hover would read "NaN" / "-1").
+        self._all = {name: tuple(getattr(self, name).series) for name in ("errors", "particles", "entropy")}
+        self._shown_series = dict(self._all)
 
     def prepare(self, snaps, cursor: int | None = None, compare=None) -> PlotPayload:
-        """``cursor``: the timeline's snapshot index (a vertical line); ``compare``: run B's
-        snapshots (its position error drawn dashed next to A's)."""
+        """``cursor``: the timeline's snapshot index (a vertical line at its frame);
+        ``compare``: run B's snapshots (its position error drawn dashed next to A's)."""
         d = series_from_history(snaps)
-        if len(d["x"]) == 0:
+        if len(d["x"]) == 0:  # before the first update: nothing to plot yet
             z = np.zeros(1)
-            return PlotPayload((z, z, z, z, z, z), (z, z, z, z, z), (z, z, z, z))
-        b = compare_errors(d["x"], compare or [])
-        c = None if cursor is None else float(cursor)
-        return PlotPayload(tuple(add_cursor([d["x"], d["pos"], d["rot"], d["shade"], b], c)),
+            return PlotPayload((z, z, z, z), (z, z, z, z), (z, z, z))
+        c = cursor_x(d, cursor)
+        errs = [d["x"], d["pos"], d["rot"], d["shade"]]
+        if compare is not None:
+            errs.append(compare_series(d["x"], compare))
+        if c is None:
+            return PlotPayload(tuple(errs), (d["x"], d["n"], d["ess"], d["shade"]),
+                               (d["x"], d["entropy"], d["shade"]), compare is not None)
+        return PlotPayload(tuple(add_cursor(errs, c)),
                            tuple(add_cursor([d["x"], d["n"], d["ess"], d["shade"]], c)),
-                           tuple(add_cursor([d["x"], d["entropy"], d["shade"]], c)))
+                           tuple(add_cursor([d["x"], d["entropy"], d["shade"]], c)), compare is not None)
+
+    def _series_for(self, name: str, n_cols: int, has_b: bool) -> tuple:
+        full = self._all[name]
+        if name != "errors":
+            return full[:n_cols]  # (x, ..., shade[, cursor])
+        base = full[:4]
+        extra = n_cols - 4  # 0: -, 1: B or cursor, 2: B and cursor
+        if extra == 2:
+            return full
+        if extra == 1:
+            return base + ((full[4],) if has_b else (full[5],))
+        return base
 
     def apply(self, p: PlotPayload) -> None:
-        self.errors.data = p.errors
-        self.particles.data = p.particles
-        self.entropy.data = p.entropy
+        for name, data in (("errors", p.errors), ("particles", p.particles), ("entropy", p.entropy)):
+            h = getattr(self, name)
+            ser = self._series_for(name, len(data), p.has_b)
+            if self._shown_series.get(name) != ser:
+                h.series = ser
+                self._shown_series[name] = ser
+            h.data = data

@@ -186,6 +186,25 @@ class MapView:
             self.show_ceiling = bool(ceiling)
         self.refresh()
 
+    def top_view(self, fov: float, aspect: float, margin: float = 1.15,
+                 covered: float = 0.28) -> tuple[np.ndarray, np.ndarray]:
+        """(camera position, look-at) straight above the room, looking down (world +z stays the
+        camera's up axis: the eye sits 1 % of the height south of the target, so the view is
+        0.6° off vertical, +y up on screen), high enough that the floor fills the view
+        (``fov``: vertical field of view in rad; ``aspect``: canvas width / height). The control
+        panel floats over the right ``covered`` share of the canvas, so the room is fitted to
+        the rest and the target moved east by half that share."""
+        g = self.graph
+        lo = np.array([*g.bounds_min[:2], g.floor_z])
+        hi = np.asarray(g.bounds_max, float)
+        c = (lo + hi) / 2
+        ext = hi - lo
+        aspect = max(aspect, 1e-3)
+        half = 0.5 * max(ext[1], ext[0] / (aspect * (1 - covered))) * margin  # half the view's height (m)
+        h = half / np.tan(fov / 2) + 0.5  # + the camera height above the floor the particles sit at
+        target = np.array([c[0] + covered * half * aspect, c[1], g.floor_z])
+        return target + np.array([0.0, -0.01 * h, h]), target
+
     def home_view(self) -> tuple[np.ndarray, np.ndarray]:
         """(camera position, look-at) showing the whole room from above one corner."""
         g = self.graph

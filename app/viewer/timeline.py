@@ -11,8 +11,11 @@
 from __future__ import annotations
 
 import threading
+import time
 
 import viser
+
+SCRUB_SETTLE_S = 0.04  #: a drag's values arriving within this are coalesced: only the last is drawn
 
 
 class TimelineView:
@@ -39,7 +42,11 @@ class TimelineView:
                                             hint="Show the branch picked here next to the current one (A/B)")
         self._labels: dict[str, int] = {"A (main)": 0}
         self.pending: dict = {}  #: parameter changes made while rewound (for the next re-run)
-        self.slider.on_update(self._guard(lambda ev: viewer.show_index(int(self.slider.value))))
+        self._scrub_lock = threading.Lock()
+        self._want: int | None = None  #: the newest scrubbed index not drawn yet
+        self._drawing = False
+        self.draws = 0  #: scrub draws made (a drag over many values draws O(1) times)
+        self.slider.on_update(self._guard(lambda ev: self.scrub(int(self.slider.value))))
         self.btn_prev.on_click(lambda ev: self._nudge(-1))
         self.btn_next.on_click(lambda ev: self._nudge(+1))
         self.btn_live.on_click(lambda ev: self._live())
@@ -53,6 +60,30 @@ class TimelineView:
                 return
             fn(ev)
         return cb
+
+    def scrub(self, index: int) -> None:
+        """Show snapshot ``index`` soon: a drag sends every value it passes; each redraws
+        everything (~0.1-0.3 s), so only the newest value is drawn once the values settle, and
+        values arriving during a draw are drawn once after it."""
+        with self._scrub_lock:
+            self._want = int(index)
+            if self._drawing:
+                return
+            self._drawing = True
+        threading.Thread(target=self._draw_latest, daemon=True, name="sg2loc-scrub").start()
+
+    def _draw_latest(self) -> None:
+        while True:
+            time.sleep(SCRUB_SETTLE_S)
+            with self._scrub_lock:
+                want, self._want = self._want, None
+                if want is None:
+                    self._drawing = False
+                    return
+            try:
+                self.viewer.show_index(want)
+            finally:
+                self.draws += 1
 
     def _live(self) -> None:
         self.viewer.show_index(None)
