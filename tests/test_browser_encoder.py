@@ -47,7 +47,8 @@ def test_picking_the_learned_encoder_changes_the_predicted_panel(browser_ctx, sr
         page.get_by_role("option", name="learned", exact=True).first.click()
         poll(lambda: v.session.encoder_wanted == "learned", 30, "the pick to reach the session")
         # trained in the background (the weights were not on disk): the progress line, then the swap
-        assert v.controls.widgets["encoder.accuracy"].disabled
+        # the viewer syncs the picker on the session's "encoder" event (its own thread)
+        poll(lambda: v.controls.widgets["encoder.accuracy"].disabled, 30, "the simulated sliders disabled")
         poll(lambda: v.session.encoder_kind == "learned", 90, "the learned encoder")
         page.get_by_text("Learned encoder ready").first.wait_for(timeout=30_000)
         assert any(e["event"] == "encoder_training" for e in v.session.log)
