@@ -139,3 +139,56 @@ def tiny_session(tiny_root):
 def on_worker(session, fn, timeout: float = 60):
     """Run ``fn`` on the session's worker thread (between steps) and return its result."""
     return session.submit(fn).result(timeout=timeout)
+
+
+PANEL_SPEC = dict(scene="tiny", preset="ci", overrides={"refine.enabled": False})
+"""The explorer panel tests' session: the tiny room's whole sequence, the ci preset, PnP off."""
+
+
+@pytest.fixture(scope="session")
+def tiny_sample_root(tiny_root):
+    """``tiny_root`` opened as a SampleRoot (the explorer's scene root)."""
+    from sg2loc.io.datasets.native import SampleRoot
+
+    return SampleRoot(tiny_root)
+
+
+@contextlib.contextmanager
+def viewed(server, root, spec):
+    """A session on ``root`` with a Viewer on ``server`` -> (session, viewer); both closed and
+    the server's GUI and scene cleared afterwards."""
+    from app.session import Session
+    from app.viewer import Viewer
+
+    s = Session(root, spec)
+    v = Viewer(server, s, client=None)
+    try:
+        yield s, v
+    finally:
+        v.close()
+        s.close()
+        server.gui.reset()
+        server.scene.reset()
+
+
+@pytest.fixture
+def panel_session(tiny_sample_root):
+    """A fresh Session with PANEL_SPEC, closed after the test."""
+    from app.session import Session, SessionSpec
+
+    s = Session(tiny_sample_root, SessionSpec(**PANEL_SPEC))
+    yield s
+    s.close()
+
+
+@pytest.fixture
+def panel_viewer(viser_server, panel_session):
+    """A Viewer on ``panel_session`` built on the module's viser server; the server's GUI and
+    scene cleared afterwards."""
+    from app.viewer import Viewer
+
+    v = Viewer(viser_server, panel_session, client=None)
+    yield v
+    v.close()
+    viser_server.gui.reset()
+    viser_server.scene.reset()

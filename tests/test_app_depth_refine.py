@@ -5,7 +5,6 @@ messages when refinement is off or the sequence has no depth; the REST snapshot 
 
 from __future__ import annotations
 
-import contextlib
 import json
 import shutil
 
@@ -22,7 +21,7 @@ from app.viewer.depth_refine import (INLIER_RAMP, OUTLIER_RAMP, UNMATCHED, Unava
 from sg2loc.io.datasets.native import SampleRoot
 from sg2loc.core.depth_refine import point_residuals
 
-from conftest import build_tiny_root, wait_for
+from conftest import build_tiny_root, viewed, wait_for
 
 # The refined preset at the ci preset's sizes (a seconds-long run on the tiny room), PnP off.
 FAST = {"init.cell_size": 0.3, "init.heights": "1.6", "init.samples_per_cell": 2, "observation.ssim_gray": True,
@@ -32,28 +31,13 @@ FAST = {"init.cell_size": 0.3, "init.heights": "1.6", "init.samples_per_cell": 2
 
 
 @pytest.fixture(scope="module")
-def root(tiny_root):  # noqa: F811
-    return SampleRoot(tiny_root)
+def root(tiny_sample_root):
+    return tiny_sample_root
 
 
 @pytest.fixture(scope="module")
 def server(viser_server):
     return viser_server
-
-
-@contextlib.contextmanager
-def viewed(server, root, spec):
-    """A session on ``root`` with a Viewer on ``server``; both closed and the server's GUI and
-    scene cleared afterwards."""
-    s = Session(root, spec)
-    v = Viewer(server, s, client=None)
-    try:
-        yield s, v
-    finally:
-        v.close()
-        s.close()
-        server.gui.reset()
-        server.scene.reset()
 
 
 @pytest.fixture(scope="module")

@@ -13,7 +13,6 @@ from app.session import Session, SessionError, SessionManager, SessionSpec
 from app.viewer import Viewer, history_text, status_text
 from app.viewer.common import colorbar, pose_to_viser, weight_values
 from app.viewer.plots import series_from_history
-from sg2loc.io.datasets.native import SampleRoot
 
 from conftest import wait_for
 
@@ -21,8 +20,8 @@ from conftest import wait_for
 
 
 @pytest.fixture(scope="module")
-def root(tiny_root):  # noqa: F811
-    return SampleRoot(tiny_root)
+def root(tiny_sample_root):
+    return tiny_sample_root
 
 
 @pytest.fixture(scope="module")
@@ -31,19 +30,13 @@ def server(viser_server):
 
 
 @pytest.fixture
-def session(root):
-    s = Session(root, SessionSpec(scene="tiny", preset="ci", overrides={"refine.enabled": False}))
-    yield s
-    s.close()
+def session(panel_session):
+    return panel_session
 
 
 @pytest.fixture
-def viewer(server, session):
-    v = Viewer(server, session, client=None)
-    yield v
-    v.close()
-    server.gui.reset()
-    server.scene.reset()
+def viewer(panel_viewer):
+    return panel_viewer
 
 
 # ---- session ---------------------------------------------------------------------------

@@ -12,30 +12,23 @@ import pytest
 from app.session import Session, SessionSpec
 from app.viewer import STATUS_LINES, Viewer
 from app.viewer.common import pose_to_viser
-from sg2loc.io.datasets.native import SampleRoot
 
 from conftest import wait_for
 
 
 @pytest.fixture(scope="module")
-def root(tiny_root):
-    return SampleRoot(tiny_root)
+def root(tiny_sample_root):
+    return tiny_sample_root
 
 
 @pytest.fixture
-def session(root):
-    s = Session(root, SessionSpec(scene="tiny", preset="ci", overrides={"refine.enabled": False}))
-    yield s
-    s.close()
+def session(panel_session):
+    return panel_session
 
 
 @pytest.fixture
-def viewer(viser_server, session):
-    v = Viewer(viser_server, session, client=None)
-    yield v
-    v.close()
-    viser_server.gui.reset()
-    viser_server.scene.reset()
+def viewer(panel_viewer):
+    return panel_viewer
 
 
 def drawn(v, s):

@@ -11,8 +11,8 @@ import re
 import pytest
 
 from test_app_depth_refine import FAST
-from test_browser_explorer import (ARTIFACTS, Page, api, browser_ctx, close_webgl_toast, poll,  # noqa: F401
-                                   srv, wait_viewer_ready)
+from test_browser_explorer import (ARTIFACTS, Page, api, browser_ctx, open_viewer, poll,  # noqa: F401
+                                   srv)
 
 pytestmark = pytest.mark.browser
 
@@ -31,10 +31,7 @@ def test_refined_run_shows_the_depth_points_and_the_decision(browser_ctx, srv, a
     p = Page(browser_ctx.new_page())
     page = p.page
     try:
-        page.goto(srv.url + "/viewer/?scene=tiny&length=5&preset=ci")
-        sid = wait_viewer_ready(page, srv)
-        close_webgl_toast(page)
-        v = srv.explorer.viewer_for_session(sid)
+        sid, v = open_viewer(page, srv)
         # The preset picker offers "refined": pick it there.
         page.get_by_text("Parameters", exact=True).first.click()  # the folder starts collapsed
         box = _row_input(page, "preset")

@@ -12,7 +12,7 @@ from app.session import LearnedOptions
 from sg2loc.learned.choice import learned_config
 
 from conftest import build_tiny_root
-from test_browser_explorer import ARTIFACTS, Page, browser_ctx, close_webgl_toast, poll, wait_viewer_ready  # noqa: F401
+from test_browser_explorer import ARTIFACTS, Page, browser_ctx, open_viewer, poll  # noqa: F401
 
 pytestmark = pytest.mark.browser
 
@@ -31,10 +31,7 @@ def test_picking_the_learned_encoder_changes_the_predicted_panel(browser_ctx, sr
     p = Page(browser_ctx.new_page())
     page = p.page
     try:
-        page.goto(srv.url + "/viewer/?scene=tiny&length=5&preset=ci")
-        sid = wait_viewer_ready(page, srv)
-        close_webgl_toast(page)
-        v = srv.explorer.viewer_for_session(sid)
+        _, v = open_viewer(page, srv)
         page.get_by_role("button", name="Next frame", exact=True).click()
         poll(lambda: v.session.latest().phase == "update", 30, "a first update")
         page.get_by_text("predicted patch labels (simulated encoder)").first.wait_for(timeout=20_000)

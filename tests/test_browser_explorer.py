@@ -100,6 +100,15 @@ def wait_viewer_ready(page, srv):
     return sid.group(1)
 
 
+def open_viewer(page, srv, query: str = "scene=tiny&length=5&preset=ci"):
+    """Open the viewer at ``/viewer/?query``, wait until it draws, close the WebGL notice.
+    -> (session id, the server-side Viewer)."""
+    page.goto(srv.url + "/viewer/?" + query)
+    sid = wait_viewer_ready(page, srv)
+    close_webgl_toast(page)
+    return sid, srv.explorer.viewer_for_session(sid)
+
+
 def close_webgl_toast(page):
     try:
         note = page.locator(".mantine-Notification-root", has_text="Software WebGL")

@@ -10,14 +10,13 @@ from app.session import SessionError
 from app.session.kidnap import Kidnap, cut_segments, teleported_window
 from sg2loc.core.geometry import relative_motion
 from sg2loc.experiments.windows import make_window
-from sg2loc.io.datasets.native import SampleRoot
 
 from conftest import on_worker
 
 
 @pytest.fixture(scope="module")
-def root(tiny_root):
-    return SampleRoot(tiny_root)
+def root(tiny_sample_root):
+    return tiny_sample_root
 
 
 @pytest.fixture

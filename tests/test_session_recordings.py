@@ -7,15 +7,14 @@ import numpy as np
 import pytest
 
 from app.session import Session, SessionError, SessionSpec
-from sg2loc.io.datasets.native import SampleRoot
 from sg2loc.io.recording import read_recording
 
 from conftest import TINY_SPEC as SPEC, on_worker
 
 
 @pytest.fixture(scope="module")
-def root(tiny_root):
-    return SampleRoot(tiny_root)
+def root(tiny_sample_root):
+    return tiny_sample_root
 
 
 @pytest.fixture
