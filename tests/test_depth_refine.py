@@ -77,6 +77,31 @@ def test_perturbed_pose_is_pulled_back_through_the_refine_phase(studio, tmp_path
     assert pose_errors(off._refine(state)[2], win.gt(9))[1] == pytest.approx(3.0, abs=0.05)
 
 
+def test_dead_zone_jacobian_reaches_the_long_run_optimum_in_the_iteration_budget(studio):
+    """Points inside their band used to add curvature without gradient, damping every step:
+    after the default 10 iterations per threshold the old solver was ~1 cm and 0.2° short of
+    its own optimum (reached after ~100). The new solver reaches that optimum within the
+    default budget and stops early at it."""
+    sg, win = studio
+    cfg = _cfg().depth_refine
+    surf = D.map_surface(sg, cfg.map_spacing)
+    pts = D.window_points(win, 9, D.refine_frames(10, cfg), cfg)
+    p0, yaw0, _ = state_from_pose(_offset(win, (0.106, -0.106, 0.0), 3.0))
+    old = replace(cfg, dead_zone_jacobian=False)
+    ref = D.align(pts, surf, yaw0, p0, replace(old, iterations=100), 1)  # the old solver, run out
+    short = D.align(pts, surf, yaw0, p0, old, 1)
+    new = D.align(pts, surf, yaw0, p0, cfg, 1)
+    long_new = D.align(pts, surf, yaw0, p0, replace(cfg, iterations=100), 1)
+
+    def gap(a, b):
+        return np.linalg.norm(a.p - b.p), abs(np.degrees(a.yaw - b.yaw))
+
+    assert gap(short, ref)[0] > 0.005 or gap(short, ref)[1] > 0.1  # the old default was short
+    assert gap(new, ref)[0] < 0.002 and gap(new, ref)[1] < 0.02, gap(new, ref)
+    assert gap(new, long_new)[0] < 0.002 and gap(new, long_new)[1] < 0.02
+    assert long_new.iterations < 0.6 * ref.iterations, (long_new.iterations, ref.iterations)
+
+
 def test_wrong_basin_is_refused(studio):
     """Started 1 m off, the solver still proposes a move (towards whatever surfaces lie near),
     but the acceptance rule refuses it and the start pose is kept."""

@@ -248,6 +248,11 @@ class DepthRefineConfig:
     structure_translation: bool = True
     """After the 4-DoF stage, solve the translation again from structure matches only (yaw
     kept): coarse object hulls bias translation, walls and floor do not."""
+    dead_zone_jacobian: bool = True
+    """Points inside their band (residual exactly 0, a flat stretch of the cost) add no
+    curvature to the normal equations. They only damped the steps before (convergence ratio
+    ~0.9 per iteration, far from converged after ``iterations``); the stationary point is the
+    same, it is reached in a few iterations. False: the old solver."""
     min_eigen: float = 0.01
     """An eigen-direction of the normal equations (trace-normalised, yaw scaled by the lever
     arm) below this share is degenerate: no update along it (the filter's value is kept)."""

@@ -348,6 +348,8 @@ def align(pts: WindowPoints, surf: MapSurface, yaw0: float, p0: np.ndarray, cfg:
             r, n, q = res.r[m], res.normal[m], res.q[m]
             v = q - p
             w = gm_weight(r, thr / 3.0) * np.where(res.structure[m], 1.0, cfg.object_weight)
+            if cfg.dead_zone_jacobian:
+                w = np.where(r == 0.0, 0.0, w)  # inside the band the residual is flat: no curvature
             J = np.zeros((len(r), 4 + len(free) + (2 if tcol else 0)))
             J[:, 0] = -n[:, 0] * v[:, 1] + n[:, 1] * v[:, 0]
             J[:, 1:4] = n
@@ -387,6 +389,8 @@ def align(pts: WindowPoints, surf: MapSurface, yaw0: float, p0: np.ndarray, cfg:
                 break
             r, n = res.r[m], res.normal[m]
             w = gm_weight(r, thr / 3.0)
+            if cfg.dead_zone_jacobian:
+                w = np.where(r == 0.0, 0.0, w)
             Jw = n * w[:, None]
             step, _ = _solve(Jw.T @ n, Jw.T @ r, 1.0, cfg.min_eigen)
             p = p + step
