@@ -188,7 +188,6 @@ class Bench:
         loc = self.localizer(rcfg)
         t0 = time.perf_counter()
         st, up = loc.step(self.update_state(ps, r))
-        t1 = time.perf_counter()
         st, rs = loc.step(st)
         t2 = time.perf_counter()
         if (up.phase, rs.phase) != ("update", "resample"):

@@ -156,7 +156,6 @@ def _fabric(p: np.ndarray, base: np.ndarray, seed: np.ndarray) -> np.ndarray:
 
 
 def _rug(p: np.ndarray, base: np.ndarray, seed: np.ndarray) -> np.ndarray:
-    s = np.asarray(seed, np.int64)
     u = p[:, 0] * 2.2
     v = p[:, 1] * 2.2
     d = np.abs(u - np.floor(u) - 0.5) + np.abs(v - np.floor(v) - 0.5)
