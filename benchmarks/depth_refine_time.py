@@ -2,7 +2,8 @@
 
 For the first L-frame window of every query sequence of a dataset, the stage runs from the
 window's ground-truth last pose offset by 0.15 m and 3° of yaw (the filter's typical last
-error on coarse maps; the perturbation test's offset), once with each solver variant, the
+error on coarse maps; the perturbation test's offset; ``--shift 0 --yaw 0`` is the null test:
+how far the stage moves a perfect pose, i.e. the map's and the ground truth's bias), once with each solver variant, the
 variants interleaved per window so that load hits both alike. Reported per window and
 variant: wall seconds, CPU seconds of the process (both threads; the KD-tree queries use
 the caster's threads), solver iterations, the decision and the pose error after.
@@ -61,6 +62,9 @@ def main(argv=None) -> int:
     ap.add_argument("--length", type=int, default=10)
     ap.add_argument("--max-windows", type=int, default=None)
     ap.add_argument("--repeats", type=int, default=2, help="runs per window and variant (first run warms caches)")
+    ap.add_argument("--shift", type=float, default=0.15, help="start offset (m) from the GT last pose")
+    ap.add_argument("--yaw", type=float, default=3.0, help="start yaw offset (deg); --shift 0 --yaw 0: the null test")
+    ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     ap.add_argument("--json", default=None)
     a = ap.parse_args(argv)
@@ -72,14 +76,16 @@ def main(argv=None) -> int:
     for pr in pairings(root):
         sg = root.scene_graph(pr.map_scene)
         for seq in root.scenes[pr.query_scene].sequences:
-            if a.max_windows is not None and len(rows) >= a.max_windows * len(VARIANTS):
+            if a.max_windows is not None and len(rows) >= a.max_windows * len(a.variants):
                 break
+            if len(root.sequence(pr.query_scene, seq)) < a.length:
+                continue  # as sg2loc eval: a sequence shorter than the window has none
             win = make_window(root, pr, seq, 0, a.length)
-            start = offset_pose(win.gt(len(win) - 1))
+            start = offset_pose(win.gt(len(win) - 1), a.shift, a.yaw)
             locs = {v: Localizer(sg, win, SimulatedEncoder(sg, tuple(base.patch_grid)), with_overrides(base, o))
-                    for v, o in VARIANTS.items()}
+                    for v, o in VARIANTS.items() if v in a.variants}
             for rep in range(a.repeats):
-                for v in (VARIANTS if rep % 2 == 0 else reversed(list(VARIANTS))):
+                for v in (a.variants if rep % 2 == 0 else a.variants[::-1]):
                     w0, c0 = time.perf_counter(), time.process_time()
                     s = refine_depth_window(locs[v], start)
                     wall, cpu = time.perf_counter() - w0, time.process_time() - c0
@@ -95,7 +101,7 @@ def main(argv=None) -> int:
                     print(f"{r['window']:28s} {v:9s} wall {wall:.3f} s cpu {cpu:.3f} s it {s.iterations:3d} "
                           f"solver {pe:.3f} m {re:.2f}° {s.reason}", flush=True)
     summary = {}
-    for v in VARIANTS:
+    for v in a.variants:
         rv = [r for r in rows if r["variant"] == v]
         if rv:
             summary[v] = {k: statistics.median(r[k] for r in rv)
@@ -103,7 +109,7 @@ def main(argv=None) -> int:
             summary[v]["windows"] = len(rv)
     print(json.dumps(summary, indent=1))
     if a.json:
-        Path(a.json).write_text(json.dumps({"dataset": a.dataset, "length": a.length, "sets": a.set,
+        Path(a.json).write_text(json.dumps({"dataset": a.dataset, "length": a.length, "sets": a.set, "shift_m": a.shift, "yaw_deg": a.yaw,
                                             "started": time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime(t_start)),
                                             "load_before": load0, "load_after": os.getloadavg(),
                                             "summary": summary, "rows": rows}, indent=1))
