@@ -141,7 +141,7 @@ class Driver:
     def idle(self, timeout=300):
         """Wait until the session is idle and the viewer has drawn its newest snapshot (or its cursor)."""
         s, v = self.session, self.viewer
-        wait(lambda: not s.busy and not s._goals and s._queue.empty() and v._shown is not None
+        wait(lambda: s.idle and v._shown is not None
              and (v.cursor is not None or v._shown[1] is s.latest()), timeout, "the session to be idle")
         self.page.wait_for_timeout(300)
 

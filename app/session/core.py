@@ -166,6 +166,11 @@ class Session:
         return self._state
 
     @property
+    def idle(self) -> bool:
+        """No step running, none queued, no play/step goal pending (tests and tours wait on it)."""
+        return not self.busy and not self._goals and self._queue.empty()
+
+    @property
     def branches(self) -> dict[int, Branch]:
         """The session's branches by id (``timeline``'s)."""
         return self.timeline.branches
