@@ -7,8 +7,9 @@ Starts ``sg2loc serve`` on 127.0.0.1 (a free port, the sample scenes) as a subpr
 process's environment (so ``PYTHONPATH`` picks the code under test), drives headless Chromium
 (/usr/bin/chromium, never downloaded) at 1600x1000 and 1280x720, and for every click records
 click -> visible change in milliseconds (a DOM text the click should change, polled every 50 ms).
-Writes ``<prefix>_<user>_<W>x<H>.png`` (plus ``<prefix>_landing_<W>x<H>.png`` and
-``<prefix>_teacher-kidnap_<W>x<H>.png``) and a JSON
+Writes ``<prefix>_<user>_<W>x<H>.png`` (plus ``<prefix>_landing_<W>x<H>.png``,
+``<prefix>_teacher-kidnap_<W>x<H>.png``, and at 1600x1000 ``<prefix>_hover.png`` (the label grids
+with their object names and the legend) and ``<prefix>_topdown.png`` (the 2D map mode)) and a JSON
 ``{"runs": [{"load": ..., "timings": {viewport: {user: {step: ms}}}, "evidence": {...}}]}``.
 A step that shows no change within its timeout is recorded as ``null`` (with the reason under
 ``evidence``). Timings are noisy on a shared 2-vCPU machine: ``--runs 2`` repeats the tour.
@@ -259,7 +260,9 @@ def visitor(t: Tour):
     # The top-down 2D map mode (RViz/AMCL style) of the converged cloud.
     td = t.button("Top-down map (2D)")
     t.measure("Top-down map (2D)", td.click, BODY_JS, 10_000)
-    t.shot("visitor-topdown")
+    path = t.shot("visitor-topdown")
+    if t.w == VIEWPORTS[0][0]:  # the map mode, under its own name (docs/explorer.md)
+        Path(path).with_name(Path(t.prefix).name + "_topdown.png").write_bytes(Path(path).read_bytes())
 
 
 def researcher(t: Tour):
@@ -276,6 +279,14 @@ def researcher(t: Tour):
     for k in range(3):
         t.measure(f"Next frame #{k + 1}", nf.click)
         t.idle(800)
+    if t.w == VIEWPORTS[0][0]:  # the label grids with their object names and the legend
+        g = p.get_by_text("rendered patch labels at the MLE").first
+        g.evaluate("(e) => e.scrollIntoView({block: 'center'})")
+        p.mouse.move(5, 5)
+        p.wait_for_timeout(1000)
+        p.screenshot(path=f"{t.prefix}_hover.png")
+        ev["label grids: names drawn, legend entries"] = p.evaluate(
+            "() => (document.body.innerText.match(/#\\d+/g) || []).length")
     # The inspector tab (left panel): pick the heaviest particle and inspect it.
     tab = p.get_by_role("tab", name="Inspector")
     t.measure("open Inspector tab", tab.click, BODY_JS, 10_000)
@@ -342,7 +353,10 @@ def teacher(t: Tour):
     t.open_folder("Teaching", "open Teaching folder")
     cb = p.get_by_role("checkbox", name="teaching mode")
     cb.scroll_into_view_if_needed()
-    t.measure("teaching mode on (explanation shown)", cb.check, BODY_JS, 15_000)
+    if cb.is_checked():  # on by default for the sample scenes the lessons use
+        ev["teaching mode on at open"] = True
+    else:
+        t.measure("teaching mode on (explanation shown)", cb.check, BODY_JS, 15_000)
     t.idle(800)
     t.choose("lesson", "σ too small → particle depletion")
     sl = t.button("Start lesson")
@@ -357,8 +371,11 @@ def teacher(t: Tour):
     for k in range(4):
         t.measure(f"Next frame #{k + 1}", nf.click, STATUS_JS, 60_000)
         t.idle(800)
+    t.measure("Step (to the resample: teaching names the depletion)", t.button("Step").click, STATUS_JS, 60_000)
+    t.idle(800)
     body = p.evaluate(BODY_JS)
-    ev["teaching text: 'distinct particles survive'"] = re.findall(r"[^\n]*distinct particles survive[^\n]*", body)
+    ev["teaching text: 'distinct particles survive'"] = re.findall(r"[^\n]*distinct particles? survives?[^\n]*", body)
+    ev["teaching text: 'particle depletion' (the σ lesson must say it)"] = len(re.findall("particle depletion: the cloud", body))
     ev["status after lesson steps"] = t.status()
     ev["sigma box in lesson"] = t.row_input("σ likelihood").input_value() if p.locator(
         "label", has_text="σ likelihood").count() else None

@@ -229,17 +229,17 @@ def test_reset_and_reopen_say_which_branches_they_drop(viewer):
     s.fork(0).result()
     assert len(s.branch_list()) == 3
     s.reset().result()
-    assert s.log[-1]["event"] == "reset" and s.log[-1]["dropped_branches"] == ["A", "B"]
-    assert v.notices[-1][0] == "Branches dropped" and "(A, B)" in v.notices[-1][1]
-    assert len(s.branch_list()) == 1 and v.timeline.branch.options == ("A (main)",)
+    assert s.log[-1]["event"] == "reset" and s.log[-1]["dropped_branches"] == ["main", "fork 1"]
+    assert v.notices[-1][0] == "Branches dropped" and "(main, fork 1)" in v.notices[-1][1]
+    assert len(s.branch_list()) == 1 and v.timeline.branch.options == ("main",)
     n = len(v.notices)
     s.reset().result()  # nothing to drop: no notice
     assert len(v.notices) == n and s.log[-1]["dropped_branches"] == []
     s.fork(0).result()
     s.open(length=3).result()
-    assert s.log[-1]["event"] == "open" and s.log[-1]["dropped_branches"] == ["A"]
+    assert s.log[-1]["event"] == "open" and s.log[-1]["dropped_branches"] == ["main"]
     assert "Opening another window removed" in v.notices[-1][1]
-    assert "dropped branches A" in v.history.content
+    assert "dropped branches main" in v.history.content
 
 
 def test_parameters_changed_while_rewound_wait_for_the_rerun(viewer):
@@ -257,7 +257,7 @@ def test_parameters_changed_while_rewound_wait_for_the_rerun(viewer):
     assert bid == 1 and s.config.observation.sigma == 0.05 and s.n_snapshots == 5
     assert all(a is b for a, b in zip(s.snapshots(), old[:5]))
     labels = [b["label"] for b in s.branch_list()]
-    assert labels[1] == f"B (from snapshot 4 of A: observation.sigma {sigma0:g}→0.05)"
+    assert labels[1] == f"fork 1 (from frame {s.branches[1].snapshots[4].frame + 1} · snapshot 4 of main: observation.sigma {sigma0:g}→0.05)"
     assert v.timeline.pending == {} and v.timeline.pending_md.content == ""
     s.switch_branch(0).result()
     assert s.config.observation.sigma == sigma0 and s.snapshots() == old

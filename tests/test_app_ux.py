@@ -213,10 +213,10 @@ def test_plots_count_frames_and_show_only_used_series(viewer, session):
     assert "frames" in e.axes[0]["label"]
     # after the Run buttons and the lesson card (Step above the fold), before the timeline
     assert viewer.controls.btn_step.order < viewer.explain_md.order < e.order < viewer.timeline.slider.order
-    viewer.show_index(2)  # rewound: the cursor line appears, at that snapshot's frame
-    assert len(e.data) == len(e.series) == 5 and e.series[-1]["label"] == "timeline"
+    viewer.show_index(2)  # rewound: the titles name the frame; no series carries it
+    assert len(e.data) == len(e.series) == 4 and "timeline at frame" in e.title
     viewer.show_index(None)
-    assert len(e.data) == 4
+    assert len(e.data) == 4 and "timeline" not in e.title
 
 
 # ---- 9. large, scalable images; labels over the query; agreement mask ----------------------
@@ -335,3 +335,220 @@ def test_bad_upload_gives_one_clean_line(data):
     assert msg.startswith("my run.sg2rec is not an SG2Loc recording") and ei.value.status == 400
     assert "\n" not in msg and "/tmp" not in msg and "sg2loc-recordings" not in msg
     assert "File is not a zip file" not in msg and "There is no item named" not in msg
+
+
+# ---- 13. the panel and the status name the same rays ----------------------------------------
+@pytest.mark.parametrize("preset", ["ci", "teaching"])
+def test_panel_and_status_name_the_same_ray_spacing(viser_server, root, preset):
+    from conftest import viewed
+    from app.viewer.controls import ray_spacings
+
+    spec = SessionSpec(scene="tiny", length=3, preset=preset, overrides={"refine.enabled": False})
+    with viewed(viser_server, root, spec) as (s, v):
+        s.step("phase").result(timeout=60)  # init -> the first update
+        drawn(v, s)
+        snap = s.latest()
+        sp = ray_spacings(s.config, s.window.intrinsics)
+        assert snap.stride == sp[0]  # the spacing the run really cast
+        if preset == "teaching":  # one ray per patch centre: the strides only count the rounds
+            words = f"1 ray per patch ({sp[0]} px)"
+            assert s.config.patch_centre_rays
+            assert "stride" not in v.status.content.split("  \n")[1]
+            assert "only set the number of rounds" in v.controls.rays_md.content
+        else:
+            words = f"stride {sp[0]} px"
+        assert words in v.status.content and f"round **1/{len(sp)}**" in v.status.content
+        assert f"round 1: {words}" in v.controls.rays_md.content
+        assert f"round 2: " in v.controls.rays_md.content
+        v.controls.widgets["rounds.strides"].value = "20,8,4"  # the panel line follows the config
+        wait_for(lambda: "round 3: " in v.controls.rays_md.content, what="rays line")
+
+
+# ---- 14. "particle depletion" only when the cloud stays collapsed ----------------------------
+def _resample_texts(server, spec, rounds=1):
+    """Teaching texts of every resample of the first ``rounds`` rounds of ``spec`` (sample scenes)."""
+    from conftest import viewed
+    from sg2loc.io.datasets.native import SampleRoot, default_root
+
+    with viewed(server, SampleRoot(default_root()), spec) as (s, v):
+        v.teaching.on.value = True
+        for _ in range(rounds):
+            s.step("round").result(timeout=300)
+        out = []
+        for k, x in enumerate(s.snapshots()):
+            if x.phase == "resample":
+                v.show_index(k)
+                out.append(v.explain_md.content)
+        return out
+
+
+def _sample_scenes():
+    from sg2loc.io.datasets.native import default_root
+
+    return (default_root() / "office").is_dir() and (default_root() / "studio").is_dir()
+
+
+@pytest.mark.skipif(not _sample_scenes(), reason="sample scenes not built")
+def test_the_default_run_reports_no_depletion_but_the_sigma_lesson_does(viser_server):
+    from app.server import DEFAULT_SCENES
+    from sg2loc.io.datasets.native import SampleRoot, default_root
+    from app.viewer.teaching import LESSON_BY_KEY
+
+    scenes = SampleRoot(default_root()).scenes
+    default = next(sc for sc in DEFAULT_SCENES if sc in scenes)
+    texts = _resample_texts(viser_server, SessionSpec(scene=default), rounds=2)  # default σ 0.2
+    assert len(texts) >= 10 and not any("depletion:" in t or "depletion —" in t for t in texts), texts
+    assert not any("particle depletion: the cloud" in t for t in texts)
+    assert "the first update of a grid" in texts[0]  # the healthy collapse after init, said as such
+    lesson = _resample_texts(viser_server, LESSON_BY_KEY["depletion"].spec())  # σ 0.03
+    assert "particle depletion: the cloud is copies of a few" in " ".join(lesson[1:]), lesson
+    assert sum("particle depletion: the cloud" in t for t in lesson) >= len(lesson) - 2
+
+
+# ---- 15. Overview restores the first view exactly ---------------------------------------------
+def _real_camera(pos=(0.0, 0.0, 3.0), look=(0.0, 0.0, 0.0), up=(0.0, 0.0, 1.0), fov=1.0):
+    """A client stub around viser's own CameraHandle (its setters' semantics: a position moves
+    look_at with it, equal values are skipped), in the state a browser's first camera message sets."""
+    import contextlib
+
+    from viser._viser import CameraHandle
+
+    sent = []
+    client = NS(_websock_connection=NS(queue_message=sent.append), atomic=contextlib.nullcontext)
+    cam = CameraHandle(client)
+    st = cam._state
+    st.position, st.look_at, st.up_direction = (np.array(v, float) for v in (pos, look, up))
+    st.fov, st.image_width, st.image_height, st.update_timestamp = fov, 1600, 1000, time.time()
+    cam._update_wxyz()
+    client.camera = cam
+    return client
+
+
+def _pose(cam):
+    return (*(np.asarray(x, float).copy() for x in (cam.position, cam.look_at, cam.up_direction)), float(cam.fov))
+
+
+def test_overview_restores_the_first_view_exactly(viewer, session):
+    client = _real_camera(fov=1.1)
+    viewer.home_camera(client)  # what a new browser tab gets (Viewer.__init__ with its client)
+    first = _pose(client.camera)
+    session.step("phase").result(timeout=60)
+    drawn(viewer, session)
+    for leave in (lambda: viewer._view_from(NS(client=client), "gt"), lambda: viewer.top_down(client)):
+        leave()
+        moved = _pose(client.camera)
+        assert not np.allclose(moved[0], first[0])
+        viewer._overview(NS(client=client))
+        back = _pose(client.camera)
+        for a, b in zip(back, first):
+            assert np.allclose(a, b, atol=1e-9), (back, first)
+
+
+# ---- 16. one naming scheme: branches "main", "fork k"; the compare's "run A" / "run B" -------
+def test_branch_and_compare_names_never_collide(viewer, session):
+    s, tl = session, viewer.timeline
+    for _ in range(3):
+        s.step("frame").result(timeout=60)
+    fork = s.fork(4, overrides={"observation.sigma": 0.3}).result(timeout=60)
+    s.step("frame").result(timeout=60)
+    b = s.compare(overrides={"observation.sigma": 0.5}).result(timeout=120)
+    s.step("frame").result(timeout=60)
+    drawn(viewer, s)
+    wait_for(lambda: any("run B" in o for o in tl.branch.options), what="picker")
+    names = [x["name"] for x in s.branch_list()]
+    assert names == ["main", f"fork {fork}", f"fork {b}"] and len(set(names)) == 3
+    assert not any(len(n) == 1 for n in names)  # no letter, so nothing reads as run A / run B
+    frame = s.branches[fork].snapshots[4].frame + 1
+    assert s.branch_list()[1]["label"].startswith(f"fork {fork} (from frame {frame} · snapshot 4 of main: ")
+    opts = tl.branch.options
+    assert len(set(opts)) == len(opts) == 3
+    assert sum(o.endswith(" · run A") for o in opts) == 1 and sum(o.endswith(" · run B") for o in opts) == 1
+    assert next(o for o in opts if o.endswith("run A")).startswith(f"fork {fork} ")  # the current branch
+    assert next(o for o in opts if o.endswith("run B")).startswith(f"fork {b} ")
+    assert all(tl._other_labels[o] != s.branch_id for o in tl.other.options)  # never the current one
+    labels = [x["label"] for x in viewer.plots.errors.series]
+    assert "run A position error (m)" in labels and "run B position error (m)" in labels
+    assert all(l.startswith("run ") or l in ("frame", "rounds 2, 4… (shaded)", "timeline") for l in labels)
+    ess = [x["label"] for x in viewer.plots.particles.series]
+    assert "run A ESS" in ess
+    md = viewer.compare.md.content
+    assert f"**run A**: branch fork {fork}" in md and f"**run B**: branch fork {b}" in md
+
+    s.stop_compare().result(timeout=60)  # the compare ends: no stale "run A/B" anywhere
+    wait_for(lambda: not any("run " in o for o in tl.branch.options), what="picker after stop")
+    drawn(viewer, s)
+    assert not any("run " in o for o in (*tl.branch.options, *tl.other.options))
+    assert not any(x["label"].startswith("run ") for x in viewer.plots.errors.series)
+    assert "no A/B compare running" in viewer.compare.md.content
+    s.reset().result(timeout=60)  # a reset drops the forks: the pickers forget them
+    wait_for(lambda: tl.branch.options == ("main",), what="picker after reset")
+    from app.viewer.timeline import NO_OTHER
+
+    assert tl.other.options == (NO_OTHER,)
+
+
+# ---- 17. label grids name their objects; the legend's colours are far apart ----------------
+def test_legend_colours_of_40_objects_are_far_apart_and_stable():
+    from app.viewer.common import instance_color, srgb_to_lab
+    from app.viewer.images import legend_html
+
+    cols = np.array([instance_color(i) for i in range(1, 41)], float)
+    lab = srgb_to_lab(cols)
+    d = np.linalg.norm(lab[:, None] - lab[None], axis=-1)
+    d[np.eye(40, dtype=bool)] = np.inf
+    assert d.min() >= 25.0, d.min()  # CIE76 ΔE: ~2.3 is "just noticeable"; the old palette's nearest pair: 6
+    for c in cols:  # none near black ("none / mixed") or the white patch borders
+        assert min(np.linalg.norm(srgb_to_lab(c) - srgb_to_lab(ref)) for ref in ([0, 0, 0], [255, 255, 255])) >= 25
+    assert [instance_color(i) for i in range(1, 41)] == [tuple(int(x) for x in c) for c in cols]  # stable
+    html = legend_html(range(1, 41), {i: f"obj{i}" for i in range(1, 41)})
+    assert "#%02x%02x%02x" % instance_color(17) in html
+
+
+def test_label_grids_write_the_object_names_into_their_regions():
+    from app.viewer.common import patch_grid_image, region_names
+
+    ids = np.zeros((9, 16), int)
+    ids[:, :8], ids[:, 8:], ids[0, 0] = 3, 7, 5  # two big regions and a single patch
+    names = {3: "chair", 7: "table", 5: "lamp"}
+    at = region_names(ids, names)
+    assert sorted(i for i, *_ in at) == [3, 7]  # the lone "lamp" patch has no room for text
+    plain, named = patch_grid_image(ids, 480), patch_grid_image(ids, 480, names)
+    assert plain.shape == named.shape and (plain != named).any(axis=2).sum() > 100
+    changed = (plain != named).any(axis=2)
+    assert changed[:, :240].any() and changed[:, 240:].any()  # a name in each region
+
+
+# ---- 18. plots: no timeline series, padded axes, seek to a frame ---------------------------
+def test_plots_name_the_rewound_frame_in_titles_and_seek_to_a_frame(viewer, session):
+    from app.viewer.plots import PADDING
+
+    session.step("round").result(timeout=60)
+    drawn(viewer, session)
+    pl = viewer.plots
+    hs = (pl.errors, pl.particles, pl.entropy)
+    ups = [k for k, x in enumerate(session.snapshots()) if x.phase == "update"]
+    viewer.show_index(ups[1] + 1)  # rewound, just after the second frame's update
+    for h in hs:
+        assert all(x["label"] != "timeline" for x in h.series) and len(h.data) == len(h.series)
+        assert all(np.isfinite(np.asarray(col, float)).all() for col in h.data)  # hover never reads -1 / NaN
+        assert h.title.endswith("· timeline at frame 2") and h.padding == PADDING and PADDING[1] >= 12
+    assert all(a.get("size", 0) >= 44 for a in pl.errors.axes if a.get("show", True))
+    assert int(pl.seek.value) == 2  # the input shows where the timeline is
+    pl.seek.value = 3  # seek: the timeline jumps to the third scored frame's update
+    wait_for(lambda: viewer.cursor == ups[2], what="seek")
+    assert viewer.displayed() is session.snapshot(ups[2]) and hs[0].title.endswith("frame 3")
+    pl.seek.value = 1
+    wait_for(lambda: viewer.cursor == ups[0], what="seek back")
+    viewer.show_index(None)
+    assert all("timeline" not in h.title for h in hs) and int(pl.seek.value) == len(ups)
+
+
+def test_status_block_sits_in_a_fixed_height_box(viewer, session):
+    from app.viewer import STATUS_BOX
+
+    head, tail = STATUS_BOX.split("{}")
+    for _ in range(3):
+        c = viewer.status.content
+        assert c.startswith(head) and c.endswith(tail) and "height:" in head  # wrapping lines cannot move the controls
+        session.step("phase").result(timeout=60)
+        drawn(viewer, session)

@@ -31,10 +31,10 @@ def test_a_new_branch_at_k_shares_snapshots_0_to_k_and_starts_from_snapshot_k(se
     b = on_worker(s, lambda: s.timeline.new_branch(2, "a note"))
     assert len(b.snapshots) == 3 and all(x is y for x, y in zip(b.snapshots, old[:3]))
     assert b.saved["state"] is old[2].state and b.saved["last_error"] is None
-    assert b.parent == 0 and b.fork_index == 2 and b.label() == "B (from snapshot 2 of A: a note)"
+    assert b.parent == 0 and b.fork_index == 2 and b.label() == f"fork 1 (from frame {old[2].frame + 1} · snapshot 2 of main: a note)"
     assert s.timeline.current == 0 and s.snapshots() == old  # the current branch is untouched
     start = on_worker(s, lambda: s.timeline.new_branch(None, ""))
-    assert start.snapshots == [] and start.saved["state"].step_index == 0 and start.name == "C"
+    assert start.snapshots == [] and start.saved["state"].step_index == 0 and start.name == "fork 2"
 
 
 def test_swap_to_saves_one_branch_context_and_loads_the_other(session):
@@ -79,14 +79,14 @@ def test_switching_to_the_compare_branch_swaps_the_roles_of_a_and_b(session):
     s.compare_id = b.id
     assert on_worker(s, lambda: s.timeline.switch(b.id)) == b.id
     assert s.branch_id == b.id and s.compare_id == 0
-    assert s.timeline.others() == ["A"]
+    assert s.timeline.others() == ["main"]
     assert [x["current"] for x in s.branch_list()] == [False, True]
     with pytest.raises(SessionError, match="no branch 9"):
         on_worker(s, lambda: s.timeline.switch(9))
 
 
 def test_branch_names_and_change_notes():
-    assert [branch_name(i) for i in (0, 1, 25, 26)] == ["A", "B", "Z", "#26"]
+    assert [branch_name(i) for i in (0, 1, 25, 26)] == ["main", "fork 1", "fork 25", "fork 26"]
     assert describe_changes({"observation.sigma": [0.2, 0.45]}, {"noise": [0.0, 0.5]}) == \
         "observation.sigma 0.2→0.45, encoder.noise 0→0.5"
     many = {f"k{i}": [i, i + 1] for i in range(5)}

@@ -89,7 +89,7 @@ def test_a_failing_b_ends_the_compare_with_an_error_event(session):
     s.branches[cid].saved["loc"] = Broken()
     s.step("phase").result()  # A steps; syncing B fails
     assert s.compare_id is None and s.branch_id == 0
-    assert any(k == "error" and "compare branch B" in i["message"] and "B is broken" in i["message"]
+    assert any(k == "error" and "compare branch fork 1" in i["message"] and "B is broken" in i["message"]
                for k, i in rec.events)
 
 

@@ -29,15 +29,21 @@ class Branch:
     saved: dict | None = None  #: config, encoder, localizer, window, state while not current
 
     def label(self) -> str:
-        at = "start" if self.fork_index is None else f"snapshot {self.fork_index}"
         if self.parent is None:
-            return f"{self.name} (main)"
-        parent = chr(ord("A") + self.parent) if self.parent < 26 else f"#{self.parent}"
-        return f"{self.name} (from {at} of {parent}{': ' + self.note if self.note else ''})"
+            return self.name
+        at = "the start" if self.fork_index is None else f"frame {self.fork_frame()} · snapshot {self.fork_index}"
+        return f"{self.name} (from {at} of {branch_name(self.parent)}{': ' + self.note if self.note else ''})"
+
+    def fork_frame(self) -> int:
+        """The frame (1-based; 0: before the first) of the snapshot this branch continues from."""
+        k = (self.fork_index or 0) - self.dropped
+        return int(self.snapshots[k].frame) + 1 if 0 <= k < len(self.snapshots) else 0
 
 
 def branch_name(bid: int) -> str:
-    return chr(ord("A") + bid) if bid < 26 else f"#{bid}"
+    """"main" (the session's first run), then "fork 1", "fork 2", …: no letters, so a branch is
+    never mistaken for an A/B compare's "run A" / "run B" (the viewer's words for the two runs)."""
+    return "main" if bid == 0 else f"fork {bid}"
 
 
 def describe_changes(changes: dict, enc: dict) -> str:
@@ -61,9 +67,9 @@ class Timeline:
         self.reset()
 
     def reset(self) -> None:
-        """One branch ("A") holding the session's history; forget the others."""
+        """One branch ("main") holding the session's history; forget the others."""
         self.next_id = 1
-        self.branches: dict[int, Branch] = {0: Branch(0, "A", None, None, self.session.history)}
+        self.branches: dict[int, Branch] = {0: Branch(0, branch_name(0), None, None, self.session.history)}
         self.current = 0
 
     @property

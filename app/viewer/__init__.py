@@ -16,7 +16,7 @@ import numpy as np
 import viser
 
 from ..session import Session, _short
-from .controls import training_text
+from .controls import rays_short, training_text
 from .cameras import CamerasView
 from .compare import CompareView
 from .depth_refine import DepthRefineView, decision_text
@@ -63,11 +63,18 @@ def has_estimate(snap) -> bool:
     return snap is not None and snap.phase != "init"
 
 
+STATUS_BOX = '<div style="height: 13.5em; overflow-y: auto">\n\n{}\n\n</div>'
+"""The status block's fixed-height box: a fixed line count alone still let long lines wrap into
+one or two screen lines (the Step button moved 18-37 px between phases); the box keeps the
+controls below it still whatever wraps (it scrolls if a decision line makes it overflow)."""
+
+
 def fixed_lines(lines: list[str], n: int = STATUS_LINES) -> str:
-    """``lines`` padded with blank lines (or cut) to exactly ``n`` markdown lines."""
+    """``lines`` padded with blank lines (or cut) to exactly ``n`` markdown lines, in the
+    fixed-height :data:`STATUS_BOX`."""
     lines = [ln if ln else BLANK_LINE for ln in lines[:n]]
     lines += [BLANK_LINE] * (n - len(lines))
-    return "  \n".join(lines)
+    return STATUS_BOX.format("  \n".join(lines))
 
 
 def status_text(session: Session, snap, draw_ms: float | None = None, live: bool = True,
@@ -94,7 +101,7 @@ def status_text(session: Session, snap, draw_ms: float | None = None, live: bool
     return fixed_lines([
         head or "<small>live: the newest snapshot</small>",
         f"round **{snap.round + 1}/{snap.n_rounds}** · frame **{snap.frame + 1}/{L}** · "
-        f"phase **{snap.phase}**{nxt} · stride {snap.stride}",
+        f"phase **{snap.phase}**{nxt} · {rays_short(session.config, snap.stride)}",
         f"N **{snap.n_particles}** · ESS {snap.ess:.1f} · entropy {snap.entropy:.2f}{err}",
         "" if dr is None else decision_text(dr),
         f"<small>step {snap.step}: filter {t}{draw}</small>",
@@ -123,6 +130,15 @@ def history_text(entries: list[dict], n: int = 8) -> str:
         elif ev == "encoder_training":
             lines.append(f"- step {e['step']}: training the learned encoder of map {e.get('map', '?')} "
                          "<small>(background)</small>")
+        elif ev == "fork":
+            at = "the start" if e.get("at") is None else f"snapshot {e['at']}"
+            lines.append(f"- step {e['step']}: **{e.get('branch', 'fork')}** from {at}"
+                         + (f" <small>({e['note']})</small>" if e.get("note") else ""))
+        elif ev == "compare":
+            lines.append(f"- step {e['step']}: A/B compare, run B = **{e.get('branch', '?')}**"
+                         + (f" <small>({e['note']})</small>" if e.get("note") else ""))
+        elif ev == "compare_off":
+            lines.append(f"- step {e['step']}: A/B compare ended")
         elif ev in ("play", "pause"):
             continue
         else:
@@ -152,6 +168,7 @@ class Viewer:
         self.pov: str | None = None  #: "mle" / "gt" while looking through that camera
         self.map_mode = False  #: the top-down 2D map view is on (scene graph hidden)
         self._camera_client = client  #: whose camera "follow the estimate" moves
+        self.home_fov: float | None = None  #: the first view's fov, which "Overview" restores
         self.cursor: int | None = None  #: the timeline's snapshot index; None = live (the newest)
         self._shown = None  #: (index, snapshot) drawn last
         self.last_pick: int | None = None  #: particle index of the last 3D click (None: missed)
@@ -178,7 +195,7 @@ class Viewer:
         # full-width strip under the 3D view, so the plots come right after the Run buttons and
         # the lesson card (Step stays above the fold at 1280x720).
         with g.add_folder("Plots", expand_by_default=True):
-            self.plots = PlotsView(target)
+            self.plots = PlotsView(target, on_seek=self._seek_plot)
         with g.add_folder("Camera", expand_by_default=True):
             self.btn_topdown = g.add_button("Top-down map (2D)", icon=viser.Icon.MAP,
                                             hint="Straight above the room, scene graph hidden: the particle cloud "
@@ -275,10 +292,17 @@ class Viewer:
                 srv.initial_camera.position = tuple(pos)
                 srv.initial_camera.look_at = tuple(target)
             return
+        if self.home_fov is None:  # the client's own field of view at its first view
+            try:
+                self.home_fov = float(client.camera.fov)
+            except Exception:  # noqa: BLE001 - no camera message yet
+                self.home_fov = None
         with client.atomic():
-            client.camera.position = pos
-            client.camera.look_at = target
             client.camera.up_direction = (0.0, 0.0, 1.0)
+            client.camera.position = pos  # shifts look_at with it (viser): look_at is set after
+            client.camera.look_at = target
+            if self.home_fov is not None:  # "View from GT camera" set the query camera's fov
+                client.camera.fov = self.home_fov
 
     def _view_from(self, ev, which: str) -> None:
         """Look through the MLE or GT camera. The frustums (whose images would fill the view),
@@ -354,6 +378,13 @@ class Viewer:
         snap = self.session.latest()
         if snap is not None:
             self.render(snap)
+
+    def _seek_plot(self, rel: int) -> None:
+        """The plots' "seek to frame": ``rel`` indexes ``session.snapshots()`` (the kept ones)."""
+        s = self.session
+        n = s.n_snapshots
+        idx = min(n - 1, rel + n - len(s.snapshots()))
+        self.show_index(None if idx >= n - 1 else idx)
 
     # ---- timeline ------------------------------------------------------------------------
     def displayed(self):
@@ -442,7 +473,7 @@ class Viewer:
                 prev = s.snapshot(idx - 1)
             except Exception:  # noqa: BLE001
                 prev = None
-        explanation = self.teaching.text(prev, snap)
+        explanation = self.teaching.text(prev, snap, idx)
         modes = self.teaching.modes(snap) if self.pov is None else []
         with self.target.atomic():
             self.particles.apply(pp)

@@ -8,7 +8,6 @@ import cv2
 import numpy as np
 import viser.transforms as vtf
 
-from sg2loc.io.visualize import instance_color
 
 GT_COLOR = (30, 170, 60)  #: ground truth: green everywhere (frustum, path, plots)
 MLE_COLOR = (40, 100, 235)  #: estimate: blue everywhere
@@ -92,6 +91,50 @@ def colorbar(scale: str, lo: float, hi: float, width: int = 300, height: int = 4
     return img
 
 
+def srgb_to_lab(rgb) -> np.ndarray:
+    """sRGB (..., 3) in 0..255 -> CIELAB (..., 3) (D65): distances are ΔE76, about perceptual."""
+    c = np.asarray(rgb, float) / 255.0
+    c = np.where(c > 0.04045, ((c + 0.055) / 1.055) ** 2.4, c / 12.92)
+    m = np.array([[0.4124, 0.3576, 0.1805], [0.2126, 0.7152, 0.0722], [0.0193, 0.1192, 0.9505]])
+    xyz = c @ m.T / np.array([0.95047, 1.0, 1.08883])
+    f = np.where(xyz > (6 / 29) ** 3, np.cbrt(xyz), xyz / (3 * (6 / 29) ** 2) + 4 / 29)
+    return np.stack([116 * f[..., 1] - 16, 500 * (f[..., 0] - f[..., 1]), 200 * (f[..., 1] - f[..., 2])], -1)
+
+
+def _glasbey(n: int = 64) -> np.ndarray:
+    """``n`` colours picked greedily, each the farthest (CIELAB) from those before it and from
+    black (no object) and white (the patch borders), from an RGB grid of lightness 30-90
+    (as Glasbey et al.'s palettes): neighbours in the list differ as much as possible."""
+    v = np.arange(0, 256, 15)
+    grid = np.stack(np.meshgrid(v, v, v, indexing="ij"), -1).reshape(-1, 3)
+    lab = srgb_to_lab(grid)
+    ok = (lab[:, 0] > 30) & (lab[:, 0] < 90)
+    grid, lab = grid[ok], lab[ok]
+    first = int(np.argmin(np.linalg.norm(lab - srgb_to_lab([230, 25, 75]), axis=1)))
+    chosen = [first]
+    d = np.linalg.norm(lab - lab[first], axis=1)
+    for ref in ([0, 0, 0], [255, 255, 255]):
+        d = np.minimum(d, np.linalg.norm(lab - srgb_to_lab(ref), axis=1))
+    for _ in range(n - 1):
+        k = int(np.argmax(d))
+        chosen.append(k)
+        d = np.minimum(d, np.linalg.norm(lab - lab[k], axis=1))
+    return grid[chosen].astype(np.uint8)
+
+
+PALETTE = _glasbey(64)  #: the instance colours; ids 1..64 get 64 colours >= 23 ΔE apart (1..40: >= 28)
+
+
+def instance_color(instance_id: int) -> tuple[int, int, int]:
+    """The explorer's colour of an object (3D map, label grids, legend): a function of the id
+    alone, so it is the same in every frame; 0 (no object) is black. Ids 1..64 get distinct,
+    well-separated colours (:data:`PALETTE`); beyond 64 the palette repeats."""
+    if instance_id <= 0:
+        return (0, 0, 0)
+    r, g, b = PALETTE[(int(instance_id) - 1) % len(PALETTE)]
+    return int(r), int(g), int(b)
+
+
 def class_color(semantic_class: int) -> tuple[int, int, int]:
     """A colour per semantic class (a different palette from the instance colours)."""
     h = (semantic_class * 0.381966 + 0.13) % 1.0
@@ -119,8 +162,10 @@ def resize_width(img: np.ndarray, width: int, nearest: bool = False) -> np.ndarr
     return np.ascontiguousarray(cv2.resize(img, (width, height), interpolation=interp))
 
 
-def patch_grid_image(ids: np.ndarray, width: int = 288) -> np.ndarray:
-    """(rows, cols) instance ids -> upscaled colour image with thin white patch borders."""
+def patch_grid_image(ids: np.ndarray, width: int = 288, names: dict[int, str] | None = None) -> np.ndarray:
+    """(rows, cols) instance ids -> upscaled colour image with thin white patch borders; with
+    ``names`` (id -> label), each object's region carries its name (:func:`draw_region_names`:
+    viser's images have no hover, so the grid names its objects itself)."""
     ids = np.asarray(ids)
     rows, cols = ids.shape
     lut = {int(i): instance_color(int(i)) for i in np.unique(ids)}
@@ -130,9 +175,55 @@ def patch_grid_image(ids: np.ndarray, width: int = 288) -> np.ndarray:
     if f >= 6:
         big[::f, :] = 255
         big[:, ::f] = 255
+    if names:
+        draw_region_names(big, ids, names)
     return big
+
+
+NAME_FONT = cv2.FONT_HERSHEY_SIMPLEX
+
+
+def region_names(ids: np.ndarray, names: dict[int, str], min_patches: int = 2) -> list[tuple[int, int, int, int]]:
+    """Where to write names into a (rows, cols) label grid: for each object's connected region
+    of at least ``min_patches`` patches, (id, row, col, width in patches) of the region's widest
+    row (the text's line), centred."""
+    ids = np.asarray(ids)
+    out = []
+    for i in np.unique(ids):
+        if i <= 0 or int(i) not in names:
+            continue
+        n, lab, stats, _ = cv2.connectedComponentsWithStats((ids == i).astype(np.uint8), connectivity=4)
+        for c in range(1, n):
+            if stats[c, cv2.CC_STAT_AREA] < min_patches:
+                continue
+            m = lab == c
+            r = int(np.argmax(m.sum(1)))  # the widest row
+            cs = np.flatnonzero(m[r])
+            out.append((int(i), r, int(cs.min()), int(cs.max() - cs.min() + 1)))
+    return out
+
+
+def draw_region_names(img: np.ndarray, ids: np.ndarray, names: dict[int, str]) -> None:
+    """Write each object's name (cut to fit) into its regions of the upscaled grid ``img`` in
+    place: white with a dark outline, readable on every palette colour."""
+    rows, cols = np.asarray(ids).shape
+    f = img.shape[1] // cols
+    if f < 12:  # too small to read
+        return
+    scale = max(0.3, min(0.5, f / 40))
+    (cw, ch), _ = cv2.getTextSize("m", NAME_FONT, scale, 1)
+    for i, r, c0, w in region_names(ids, names):
+        room = max(1, (w * f - 4) // max(cw, 1))
+        text = names[i][:room]
+        if len(text) < min(3, len(names[i])):
+            continue
+        (tw, th), _ = cv2.getTextSize(text, NAME_FONT, scale, 1)
+        x = int(c0 * f + (w * f - tw) / 2)
+        y = int(r * f + (f + th) / 2)
+        cv2.putText(img, text, (x, y), NAME_FONT, scale, (20, 20, 20), 3, cv2.LINE_AA)
+        cv2.putText(img, text, (x, y), NAME_FONT, scale, (255, 255, 255), 1, cv2.LINE_AA)
 
 
 __all__ = ["GT_COLOR", "MLE_COLOR", "BOX_COLOR", "pose_to_viser", "look_at", "weight_values",
            "colorize", "colorbar", "class_color", "hex_color", "upscale_nearest", "resize_width",
-           "patch_grid_image", "instance_color"]
+           "patch_grid_image", "instance_color", "srgb_to_lab", "PALETTE", "draw_region_names", "region_names"]

@@ -1,5 +1,5 @@
 """A/B compare: run B (another config from the start, same seed, or another branch) in lockstep
-with the current run A, drawn next to it: B's particles in a second colour map (viridis; A
+with the current run A (the viewer always says "run A" / "run B": branches are "main", "fork 1", …), drawn next to it: B's particles in a second colour map (viridis; A
 uses plasma), B's MLE as an orange frustum, B's position error dashed in the error plot, and
 one shared timeline (snapshot i of A is shown with snapshot i of B)."""
 
@@ -14,6 +14,9 @@ import viser
 from .common import pose_to_viser, weight_values
 
 B_FRUSTUM = (240, 140, 20)
+KEY_TEXT = ("<small>run A: plasma dots, blue MLE, solid curves · run B: viridis squares, orange MLE, "
+            "dashed curves</small>")
+IDLE_TEXT = "<small>no A/B compare running</small>  \n" + KEY_TEXT
 
 
 def _viridis() -> np.ndarray:
@@ -51,14 +54,13 @@ class CompareView:
             "/cams/mle_b", fov=float(2 * np.arctan2(intr.height / 2, intr.fy)), aspect=intr.width / intr.height,
             scale=0.45, color=B_FRUSTUM, thickness=0.02, cast_shadow=False, receive_shadow=False, visible=False)
         with g.add_folder("A/B compare", expand_by_default=False):
-            self.param = g.add_dropdown("B changes", options=tuple(lbl for lbl, _ in B_PARAMS),
+            self.param = g.add_dropdown("run B changes", options=tuple(lbl for lbl, _ in B_PARAMS),
                                         initial_value=B_PARAMS[0][0], hint="The one parameter run B differs in")
-            self.value = g.add_number("B value", 0.5, step=0.01, hint="Run B's value of that parameter")
+            self.value = g.add_number("run B value", 0.5, step=0.01, hint="Run B's value of that parameter")
             self.btn_start = g.add_button("Start A/B", icon=viser.Icon.ARROWS_SPLIT, color="orange",
                                           hint="Run B from the start with the same seed, in lockstep with A")
             self.btn_stop = g.add_button("Stop A/B", icon=viser.Icon.X, color="gray")
-            self.md = g.add_markdown("<small>A: plasma dots, blue MLE · B: viridis squares, orange MLE, "
-                                     "dashed error curve</small>")
+            self.md = g.add_markdown(IDLE_TEXT)
         self.btn_start.on_click(lambda ev: self.start())
         self.btn_stop.on_click(lambda ev: viewer.controls._call(viewer.session.stop_compare))
 
@@ -82,14 +84,15 @@ class CompareView:
         mle = pose_to_viser(b.mle_pose) if b.mle_pose is not None else None
         name = s.branches[s.compare_id].name
         err = "–" if b.pos_error is None else f"{b.pos_error:.2f} m / {b.rot_error:.0f}°"
-        text = (f"**B** (branch {name}: {s.branches[s.compare_id].note}) · {b.phase} · N {b.n_particles} · "
-                f"ESS {b.ess:.0f} · error **{err}**")
+        text = (f"**run A**: branch {s.branch.name} · **run B**: branch {name} "
+                f"({s.branches[s.compare_id].note}) · {b.phase} · N {b.n_particles} · "
+                f"ESS {b.ess:.0f} · error **{err}**  \n{KEY_TEXT}")
         return ComparePayload(np.asarray(b.xyz, np.float32) if len(b.xyz) else None, cols, mle, text)
 
     def apply(self, p: ComparePayload) -> None:
         if p.points is None:
-            self.cloud.visible = False
-            self.frustum.visible = False
+            if self.cloud.visible or self.md.content != IDLE_TEXT:
+                self.hide()
             return
         self.cloud.points = p.points
         self.cloud.colors = p.colors
@@ -102,3 +105,4 @@ class CompareView:
     def hide(self) -> None:
         self.cloud.visible = False
         self.frustum.visible = False
+        self.md.content = IDLE_TEXT  # no stale "run B" line once the compare ended

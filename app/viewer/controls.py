@@ -97,6 +97,31 @@ def training_text(tr: dict) -> str:
     return f"learned encoder for map **{tr.get('map', '?')}**: {stage} {done}/{total or '?'} {unit}{frac}"
 
 
+def ray_spacings(cfg, intr) -> list[int]:
+    """The ray spacing (px) of each round as the run casts it (``Localizer.bundle``): the round's
+    stride, or, with ``patch_centre_rays`` (the teaching preset), the patch size in every round."""
+    if cfg.patch_centre_rays:
+        cols, rows = cfg.patch_grid
+        return [min(intr.width // cols, intr.height // rows)] * len(cfg.rounds.strides)
+    return [int(x) for x in cfg.rounds.strides]
+
+
+def rays_short(cfg, spacing: int) -> str:
+    """The status's words for one round's rays: "stride 20 px", or "1 ray per patch (40 px)"."""
+    return f"1 ray per patch ({spacing} px)" if cfg.patch_centre_rays else f"stride {spacing} px"
+
+
+def rays_text(cfg, intr) -> str:
+    """The Parameters panel's line under "strides per round": the rays each round really casts,
+    in the status's words, so the panel and the status never disagree."""
+    sp = ray_spacings(cfg, intr)
+    per = ", ".join(f"round {k + 1}: {rays_short(cfg, x)}" for k, x in enumerate(sp))
+    if cfg.patch_centre_rays:
+        return (f"<small>rays this run: {per}. This preset casts one ray per patch centre, so the strides "
+                f"{_fmt_tuple(cfg.rounds.strides)} only set the number of rounds ({len(sp)}).</small>")
+    return f"<small>rays this run: {per}.</small>"
+
+
 def _fmt_tuple(v) -> str:
     return ",".join(f"{x:g}" for x in v)
 
@@ -200,6 +225,8 @@ class Controls:
                                          hint="Replaces every parameter with the preset's values")
             for p in FILTER_PARAMS:
                 self.widgets[p.key] = self._add_param(g, p, HINTS.get(p.key) or self._docs.get(p.key))
+                if p.key == "rounds.strides":
+                    self.rays_md = g.add_markdown(rays_text(s.config, s.window.intrinsics))
         self.preset.on_update(self._guard(lambda ev: self._preset_changed()))
         with g.add_folder("Encoder", expand_by_default=False):
             self.encoder_kind = g.add_dropdown("encoder", options=tuple(s.encoder_kinds()),
@@ -366,6 +393,9 @@ class Controls:
                 if p.kind == "choice" and v not in w.options:
                     w.options = (v, *p.options)
                 w.value = v
+            text = rays_text(s.config, s.window.intrinsics)
+            if self.rays_md.content != text:
+                self.rays_md.content = text
             self.set_playing(s.playing)
         finally:
             self._sync.on = False

@@ -27,7 +27,8 @@ VIEW_KEY = ("**Key:** <span style='color:#1eaa3c'>■ green camera</span>: groun
             "<small>**MLE**: the maximum-likelihood estimate, the pose of the heaviest particle. "
             "**ESS**: effective sample size 1/Σw², how many particles really carry the weight "
             "(N when all weigh the same, 1 when one has it all). "
-            "**stride**: the pixel spacing of the query rays scored this round (coarse rounds: large)."
+            "**stride**: the pixel spacing of the query rays scored this round (coarse rounds: large); "
+            "\"1 ray per patch (40 px)\": the teaching preset casts one ray per patch centre instead."
             "</small>")
 
 
@@ -108,11 +109,27 @@ class TeachingView:
             elif h.visible:
                 h.visible = False
 
-    def text(self, prev, snap) -> str:
+    def text(self, prev, snap, index: int | None = None) -> str:
         if not self.on.value or snap is None:
             return ""
         s = self.viewer.session
-        return explain(prev, snap, s.config, len(s.window))
+        earlier = self.earlier_resample(snap, index) if snap.phase == "resample" and index else None
+        return explain(prev, snap, s.config, len(s.window), earlier)
+
+    def earlier_resample(self, snap, k: int):
+        """The previous resample snapshot of ``snap`` (snapshot ``k``)'s round, or None when an
+        init/reinit (or the round's start) comes first (:func:`app.viewer.teaching.depletion_text`)."""
+        s = self.viewer.session
+        for j in range(k - 1, max(k - 8, -1), -1):
+            try:
+                x = s.snapshot(j)
+            except Exception:  # noqa: BLE001 - dropped from the history: unknown
+                return None
+            if x.round != snap.round or x.phase in ("init", "reinit"):
+                return None
+            if x.phase == "resample":
+                return x
+        return None
 
     def start_lesson(self, title: str) -> None:
         """Open the lesson's scene and window with its parameters (:meth:`Lesson.spec`), from the start."""

@@ -158,6 +158,8 @@ class ImagesView:
         self.agreement = g.add_checkbox("agreement mask (vs the MLE render)", initial_value=False,
                                         hint="A border per predicted patch: green where it names the object the "
                                              "MLE's render sees there, red where not")
+        self.show_names = g.add_checkbox("object names in the label grids", initial_value=True,
+                                         hint="Each object's patches carry its name (viser images have no hover)")
         self.query = g.add_image(blank(self.width), label="query RGB", format="jpeg")
         self.depth = g.add_image(blank(self.width), label="query depth (turbo, 0–6 m)", format="jpeg")
         self.predicted = g.add_image(blank(), label=predicted_title("simulated"), format="png")
@@ -174,6 +176,7 @@ class ImagesView:
         self.size.on_update(lambda ev: self.set_width(int(self.size.value)))
         self.overlay.on_update(lambda ev: self._options_changed())
         self.agreement.on_update(lambda ev: self._options_changed())
+        self.show_names.on_update(lambda ev: self._options_changed())
 
     def set_width(self, width: int) -> None:
         self.width = int(np.clip(width, *WIDTH_RANGE))
@@ -183,6 +186,7 @@ class ImagesView:
 
     def _options_changed(self) -> None:
         self._frame_key = None
+        self._pred_key = None
         if self._on_resize is not None:
             self._on_resize(self.width)
 
@@ -219,16 +223,17 @@ class ImagesView:
                                                     interpolation=cv2.INTER_NEAREST))
             self._frame_key = qkey
         pred = mle = gt = None
-        pkey = (key, W, None if pl is None else pl.tobytes())
+        nm = self.names if self.show_names.value else None
+        pkey = (key, W, nm is not None, None if pl is None else pl.tobytes())
         if pl is not None and pkey != self._pred_key:
-            pred = patch_grid_image(pl, W)
+            pred = patch_grid_image(pl, W, nm)
             self._pred_key = pkey
         if snap.phase == "init":  # no estimate before the first update
             mle = blank(W)
         elif snap.rendered_labels_mle is not None:
-            mle = patch_grid_image(snap.rendered_labels_mle, W)
+            mle = patch_grid_image(snap.rendered_labels_mle, W, nm)
         if snap.rendered_labels_gt is not None:
-            gt = patch_grid_image(snap.rendered_labels_gt, W)
+            gt = patch_grid_image(snap.rendered_labels_gt, W, nm)
         ids = set()
         for a in (snap.predicted_labels, snap.rendered_labels_mle, snap.rendered_labels_gt):
             if a is not None:

@@ -24,6 +24,9 @@ class PlotPayload:
     particles: tuple
     entropy: tuple
     has_b: bool = False  #: the error columns carry run B's (A/B compare)
+    cursor: float | None = None  #: the timeline's plot x while rewound (named in the titles, not a series)
+    seek_x: tuple = ()  #: plot x of each scored frame (the "seek to frame" input's range)
+    seek_index: tuple = ()  #: ... and the snapshot index it comes from
 
 
 SAMPLED_PHASES = ("update", "refine", "done")  #: one sample per scored frame (+ the final pose)
@@ -95,7 +98,8 @@ B_COLOR = "rgb(240, 140, 20)"  #: A/B compare: run B (orange; A is blue)
 
 
 def add_cursor(cols: list, cursor: float | None) -> list:
-    """Append a "cursor" column (on the fixed 0..1 shade scale): -1 (off the plot) everywhere
+    """(Not drawn by the viewer any more: a series' hover read "timeline: -1"; the plot titles
+    name the timeline's frame instead.) Append a "cursor" column (on the fixed 0..1 shade scale): -1 (off the plot) everywhere
     but a vertical line at x = ``cursor``, drawn by two extra samples at that x (the other
     columns repeat their value there, so their lines are unchanged)."""
     x = np.asarray(cols[0], float)
@@ -125,66 +129,109 @@ def compare_errors(xs: np.ndarray, snaps_b) -> np.ndarray:
     return vals
 
 
-def _cursor_series() -> up.Series:
-    return up.Series(label="timeline", scale="shade", stroke=CURSOR, width=2, points=up.Series_Points(show=False))
-
-
 def _shade_series() -> up.Series:
     return up.Series(label="rounds 2, 4… (shaded)", scale="shade", stroke="rgba(0,0,0,0)", fill=SHADE, width=0,
                      points=up.Series_Points(show=False))
 
 
+NOT_A_RUN = ("frame", "timeline", "rounds 2, 4… (shaded)")  #: series that belong to neither run
+
+
+def run_labels(series: tuple, has_b: bool) -> tuple:
+    """In an A/B compare every data series says whose it is: "run A ESS", "run B position error
+    (m)" (the words of the compare panel and the branch pickers; branches are "main", "fork k")."""
+    if not has_b:
+        return series
+    return tuple(x if x["label"] in NOT_A_RUN or x["label"].startswith("run ") else {**x, "label": "run A " + x["label"]}
+                 for x in series)
+
+
+TITLES = {"errors": "pose error", "particles": "particle count and effective sample size (per frame)",
+          "entropy": "weight entropy"}
+PADDING = (10, 18, 0, 6)  #: px (top, right, bottom, left) around each plot: the last x tick label and the
+#: top y tick label are drawn half outside the plot area, and were clipped at uPlot's default padding
+
+
+def plot_title(name: str, cursor: float | None) -> str:
+    """The plot's title; while the timeline is rewound it names the shown frame (viser 1.1.1's
+    uPlot takes no JS hooks, so the position is said here rather than drawn as a series, whose
+    hover would read "timeline: -1")."""
+    t = TITLES[name]
+    return t if cursor is None else f"{t} · timeline at frame {cursor:g}"
+
+
 class PlotsView:
-    def __init__(self, target):
+    def __init__(self, target, on_seek=None):
         g = target.gui
         z = np.zeros(1)
         shade_scale = up.Scale(auto=False, range=(0.0, 1.0))
-        x_axis = up.Axis(label="frames scored (all rounds)", size=30, labelSize=14)
+        x_axis = up.Axis(label="frames scored (all rounds)", size=44, labelSize=16,
+                         incrs=(1, 2, 5, 10, 20, 50, 100, 200, 500, 1000))  # whole frames: no "1.5" ticks
         self._shown_series: dict[str, tuple] = {}
         self.errors = g.add_uplot(
-            data=(z, z, z, z, z, z),
+            data=(z, z, z, z, z),
             series=(up.Series(label="frame"),
                     up.Series(label="position error (m)", scale="m", stroke=_css(MLE_COLOR), width=2,
                               points=up.Series_Points(show=False)),
                     up.Series(label="rotation error (°)", scale="deg", stroke="rgb(220, 60, 60)", width=1.5,
                               points=up.Series_Points(show=False)),
                     _shade_series(),
-                    up.Series(label="B position error (m)", scale="m", stroke=B_COLOR, width=2, dash=(6, 3),
-                              points=up.Series_Points(show=False)),
-                    _cursor_series()),
+                    up.Series(label="run B position error (m)", scale="m", stroke=B_COLOR, width=2, dash=(6, 3),
+                              points=up.Series_Points(show=False))),
             scales={"x": up.Scale(time=False, auto=True), "m": up.Scale(auto=True),
                     "deg": up.Scale(auto=True), "shade": shade_scale},
-            axes=(x_axis, up.Axis(scale="m", label="m", size=40, labelSize=14),
-                  up.Axis(scale="deg", side=1, label="°", size=36, labelSize=14, grid=up.Axis_Grid(show=False)),
+            axes=(x_axis, up.Axis(scale="m", label="m", size=48, labelSize=16),
+                  up.Axis(scale="deg", side=1, label="°", size=44, labelSize=16, grid=up.Axis_Grid(show=False)),
                   up.Axis(scale="shade", show=False)),
-            title="pose error", aspect=3.0)
+            title=TITLES["errors"], aspect=3.0, padding=PADDING)
         self.particles = g.add_uplot(
-            data=(z, z, z, z, z),
+            data=(z, z, z, z),
             series=(up.Series(label="frame"),
                     up.Series(label="particles", scale="n", stroke="rgb(90, 90, 90)", width=2,
                               points=up.Series_Points(show=False)),
                     up.Series(label="ESS", scale="n", stroke=_css(GT_COLOR), width=2,
                               points=up.Series_Points(show=False)),
-                    _shade_series(), _cursor_series()),
+                    _shade_series()),
             scales={"x": up.Scale(time=False, auto=True), "n": up.Scale(auto=True),
                     "shade": shade_scale},
-            axes=(x_axis, up.Axis(scale="n", size=46), up.Axis(scale="shade", show=False)),
-            title="particle count and effective sample size (per frame)", aspect=3.0)
+            axes=(x_axis, up.Axis(scale="n", size=52), up.Axis(scale="shade", show=False)),
+            title=TITLES["particles"], aspect=3.0, padding=PADDING)
         self.entropy = g.add_uplot(
-            data=(z, z, z, z),
+            data=(z, z, z),
             series=(up.Series(label="frame"),
                     up.Series(label="weight entropy (nats)", scale="h", stroke="rgb(160, 60, 200)", width=2,
                               points=up.Series_Points(show=False)),
-                    _shade_series(), _cursor_series()),
+                    _shade_series()),
             scales={"x": up.Scale(time=False, auto=True), "h": up.Scale(auto=True),
                     "shade": shade_scale},
-            axes=(x_axis, up.Axis(scale="h", size=40), up.Axis(scale="shade", show=False)),
-            title="weight entropy", aspect=3.6)
+            axes=(x_axis, up.Axis(scale="h", size=48), up.Axis(scale="shade", show=False)),
+            title=TITLES["entropy"], aspect=3.6, padding=PADDING)
+        # Click-to-seek substitute: viser 1.1.1's uPlot sends no clicks back to Python.
+        self.seek = g.add_number("seek to frame (plot x)", 0, min=0, step=1,
+                                 hint="Show the timeline at this scored frame (the plots' x); 0: the start")
+        self._seek_index: dict[int, int] = {}
+        self._on_seek = on_seek
+        self._syncing = False
+        self.seek.on_update(lambda ev: self._seek_changed())
 
-        # The full series lists; a plot shows B's series only in an A/B compare and the
-        # timeline's cursor only while rewound (else their hover would read "NaN" / "-1").
+        # The full series lists; a plot shows B's series only in an A/B compare (else its hover
+        # would read "NaN").
         self._all = {name: tuple(getattr(self, name).series) for name in ("errors", "particles", "entropy")}
         self._shown_series = dict(self._all)
+        self._titles = {name: TITLES[name] for name in TITLES}
+
+    def _seek_changed(self) -> None:
+        if self._syncing or self._on_seek is None:
+            return
+        k = int(self.seek.value)
+        if k <= 0:
+            self._on_seek(0)
+            return
+        ks = sorted(self._seek_index)
+        if not ks:
+            return
+        k = min(ks, key=lambda x: abs(x - k))  # the nearest scored frame
+        self._on_seek(self._seek_index[k])
 
     def prepare(self, snaps, cursor: int | None = None, compare=None) -> PlotPayload:
         """``cursor``: the timeline's snapshot index (a vertical line at its frame);
@@ -192,29 +239,21 @@ class PlotsView:
         d = series_from_history(snaps)
         if len(d["x"]) == 0:  # before the first update: nothing to plot yet
             z = np.zeros(1)
-            return PlotPayload((z, z, z, z), (z, z, z, z), (z, z, z))
+            return PlotPayload((z, z, z, z), (z, z, z, z), (z, z, z), cursor=None if cursor is None else 0.0)
         c = cursor_x(d, cursor)
         errs = [d["x"], d["pos"], d["rot"], d["shade"]]
         if compare is not None:
             errs.append(compare_series(d["x"], compare))
-        if c is None:
-            return PlotPayload(tuple(errs), (d["x"], d["n"], d["ess"], d["shade"]),
-                               (d["x"], d["entropy"], d["shade"]), compare is not None)
-        return PlotPayload(tuple(add_cursor(errs, c)),
-                           tuple(add_cursor([d["x"], d["n"], d["ess"], d["shade"]], c)),
-                           tuple(add_cursor([d["x"], d["entropy"], d["shade"]], c)), compare is not None)
+        whole = d["x"] == np.round(d["x"])  # the update samples (not the round-change steps or refine)
+        return PlotPayload(tuple(errs), (d["x"], d["n"], d["ess"], d["shade"]),
+                           (d["x"], d["entropy"], d["shade"]), compare is not None, c,
+                           tuple(int(x) for x in d["x"][whole]), tuple(int(i) for i in d["index"][whole]))
 
     def _series_for(self, name: str, n_cols: int, has_b: bool) -> tuple:
-        full = self._all[name]
-        if name != "errors":
-            return full[:n_cols]  # (x, ..., shade[, cursor])
-        base = full[:4]
-        extra = n_cols - 4  # 0: -, 1: B or cursor, 2: B and cursor
-        if extra == 2:
-            return full
-        if extra == 1:
-            return base + ((full[4],) if has_b else (full[5],))
-        return base
+        return run_labels(self._pick(name, n_cols, has_b), has_b)
+
+    def _pick(self, name: str, n_cols: int, has_b: bool) -> tuple:
+        return self._all[name][:n_cols]  # (x, ..., shade[, run B])
 
     def apply(self, p: PlotPayload) -> None:
         for name, data in (("errors", p.errors), ("particles", p.particles), ("entropy", p.entropy)):
@@ -224,3 +263,15 @@ class PlotsView:
                 h.series = ser
                 self._shown_series[name] = ser
             h.data = data
+            title = plot_title(name, p.cursor)
+            if self._titles[name] != title:
+                h.title = title
+                self._titles[name] = title
+        self._seek_index = dict(zip(p.seek_x, p.seek_index))
+        want = int(np.floor(p.cursor)) if p.cursor is not None else (max(p.seek_x) if p.seek_x else 0)
+        if int(self.seek.value) != want:  # the input shows where the timeline is
+            self._syncing = True
+            try:
+                self.seek.value = want
+            finally:
+                self._syncing = False

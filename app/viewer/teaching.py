@@ -12,6 +12,8 @@ import numpy as np
 
 from sg2loc.core.filter import top_modes
 
+from .controls import rays_short
+
 
 def _err(s) -> str:
     return "unknown (no GT)" if s.pos_error is None else f"{s.pos_error:.2f} m / {s.rot_error:.0f}°"
@@ -45,8 +47,40 @@ def distinct_particles(ps) -> int:
     return int(len(np.unique(np.round(np.asarray(ps.xyz, float), 6), axis=0)))
 
 
-def explain(prev, snap, config, window_length: int | None = None) -> str:
-    """Markdown: what ``snap``'s phase did (``prev``: the snapshot before it, or None)."""
+def few_distinct(nd: int, n: int) -> bool:
+    """``nd`` distinct of ``n`` particles is a collapse (copies of a handful)."""
+    return nd <= max(3, n // 50)
+
+
+def depletion_text(nd: int, n: int, earlier) -> str:
+    """The resample's sentence on how many distinct particles survive. ``earlier``: the previous
+    resample snapshot of this round (None: this is the round's first, or the first after a
+    re-initialisation).
+
+    A collapse at the first resample after an (re-)initialisation is healthy: the first update
+    scores a coarse grid and one cell wins; the next predict's motion noise spreads the copies
+    again (the default sample run: 1 distinct at frame 1, 38 by frame 3). It is *depletion* only
+    when the cloud stays collapsed: this resample and the one before in the round both left few
+    (the σ lesson: 1-2 distinct at every resample)."""
+    word = "particle survives" if nd == 1 else "particles survive"
+    if not few_distinct(nd, n):
+        return f" **{nd}** distinct {word}."
+    e_nd = None if earlier is None or earlier.state is None or earlier.state.particles is None \
+        else distinct_particles(earlier.state.particles)
+    if e_nd is not None and few_distinct(e_nd, int(earlier.n_particles)):
+        return (f" Only **{nd}** distinct {word}, as after the previous resample (**{e_nd}**) — "
+                "particle depletion: the cloud is copies of a few, and the motion noise no longer "
+                "spreads them into new candidates (σ too small makes one particle win every update).")
+    if e_nd is None:
+        return (f" Only **{nd}** distinct {word}: the first update of a grid lets the best cells win; "
+                "the next predict's motion noise spreads the copies again (if the next resample still "
+                "leaves this few, that is particle depletion).")
+    return f" Only **{nd}** distinct {word} (**{e_nd}** after the previous resample)."
+
+
+def explain(prev, snap, config, window_length: int | None = None, earlier=None) -> str:
+    """Markdown: what ``snap``'s phase did (``prev``: the snapshot before it, or None; for a
+    resample, ``earlier``: the round's previous resample snapshot, see :func:`depletion_text`)."""
     ph = snap.phase
     cfg = config
     n = snap.n_particles
@@ -62,7 +96,7 @@ def explain(prev, snap, config, window_length: int | None = None) -> str:
     if ph == "reinit":
         if snap.box is not None and snap.round > 0 and prev is not None and prev.phase == "update":
             c, e = snap.box
-            return (f"**Reinit** (round {snap.round + 1}/{snap.n_rounds}, stride {snap.stride} px): the previous "
+            return (f"**Reinit** (round {snap.round + 1}/{snap.n_rounds}, {rays_short(cfg, snap.stride)}): the previous "
                     f"round ended with its MLE {_err(prev)} from GT. Its best pose was brought back to the first "
                     f"frame through the odometry, and **{n}** particles were drawn in a {e:g} m cube around it "
                     f"(the orange box). The window is replayed with finer rays.")
@@ -87,7 +121,7 @@ def explain(prev, snap, config, window_length: int | None = None) -> str:
         modes = "" if not nm else (" The weight sits in **one** mode." if nm == 1 else
                                    f" The weight sits in **{nm}** separated modes (≥ 10 % each, 1 m apart): "
                                    f"several places explain the query.")
-        return (f"**Update** (frame {snap.frame + 1}{L}, stride {snap.stride} px): each particle's view of the "
+        return (f"**Update** (frame {snap.frame + 1}{L}, {rays_short(cfg, snap.stride)}): each particle's view of the "
                 f"coarse map was ray-cast and compared with the query (patch labels, depth, colour); the weight "
                 f"was multiplied by exp(-(s_max - s)² / 2σ²) with σ = {cfg.observation.sigma:g}. "
                 f"{fell + '.' if fell else ''}{best}{modes} The MLE is now {_err(snap)} from GT.{sp}")
@@ -100,9 +134,7 @@ def explain(prev, snap, config, window_length: int | None = None) -> str:
                (f" **{inj}** random particles were injected." if inj else ""))
         kind = "KLD-sampling" if cfg.resample.adaptive else "fixed-size resampling"
         nd = distinct_particles(st.particles) if st is not None and st.particles is not None else None
-        dist = "" if nd is None else (f" Only **{nd}** distinct particles survive"
-                                      + (" — particle depletion: the cloud is copies of a few." if nd <= max(3, n // 50)
-                                         else "."))
+        dist = "" if nd is None else depletion_text(nd, n, earlier)
         return (f"**Resample** ({kind}): ESS was **{ess0:.0f}** of {prev.n_particles if prev else n}; "
                 f"resampling keeps **{n}** particles{bins}, drawn in proportion to their weights, so heavy "
                 f"particles are copied and light ones vanish.{dist} All weights are equal again.{aug}{sp}")

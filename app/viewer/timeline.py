@@ -34,13 +34,15 @@ class TimelineView:
             self.btn_fork = g.add_button("Re-run from here", icon=viser.Icon.GIT_BRANCH, color="orange",
                                          hint="A new branch continues from the shown snapshot's state; change "
                                               "parameters, then step. The old branch is kept.")
-            self.branch = g.add_dropdown("branch", options=("A (main)",), initial_value="A (main)",
-                                         hint="Switch between the runs made by 'Re-run from here'")
-            self.other = g.add_dropdown("compare with", options=("A (main)",), initial_value="A (main)",
-                                        hint="The branch 'Compare with branch' shows next to the current one")
+            self.branch = g.add_dropdown("branch", options=("main",), initial_value="main",
+                                         hint="Switch between the runs made by 'Re-run from here' (fork 1, 2, …)")
+            self.other = g.add_dropdown("compare with", options=(NO_OTHER,), initial_value=NO_OTHER,
+                                        hint="The branch 'Compare with branch' shows next to the current one "
+                                             "(the current one is run A, this one run B)")
             self.btn_compare = g.add_button("Compare with branch", icon=viser.Icon.ARROWS_SPLIT,
-                                            hint="Show the branch picked here next to the current one (A/B)")
-        self._labels: dict[str, int] = {"A (main)": 0}
+                                            hint="Show the branch picked here next to the current one (run A / run B)")
+        self._labels: dict[str, int] = {"main": 0}
+        self._other_labels: dict[str, int] = {}
         self.pending: dict = {}  #: parameter changes made while rewound (for the next re-run)
         self._scrub_lock = threading.Lock()
         self._want: int | None = None  #: the newest scrubbed index not drawn yet
@@ -144,7 +146,7 @@ class TimelineView:
 
     def _compare(self) -> None:
         v = self.viewer
-        bid = self._labels.get(self.other.value)
+        bid = self._other_labels.get(self.other.value)
         if bid is None or bid == v.session.branch_id:
             v.notify("Compare", "pick another branch than the current one under 'compare with' first")
             return
@@ -164,19 +166,32 @@ class TimelineView:
                                + ("live" if live else "**rewound** (the filter goes on from the newest; "
                                   "**Re-run from here** continues from this one)"))
             items = s.branch_list()
-            labels = {b["label"]: b["id"] for b in items}
+            labels = {picker_label(b, s.compare_id is not None): b["id"] for b in items}
             if labels != self._labels:
                 self._labels = labels
                 self.branch.options = tuple(labels)
-                self.other.options = tuple(labels)
-                others = [b["label"] for b in items if not b["current"]]
-                if others:
-                    self.other.value = others[-1]
-            cur = next((b["label"] for b in items if b["current"]), None)
+            cur = next((lbl for lbl, bid in labels.items() if bid == s.branch_id), None)
             if cur is not None and self.branch.value != cur:
                 self.branch.value = cur
+            # "compare with" lists only the other branches (an entry of a branch gone, or of the
+            # current one, would be stale), with their run B / compare marks as the branch picker
+            others = {lbl: bid for lbl, bid in labels.items() if bid != s.branch_id}
+            if others != self._other_labels:
+                self._other_labels = others
+                self.other.options = tuple(others) or (NO_OTHER,)
+                self.other.value = next(iter(reversed(others)), NO_OTHER)
         finally:
             self._sync.on = False
+
+
+NO_OTHER = "(no other branch yet)"
+
+
+def picker_label(b: dict, comparing: bool) -> str:
+    """A branch picker entry: the branch's label (``Branch.label``: "main", "fork 2 (from frame 3 ·
+    snapshot 8 of main: …)"), marked "· run A" / "· run B" while an A/B compare shows it."""
+    mark = " · run B" if b.get("compare") else (" · run A" if comparing and b.get("current") else "")
+    return b["label"] + mark
 
 
 def _fmt(v) -> str:
