@@ -163,3 +163,10 @@ def test_eval_ablation_on_the_first_windows(root, tmp_path):
     assert {k: v["3"]["sequences"] for k, v in res["ablation"].items()} == \
         {"semantic": 1, "semantic+depth": 1, "semantic+depth+rgb": 1, "+PnP": 1, "+depth refine": 1,
          "+both": 1, "full": 1}
+    # K = 0: no extra filter run; the full run's own rows compare over all its windows.
+    assert main(args + ["--ablation", "--ablation-windows", "0", "--resume"]) == 0
+    res = json.loads((out / "results.json").read_text())
+    got = {k: v["3"].get("sequences", 0) for k, v in res["ablation"].items()}
+    assert got == {"semantic": 0, "semantic+depth": 0, "semantic+depth+rgb": 2, "+PnP": 2,
+                   "+depth refine": 2, "+both": 2, "full": 2}, got
+    assert res["ablation"]["full"]["3"] == res["lengths"]["3"]

@@ -154,7 +154,9 @@ def add_parsers(sub) -> None:
     s.add_argument("--ablation", action="store_true", help="add the paper's Table 6 rows (semantic, +depth, +depth+RGB) and the refinement rows +PnP, +depth refine, +both")
     s.add_argument("--ablation-lengths", type=int, nargs="+", help="run the ablation rows only at these lengths")
     s.add_argument("--ablation-windows", type=int, metavar="K",
-                   help="run the ablation rows on the first K windows of each length only (the full row uses all)")
+                   help="run the ablation rows on the first K windows of each length only (the full row uses all); "
+                        "0: no extra filter run, the table compares the full run's own rows (+rgb, +PnP, "
+                        "+depth refine, +both, full) over all windows")
     s.add_argument("--encoder", choices=("simulated", "learned", "precomputed"), default="simulated",
                    help="patch embeddings: simulated from GT labels, each map's learned encoder (shipped, cached, "
                         "or trained first), or the features.npz stored by `sg2loc import --features`")

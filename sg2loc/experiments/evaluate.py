@@ -175,6 +175,9 @@ def run_benchmark(root: SampleRoot, cfg: LocalizerConfig, lengths: list[int], ou
         results["encoders"] = encoders_used
     per_seq_rows: dict[str, list] = {}
     cdf: dict[str, tuple] = {}
+    # Windows the ablation table compares on: the first K; K = 0 runs no extra filter, so the
+    # full run's own rows (full, +rgb, and the refinement rows, free) compare over all windows.
+    cmp_k = ablation_windows or None
     abl_full: dict = {}
     abl_coarse: dict = {}
     for vname, ov in variants.items():
@@ -189,7 +192,7 @@ def run_benchmark(root: SampleRoot, cfg: LocalizerConfig, lengths: list[int], ou
             per_len[str(L)], per_len_coarse[str(L)] = _summaries(rows, L)
             if vname == "full" and ablation_windows is not None:
                 # the ablation table compares every row on the same windows
-                abl_full[str(L)], abl_coarse[str(L)] = _summaries(rows[:ablation_windows], L)
+                abl_full[str(L)], abl_coarse[str(L)] = _summaries(rows[:cmp_k], L)
             per_seq_rows[f"{vname}_L{L}"] = rows
             cdf[f"{vname} L={L}"] = (np.array([r["PositionError"] for r in rows]),
                                      np.array([r["RotationError"] for r in rows]))
@@ -197,8 +200,7 @@ def run_benchmark(root: SampleRoot, cfg: LocalizerConfig, lengths: list[int], ou
                 for name, prefix in REFINE_VARIANTS.items():
                     vrows = [_variant_row(r, prefix) for r in rows if f"{prefix}_PositionError" in r]
                     per_seq_rows[f"{prefix}_L{L}"] = vrows
-                    cut = vrows[:ablation_windows] if ablation_windows is not None else vrows
-                    results["ablation"].setdefault(name, {})[str(L)] = _summaries(cut, L)[0]
+                    results["ablation"].setdefault(name, {})[str(L)] = _summaries(vrows[:cmp_k], L)[0]
         if vname == "full":
             results["lengths"] = per_len
             if ablation_windows is None:
