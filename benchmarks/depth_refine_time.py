@@ -30,7 +30,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from sg2loc.core.config import preset, with_overrides  # noqa: E402
+from sg2loc.core.config import parse_set_args, preset, with_overrides  # noqa: E402
 from sg2loc.core.depth_refine import refine_depth_window  # noqa: E402
 from sg2loc.core.encoders import SimulatedEncoder  # noqa: E402
 from sg2loc.core.geometry import pose_errors, pose_from_state, state_from_pose  # noqa: E402
@@ -48,14 +48,6 @@ def offset_pose(T: np.ndarray, shift_m: float = 0.15, yaw_deg: float = 3.0) -> n
     return pose_from_state((p + np.array([d, -d, 0.0]))[None], [y + np.radians(yaw_deg)], tilt)[0].astype(float)
 
 
-def parse_sets(items: list[str]) -> dict:
-    out = {}
-    for s in items:
-        k, _, v = s.partition("=")
-        out[k] = v
-    return out
-
-
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--dataset", default=str(ROOT / "sample_scenes"))
@@ -69,7 +61,7 @@ def main(argv=None) -> int:
     ap.add_argument("--json", default=None)
     a = ap.parse_args(argv)
     root = SampleRoot(a.dataset)
-    base = with_overrides(preset("refined"), {"refine.enabled": False, **parse_sets(a.set)})
+    base = with_overrides(preset("refined"), {"refine.enabled": False, **parse_set_args(a.set)})
     rows = []
     t_start = time.time()
     load0 = os.getloadavg()

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from app.session import Session, SessionError, SessionSpec
-from app.viewer.plots import add_cursor, compare_errors
+from app.viewer.plots import compare_errors
 from app.viewer.teaching import LESSONS, distinct_particles, explain, weight_modes
 from sg2loc.core.config import ConfigError, preset, with_overrides
 from sg2loc.io.datasets.native import SampleRoot
@@ -129,14 +129,7 @@ def test_inspect_pose_matches_the_filter_scores(session):
     assert likelihood_rank(0.0, None) is None
 
 
-def test_cursor_and_compare_series():
-    x = np.arange(5.0)
-    cols = add_cursor([x, x * 2], 2)
-    assert len(cols) == 3 and len(cols[0]) == 7
-    assert np.all(np.diff(cols[0]) >= 0)
-    assert list(cols[2][2:5]) == [-1.0, 1.5, -1.0] and cols[0][3] == 2.0
-    assert np.allclose(cols[1][2:5], 4.0)
-
+def test_compare_series():
     class S:
         def __init__(self, e):
             self.pos_error = e

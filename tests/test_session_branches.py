@@ -5,23 +5,16 @@ from __future__ import annotations
 
 import pytest
 
-from app.session import Session, SessionError, SessionSpec
+from app.session import SessionError
 from app.session.branches import branch_name, describe_changes
 from sg2loc.core.config import preset
-from sg2loc.io.datasets.native import SampleRoot
 
-SPEC = dict(scene="tiny", length=4, preset="ci", overrides={"refine.enabled": False})
+from conftest import on_worker
 
 
 @pytest.fixture
-def session(tiny_root):
-    s = Session(SampleRoot(tiny_root), SessionSpec(**SPEC))
-    yield s
-    s.close()
-
-
-def on_worker(s, fn):
-    return s.submit(fn).result(timeout=60)
+def session(tiny_session):
+    return tiny_session
 
 
 def test_a_new_branch_at_k_shares_snapshots_0_to_k_and_starts_from_snapshot_k(session):

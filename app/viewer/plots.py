@@ -93,24 +93,7 @@ def compare_series(xs: np.ndarray, snaps_b) -> np.ndarray:
     return out
 
 
-CURSOR = "rgba(230, 120, 0, 0.9)"
 B_COLOR = "rgb(240, 140, 20)"  #: A/B compare: run B (orange; A is blue)
-
-
-def add_cursor(cols: list, cursor: float | None) -> list:
-    """(Not drawn by the viewer any more: a series' hover read "timeline: -1"; the plot titles
-    name the timeline's frame instead.) Append a "cursor" column (on the fixed 0..1 shade scale): -1 (off the plot) everywhere
-    but a vertical line at x = ``cursor``, drawn by two extra samples at that x (the other
-    columns repeat their value there, so their lines are unchanged)."""
-    x = np.asarray(cols[0], float)
-    cur = np.full(len(x), -1.0)
-    if cursor is None or len(x) == 0:
-        return [*cols, cur]
-    j0 = int(np.argmin(np.abs(x - cursor)))  # the sample at the cursor (snapped to the nearest)
-    j = j0 + 1
-    out = [np.insert(np.asarray(a, float), j, [a[j0], a[j0]]) for a in cols]
-    cur = np.insert(cur, j, [1.5, -1.0])
-    return [*out, cur]
 
 
 def compare_errors(xs: np.ndarray, snaps_b) -> np.ndarray:
