@@ -109,4 +109,9 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    from sg2loc.core.config import ConfigError
+
+    try:
+        raise SystemExit(main())
+    except (ConfigError, ValueError) as e:  # bad --set, --dataset (SceneFormatError) or window: one line
+        raise SystemExit(f"depth_refine_time: error: {e}")
