@@ -141,6 +141,31 @@ def test_factory_pickles_and_gives_each_window_its_maps_encoder(root, cache):
     assert same(a) == same(b)
 
 
+def test_output_fields_reuse_the_weights_and_apply_on_loading(root, cache):
+    """min_confidence / embedding_mode only change how probabilities become embeddings: the
+    same cache file serves them (no retraining), and the loaded encoder applies the asked ones."""
+    import numpy as np
+
+    r = SampleRoot(root)
+    sg, seq = r.scene_graph("tiny"), r.sequence("tiny", "walk")
+    base, _ = learned_encoder(sg, None, (16, 9), seq.intrinsics, fast())
+    strict_cfg = learned_config("tiny", {**FAST, "min_confidence": "0.9", "embedding_mode": "top"})
+    key0 = locate_learned(sg, None, (16, 9), seq.intrinsics, fast())[0]
+    key1, path1, source = locate_learned(sg, None, (16, 9), seq.intrinsics, strict_cfg)
+    assert key1 == key0 and source == "cache"
+    assert locate_learned(sg, None, (16, 9), seq.intrinsics,
+                          learned_config("tiny", {**FAST, "steps": "11"}))[0] != key0  # a training field does
+    strict, src = learned_encoder(sg, None, (16, 9), seq.intrinsics, strict_cfg)
+    assert src.source == "cache" and src.path == str(path1)
+    assert (strict.config.min_confidence, strict.config.embedding_mode) == (0.9, "top")
+    frame = seq.frame(0)
+    a, b = base.encode(frame, "tiny/walk"), strict.encode(frame, "tiny/walk")
+    conf_ok = (b.confidence >= 0.9) & a.valid
+    assert np.array_equal(b.valid, conf_ok) and b.valid.sum() < a.valid.sum()
+    top = sg.embeddings[b.pred_index[b.valid]]
+    np.testing.assert_allclose(b.embeddings[b.valid], top / np.linalg.norm(top, axis=1, keepdims=True), atol=1e-6)
+
+
 def _tree(root: Path) -> dict[str, str]:
     return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
             for p in sorted(root.rglob("*")) if p.is_file()}

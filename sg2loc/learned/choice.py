@@ -10,7 +10,8 @@ The learned encoder is trained per map; :func:`learned_encoder` finds it in this
 3. trained on the spot from the map and written to the cache.
 
 The key hashes the map's content, the patch grid, the training camera and every config
-field, so a file is used only when it is what training would produce now.
+field that training reads, so a file is used only when it is what training would produce
+now; the output fields (``min_confidence``, ``embedding_mode``) are applied on loading.
 
 :class:`LearnedEncoderFactory` gives every evaluation window its map's encoder in whichever
 process runs it (sequential, a process pool, Ray): it pickles as its config, and each
@@ -178,7 +179,7 @@ def learned_encoder(scene, map_folder: str | Path | None, grid, camera, config=N
         acc = enc.report.held_out_accuracy
         enc.report = replace(enc.report, path=path, seconds=time.perf_counter() - t0)
     else:
-        enc = LearnedEncoder.load(path, scene)
+        enc = LearnedEncoder.load(path, scene, cfg)
         acc = _recorded_accuracy(path)
         enc.report = TrainReport(True, time.perf_counter() - t0, 0.0, 0.0,
                                  float("nan") if acc is None else acc, path)

@@ -1,11 +1,16 @@
 """The learned patch encoder's configuration (docs/learned-encoder.md).
 
-Every field changes the trained weights, so all of them are part of the cache key.
+Every field but the output ones (``OUTPUT_FIELDS``: how the trained network's probabilities
+become patch embeddings) changes the trained weights, so those are the cache key; changing an
+output field reuses the weights.
 """
 
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, fields, replace
+
+#: Fields read only when encoding: not part of the weights' cache key (encoder.cache_key).
+OUTPUT_FIELDS = ("min_confidence", "embedding_mode")
 
 
 @dataclass(frozen=True)
@@ -81,6 +86,17 @@ class LearnedEncoderConfig:
 
     def to_dict(self) -> dict:
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items()}
+
+    def weights_dict(self) -> dict:
+        """``to_dict`` with the output fields at their defaults: what the trained weights
+        depend on (so a default-config key is the same as before output fields were split)."""
+        d = self.to_dict()
+        defaults = LearnedEncoderConfig()
+        return {**d, **{f: getattr(defaults, f) for f in OUTPUT_FIELDS}}
+
+    def with_output_of(self, other: "LearnedEncoderConfig") -> "LearnedEncoderConfig":
+        """This (training) config with ``other``'s output fields."""
+        return replace(self, **{f: getattr(other, f) for f in OUTPUT_FIELDS})
 
     @classmethod
     def from_dict(cls, d: dict) -> "LearnedEncoderConfig":

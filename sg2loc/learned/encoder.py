@@ -61,7 +61,7 @@ def map_content_hash(scene: SceneGraph) -> str:
 
 
 def cache_key(scene: SceneGraph, grid: tuple[int, int], cfg: LearnedEncoderConfig, camera: Intrinsics) -> str:
-    rec = {"v": FORMAT_VERSION, "map": map_content_hash(scene), "grid": list(grid), "config": cfg.to_dict(),
+    rec = {"v": FORMAT_VERSION, "map": map_content_hash(scene), "grid": list(grid), "config": cfg.weights_dict(),
            "camera": camera.to_dict()}
     return hashlib.sha256(json.dumps(rec, sort_keys=True).encode()).hexdigest()[:20]
 
@@ -178,8 +178,9 @@ class LearnedEncoder:
             _savez_deterministic(Path(tmp), **arrays)
 
     @classmethod
-    def load(cls, path: Path, scene: SceneGraph) -> "LearnedEncoder":
-        """Read a cache file for ``scene``; a file for another map or version is a one-line error."""
+    def load(cls, path: Path, scene: SceneGraph, config: LearnedEncoderConfig | None = None) -> "LearnedEncoder":
+        """Read a cache file for ``scene``; a file for another map or version is a one-line error.
+        ``config``: its output fields (``OUTPUT_FIELDS``) replace the stored ones."""
         try:
             with np.load(path, allow_pickle=False) as z:
                 meta = json.loads(bytes(z["meta"]).decode())
@@ -191,6 +192,8 @@ class LearnedEncoder:
         if meta.get("map_hash") != map_content_hash(scene):
             raise ValueError(f"{path}: trained for another map (or the map {scene.name!r} changed)")
         cfg = LearnedEncoderConfig.from_dict(meta["config"])
+        if config is not None:
+            cfg = cfg.with_output_of(config)
         camera = Intrinsics.from_dict(meta["camera"])
         grid = tuple(meta["grid"])
         net = build_net(len(scene.objects), grid, (camera.width, camera.height), cfg)
@@ -268,7 +271,7 @@ def load_or_train(scene: SceneGraph, grid: tuple[int, int], config: LearnedEncod
     key = cache_key(scene, grid, cfg, intr)
     path = cache_path(Path(cache_dir) if cache_dir is not None else default_cache_dir(), scene, key)
     if path.is_file():
-        enc = LearnedEncoder.load(path, scene)
+        enc = LearnedEncoder.load(path, scene, cfg)
         enc.report = TrainReport(True, time.perf_counter() - t0, 0.0, 0.0, enc.report.held_out_accuracy, path)
         return enc
     enc = train_encoder(scene, grid, cfg, camera, progress)
