@@ -13,7 +13,9 @@ Metrics over the patches whose true object is in the map ("labelled"):
 
 Targets (--target): scannet (the same-scan map /tmp/sg_scannet), scannet_rescan (the
 rescan map /tmp/sg_scannet_rescan; its matched instances carry the query scan's ids),
-samples (sample_scenes/, cross-temporal pairings as sg2loc eval). ScanNet sequence
+samples (sample_scenes/, cross-temporal pairings as sg2loc eval; ``--dataset DIR`` scores
+another folder of the same maps instead, e.g. the tuning set of benchmarks/sample_tune_set.py).
+ScanNet sequence
 ``--tune-seq`` (default seq00) is set aside for tuning and reported apart.
 
     python benchmarks/learned_encoder_accuracy.py --target scannet --out benchmarks/results/x.json
@@ -79,11 +81,12 @@ def score_frames(enc, frames, grid, index_of_id) -> dict:
 
 
 def run_target(name: str, cfg: LearnedEncoderConfig, cache_dir: Path, tune_seq: str, tune_only: bool,
-               maps: list[str] | None = None) -> dict:
+               maps: list[str] | None = None, dataset: str | None = None) -> dict:
     root_dir, grid_default = TARGETS[name]
+    root_dir = dataset or root_dir
     root = SampleRoot(root_dir)
     grid = grid_default or root.patch_grid_hint() or (16, 9)
-    out = {"target": name, "grid": list(grid), "maps": {}}
+    out = {"target": name, "dataset": str(root_dir), "grid": list(grid), "maps": {}}
     by_map: dict[str, list] = {}
     for pr in pairings(root):
         if root.scenes[pr.query_scene].sequences:
@@ -158,14 +161,18 @@ def main() -> None:
     ap.add_argument("--tune-seq", default="seq00", help="ScanNet sequence set aside for tuning")
     ap.add_argument("--tune-only", action="store_true", help="score only the set-aside sequence")
     ap.add_argument("--maps", nargs="*", help="only these maps (default: every map of the target)")
+    ap.add_argument("--dataset", help="score this folder instead of the target's own (one --target)")
     ap.add_argument("--out", help="write the results JSON here")
     args = ap.parse_args()
+    if args.dataset and len(args.target) != 1:
+        raise SystemExit("--dataset needs exactly one --target")
     cfg = _parse_set(LearnedEncoderConfig(), args.set).validate()
     t0 = time.perf_counter()
     res = {"config": cfg.to_dict(), "overrides": args.set, "targets": []}
     res["uptime_before"] = subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()
     for t in args.target:
-        res["targets"].append(run_target(t, cfg, Path(args.cache_dir), args.tune_seq, args.tune_only, args.maps))
+        res["targets"].append(run_target(t, cfg, Path(args.cache_dir), args.tune_seq, args.tune_only, args.maps,
+                                             args.dataset))
     res["uptime_after"] = subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()
     res["total_seconds"] = time.perf_counter() - t0
     res["cpu_count"] = os.cpu_count()

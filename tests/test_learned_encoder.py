@@ -178,3 +178,31 @@ def test_encoder_by_scene_dispatches_on_the_key(trained, root):
     assert both.grid == GRID
     with pytest.raises(KeyError, match="no learned encoder for query scene 'office'"):
         both.encode(f, "office/seq0/3")
+
+
+def test_pasted_occluders_label_what_they_cover_none_and_leave_the_rest():
+    """train.paste_occluders: on the views it picks, covered pixels become unknown (-1) and the
+    patch labels follow the ray casts' rule on the new ids; other views are untouched; the
+    inputs are not modified; and ``occluders=0`` (the default) keeps the old cache key."""
+    from sg2loc.core.encoders import patch_majority
+    from sg2loc.learned.train import paste_occluders
+
+    grid, O = (8, 6), 5
+    rng0 = np.random.default_rng(3)
+    ids = np.repeat(np.repeat(rng0.integers(0, O, (12, 6, 8)), 8, axis=1), 8, axis=2).astype(np.int16)  # 48x64
+    labels = np.stack([patch_majority(i.astype(np.int32), grid)[0] for i in ids]).astype(np.int64)
+    ids0, labels0 = ids.copy(), labels.copy()
+    new_ids, new_lab = paste_occluders(ids, labels, np.random.default_rng(1), 0.5, grid, O)
+    assert np.array_equal(ids, ids0) and np.array_equal(labels, labels0)
+    hit = (new_ids < 0).any((1, 2))
+    assert 2 <= hit.sum() <= 10
+    assert np.array_equal(new_ids[~hit], ids[~hit]) and np.array_equal(new_lab[~hit], labels[~hit])
+    for i in np.flatnonzero(hit):
+        cover = (new_ids[i] < 0).reshape(6, 8, 8, 8).mean((1, 3)).reshape(-1)  # share of each patch
+        assert np.all(new_lab[i][cover > 0.5] == O)
+        assert np.array_equal(new_lab[i][cover == 0], labels[i][cover == 0])
+    again = paste_occluders(ids, labels, np.random.default_rng(1), 0.5, grid, O)
+    assert np.array_equal(again[0], new_ids) and np.array_equal(again[1], new_lab)
+    assert LearnedEncoderConfig().weights_dict() == {k: v for k, v in LearnedEncoderConfig().to_dict().items()
+                                                    if k != "occluders"}
+    assert "occluders" in replace(LearnedEncoderConfig(), occluders=0.3).weights_dict()

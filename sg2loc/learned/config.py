@@ -11,6 +11,9 @@ from dataclasses import asdict, dataclass, fields, replace
 
 #: Fields read only when encoding: not part of the weights' cache key (encoder.cache_key).
 OUTPUT_FIELDS = ("min_confidence", "embedding_mode")
+#: Training fields added after the key format: left out of the key at their default (which
+#: trains exactly as before they existed), so earlier cache and shipped files stay valid.
+LATER_FIELDS = ("occluders",)
 
 
 @dataclass(frozen=True)
@@ -71,6 +74,10 @@ class LearnedEncoderConfig:
     """Strength of the photometric augmentation (0 = none, 1 = the documented ranges)."""
     depth_noise: float = 1.0
     """Strength of the depth augmentation (noise, holes, quantisation; 0 = none)."""
+    occluders: float = 0.0
+    """Share of training views with 1-3 random blobs pasted over them (filled like mesh
+    holes, the patches they cover labelled "none"): unmapped clutter and moved objects,
+    which renders of the map never show (train.paste_occluders)."""
     # ---- output (encoder.py)
     min_confidence: float = 0.0
     """Patches whose top object probability is below this are invalid (as "none" ones)."""
@@ -88,11 +95,15 @@ class LearnedEncoderConfig:
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items()}
 
     def weights_dict(self) -> dict:
-        """``to_dict`` with the output fields at their defaults: what the trained weights
-        depend on (so a default-config key is the same as before output fields were split)."""
+        """``to_dict`` with the output fields at their defaults and ``LATER_FIELDS`` at their
+        defaults left out: what the trained weights depend on, keyed as before those existed."""
         d = self.to_dict()
         defaults = LearnedEncoderConfig()
-        return {**d, **{f: getattr(defaults, f) for f in OUTPUT_FIELDS}}
+        d.update({f: getattr(defaults, f) for f in OUTPUT_FIELDS})
+        for f in LATER_FIELDS:
+            if d[f] == getattr(defaults, f):
+                del d[f]
+        return d
 
     def with_output_of(self, other: "LearnedEncoderConfig") -> "LearnedEncoderConfig":
         """This (training) config with ``other``'s output fields."""
@@ -120,6 +131,7 @@ class LearnedEncoderConfig:
             (self.lr > 0 and self.weight_decay >= 0, "lr must be > 0, weight_decay >= 0"),
             (0 <= self.label_smoothing < 1, "label_smoothing must be in [0, 1)"),
             (0 <= self.min_confidence <= 1, "min_confidence must be in [0, 1]"),
+            (0 <= self.occluders <= 1, "occluders must be in [0, 1]"),
             (self.embedding_mode in ("weighted", "top"), "embedding_mode must be 'weighted' or 'top'"),
             (self.threads >= 1, "threads must be >= 1"),
         ]

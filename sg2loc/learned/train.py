@@ -22,7 +22,8 @@ from scipy.special import ndtri
 
 from .config import LearnedEncoderConfig
 from .model import PatchNet
-from .views import TrainingViews
+from .views import PATCH_MIN_FRACTION, TrainingViews
+from sg2loc.core.encoders import patch_majority
 
 DEPTH_SCALE = 0.25  #: depth channel = Z (m) x this
 
@@ -163,14 +164,47 @@ def augment_depth(depth: np.ndarray, rng: np.random.Generator, q: float) -> np.n
     return np.where(valid, d, 0.0).astype(np.float32)
 
 
+def paste_occluders(ids: np.ndarray, labels: np.ndarray, rng: np.random.Generator, share: float,
+                    grid: tuple[int, int], n_objects: int) -> tuple[np.ndarray, np.ndarray]:
+    """Mark 1-3 random ellipses / rotated boxes as "unknown" on a ``share`` of the views:
+    ids (B, H, W) -> -1 there (augment_rgb then fills them like mesh holes), labels (B, P)
+    recomputed by the ray casts' rule, so patches they cover are "none".
+
+    What the map's renders never show and queries do: unmapped clutter, moved or added
+    objects, people. Returns new arrays (the inputs are the training views' own)."""
+    B, H, W = ids.shape
+    pick = np.flatnonzero(rng.random(B) < share)
+    if not len(pick):
+        return ids, labels
+    ids, labels = ids.copy(), labels.copy()
+    for i in pick:
+        mask = np.zeros((H, W), np.uint8)
+        for _ in range(int(rng.integers(1, 4))):
+            c = (int(rng.integers(0, W)), int(rng.integers(0, H)))
+            ax = (max(1, int(W * rng.uniform(0.05, 0.25))), max(1, int(H * rng.uniform(0.05, 0.3))))
+            ang = float(rng.uniform(0, 180))
+            if rng.random() < 0.5:
+                cv2.ellipse(mask, c, ax, ang, 0, 360, 1, -1)
+            else:
+                box = cv2.boxPoints(((float(c[0]), float(c[1])), (2.0 * ax[0], 2.0 * ax[1]), ang))
+                cv2.fillPoly(mask, [np.round(box).astype(np.int32)], 1)
+        ids[i][mask > 0] = -1
+        lab, frac = patch_majority(ids[i].astype(np.int32), tuple(grid))
+        labels[i] = np.where((lab >= 0) & (frac >= PATCH_MIN_FRACTION), lab, n_objects)
+    return ids, labels
+
+
 def make_batch(views: TrainingViews, idx: np.ndarray, n_objects: int, cfg: LearnedEncoderConfig,
                rng: np.random.Generator, grid: tuple[int, int], augment: bool = True):
     """-> (x (B, C, H, W) float32 tensor, y (B, rows, cols) int64 tensor)."""
     cols, rows = grid
     rgb, d = views.rgb[idx], views.depth[idx]
-    lab = views.labels[idx].reshape(len(idx), rows, cols)
+    ids, labels = views.ids[idx], views.labels[idx]
+    if augment and cfg.occluders > 0:
+        ids, labels = paste_occluders(ids, labels, rng, cfg.occluders, grid, n_objects)
+    lab = labels.reshape(len(idx), rows, cols)
     if augment:
-        rgb = augment_rgb(rgb, views.ids[idx], views.normals[idx], n_objects, rng, cfg.photometric)
+        rgb = augment_rgb(rgb, ids, views.normals[idx], n_objects, rng, cfg.photometric)
         d = augment_depth(d, rng, cfg.depth_noise) if cfg.use_depth else d
         if cfg.hflip:
             flip = rng.random(len(idx)) < 0.5

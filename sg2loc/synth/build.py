@@ -115,8 +115,14 @@ def _render_sequence(renderer: Renderer, poses: np.ndarray, seed: int, skey: int
 
 
 def build_scene(name: str, out_dir: str | Path, seed: int = 0, *, n_sequences: int = N_SEQUENCES,
-                n_frames: int = N_FRAMES, workers: int = 2, log: Callable[[str], None] | None = None) -> dict:
-    """Build one scene into out_dir/<name>/ (map + sequences). Returns stats (timings, counts)."""
+                n_frames: int = N_FRAMES, workers: int = 2, log: Callable[[str], None] | None = None,
+                only: tuple[int, ...] | None = None) -> dict:
+    """Build one scene into out_dir/<name>/ (map + sequences). Returns stats (timings, counts).
+
+    ``only``: write just these sequence indices (all ``n_sequences`` are still planned, in order,
+    so each starts far from the earlier ones): with ``n_sequences=5, only=(3, 4)`` the same map
+    gets two sequences the shipped scenes do not have (the tuning set, docs/learned-encoder.md).
+    """
     t0 = time.perf_counter()
     log = log or (lambda s: None)
     out = Path(out_dir) / name
@@ -149,6 +155,8 @@ def build_scene(name: str, out_dir: str | Path, seed: int = 0, *, n_sequences: i
     renderer = Renderer(model, RGB_INTRINSICS, depth_intr)
     seq_names = []
     for s, tr in enumerate(trajs):
+        if only is not None and s not in only:
+            continue
         sname = f"seq{s}"
         seq_names.append(sname)
         sdir = out / "sequences" / sname
