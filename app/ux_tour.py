@@ -104,7 +104,8 @@ class Tour:
         self.evidence: dict[str, object] = {}
         self.console: list[str] = []
         page.on("pageerror", lambda e: self.console.append(f"pageerror: {e}"))
-        page.on("console", lambda m: m.type == "error" and self.console.append(m.text))
+        page.on("console", lambda m: m.type == "error" and self.console.append(
+            f"{m.text} ({(m.location or {}).get('url', '?')})"))  # the URL names the missing resource
 
     # -- waiting and measuring --
     def measure(self, name: str, do, probe_js: str = STATUS_JS, timeout_ms: int = 30_000, until_js: str | None = None):
@@ -248,7 +249,7 @@ def visitor(t: Tour):
     t0 = time.perf_counter()
     t.measure("Play (first change)", play.click)
     try:
-        p.wait_for_function("() => /phase done/.test(document.body.innerText)", polling=200, timeout=300_000)
+        p.wait_for_function("() => /phase done|run finished/.test(document.body.innerText)", polling=200, timeout=300_000)
         t.times["Play -> phase done"] = round((time.perf_counter() - t0) * 1000.0, 1)
     except Exception:  # noqa: BLE001
         t.times["Play -> phase done"] = None

@@ -178,7 +178,9 @@ def test_viewer_updates_handles_in_place_on_steps(viewer, session):
     x = viewer.plots.errors.data[0]
     assert len(x) == sum(sn.phase == "update" for sn in session.snapshots()) and np.allclose(viewer.plots.errors.data[1][-1], s.pos_error)
     assert np.allclose(viewer.plots.particles.data[2][-1], s.ess)
-    assert viewer.images.mle.image.shape[1] == 320 and viewer.images.predicted.image.shape[1] == 320  # IMAGE_WIDTH
+    from app.viewer.images import IMAGE_WIDTH
+
+    assert viewer.images.mle.image.shape[1] == viewer.images.predicted.image.shape[1] == IMAGE_WIDTH
     assert "agreeing with the render" in viewer.images.stats.content
     assert "table #10" in viewer.images.legend.content
     assert viewer.cameras.gt_path.visible  # two GT positions by frame 1

@@ -131,6 +131,74 @@ def test_timeline_drag_draws_only_the_settled_value(viewer, session):
     assert viewer.displayed() is session.snapshot(values[-1])
 
 
+def test_a_browser_drag_draws_once_it_pauses_and_never_pulls_the_handle_back(viewer, session, monkeypatch):
+    """A drag as a browser sends it: one value every 30 ms, each callback on viser's thread
+    pool. Each draw sends ~0.3 MB that a slow browser needs seconds for, so the old handler's
+    draw per ~0.15 s (6+ draws for this drag) piled up there; and it pushed each stale drawn
+    value back into the slider the user was still dragging."""
+    from viser._gui_handles import GuiEvent
+
+    session.step("round").result(timeout=60)
+    drawn(viewer, session)
+    n, sl = session.n_snapshots, viewer.timeline.slider
+    ws = sl._impl.gui_api._websock_interface
+    pushed, queue = [], ws.queue_message
+
+    def spy(msg):
+        if getattr(msg, "uuid", None) == sl._impl.uuid and "value" in getattr(msg, "updates", {}):
+            pushed.append(msg.updates["value"])
+        return queue(msg)
+
+    monkeypatch.setattr(ws, "queue_message", spy)
+    before = viewer.renders
+    values = [k % (n - 1) for k in range(30)]
+    pool = viewer.target._thread_executor  # where viser runs a client's update callbacks
+    for v in values:
+        sl._impl.value = v  # what viser does with a client's value before the callbacks
+        for cb in sl._impl.update_cb:
+            pool.submit(cb, GuiEvent(client_id=None, client=None, target=sl))
+        time.sleep(0.03)
+    wait_for(lambda: viewer.cursor == values[-1] and not viewer.timeline._drawing, timeout=30, what="settle")
+    assert viewer.renders - before <= 3, viewer.renders - before
+    assert viewer.displayed() is session.snapshot(values[-1])
+    assert pushed == [], pushed  # the server never moved the handle under the user's drag
+
+
+def test_status_says_the_run_has_finished_at_its_end(viewer, session):
+    session.step("all").result(timeout=120)
+    drawn(viewer, session)
+    assert session.latest().phase == "done"
+    L = len(session.window)
+    st = viewer.status.content
+    assert "next: done" not in st and "phase **done**" not in st  # the old "phase done (next: done)"
+    assert f"frame **{L}/{L}** · **run finished**" in st and "**Reset** runs it again" in st
+    assert status_lines(viewer) == STATUS_LINES
+    viewer.show_index(session.n_snapshots - 3)  # a rewound mid-run snapshot still names its phase
+    assert "run finished" not in viewer.status.content and "phase **" in viewer.status.content
+
+
+def test_unchanged_label_grids_are_not_sent_again(viewer, session, monkeypatch):
+    """A re-sent image makes viser's client revoke the shown blob URL; a busy page then logs
+    "net::ERR_FILE_NOT_FOUND" (the visitor's four console errors). Redraws send only what changed."""
+    session.step("frame").result(timeout=60)
+    drawn(viewer, session)
+    im = viewer.images
+    handles = {id(getattr(im, n)): n for n in ("query", "depth", "predicted", "mle", "gt")}
+    cls = type(im.mle)  # viser's image handle: count what is assigned
+    sent, fset = [], cls.image.fset
+    monkeypatch.setattr(cls, "image", property(cls.image.fget,
+                                               lambda h, v: (sent.append(handles.get(id(h))), fset(h, v))))
+    viewer.redraw()
+    viewer.redraw()
+    assert sent == [], sent
+    assert session.latest().frame == 0
+    session.reset().result(timeout=60)  # the same window and frame: the query images stay
+    drawn(viewer, session)
+    assert "query" not in sent and "depth" not in sent, sent
+    viewer.images.show_names.value = not viewer.images.show_names.value  # an option change redraws them
+    assert "mle" in sent and "gt" in sent
+
+
 # ---- 5. the inspector follows the timeline and is drawn in 3D -------------------------------
 def test_inspector_follows_the_timeline(viewer, session):
     session.step("frame").result(timeout=60)
@@ -187,8 +255,16 @@ def test_teleport_shows_at_once_and_the_gizmo_notices(viewer, session):
 def test_teaching_card_sits_after_the_run_buttons_with_a_key(viewer):
     from app.viewer.features import teaching_default
 
+    from app.viewer import CONTROL_WIDTH, PANEL_MARGIN
+    from app.viewer.images import IMAGE_WIDTH
+
     t, c = viewer.teaching, viewer.controls
-    assert c.btn_reset.order < t.on.order < t.lesson_md.order < viewer.timeline.slider.order
+    # the card first in the Teaching folder, right under the Run buttons; the picker and the key
+    # after it, the particle count and colour bar after the folder (the old order put the key
+    # and the picker first, the count above the Run buttons: the card fell below 1280x720)
+    assert c.seed.order < t.explain_md.order < t.lesson_md.order < t.on.order < t.btn_lesson.order < t.key_md.order
+    assert t.key_md.order < viewer.particles.count_md.order < viewer.timeline.slider.order
+    assert 1280 - CONTROL_WIDTH - (IMAGE_WIDTH + PANEL_MARGIN) >= 600  # px left to the 3D view
     assert not t.on.value  # the tiny test room is no sample scene
     assert teaching_default(NS(spec=NS(scene="office"))) and teaching_default(NS(spec=NS(scene="symmetric")))
     assert not teaching_default(NS(spec=NS(scene="tiny")))
@@ -487,6 +563,23 @@ def test_branch_and_compare_names_never_collide(viewer, session):
     assert tl.other.options == (NO_OTHER,)
 
 
+def test_a_fork_names_its_real_parent(viewer, session):
+    s, tl = session, viewer.timeline
+    for _ in range(2):
+        s.step("frame").result(timeout=60)
+    low = s.fork(2, overrides={"observation.sigma": 0.3}, name="low sigma").result(timeout=60)
+    s.step("frame").result(timeout=60)
+    sub = s.fork(3, overrides={"observation.sigma": 0.5}).result(timeout=60)  # a fork of the named branch
+    s.step("phase").result(timeout=60)
+    sub2 = s.fork(2).result(timeout=60)  # a fork of a fork: neither main nor named
+    drawn(viewer, s)
+    lab = {b["id"]: b["label"] for b in s.branch_list()}
+    assert " of main: " in lab[low]
+    assert f"fork {sub} (from " in lab[sub] and " of low sigma: " in lab[sub], lab[sub]  # old: "of fork 1"
+    assert " of fork " + str(sub) + ":" in lab[sub2], lab[sub2]
+    wait_for(lambda: any(" of low sigma" in o for o in tl.branch.options), what="picker")
+
+
 # ---- 17. label grids name their objects; the legend's colours are far apart ----------------
 def test_legend_colours_of_40_objects_are_far_apart_and_stable():
     from app.viewer.common import instance_color, srgb_to_lab
@@ -502,6 +595,41 @@ def test_legend_colours_of_40_objects_are_far_apart_and_stable():
     assert [instance_color(i) for i in range(1, 41)] == [tuple(int(x) for x in c) for c in cols]  # stable
     html = legend_html(range(1, 41), {i: f"obj{i}" for i in range(1, 41)})
     assert "#%02x%02x%02x" % instance_color(17) in html
+
+
+def _saturation(rgb) -> float:
+    c = np.asarray(rgb, float)
+    return float((c.max() - c.min()) / max(c.max(), 1.0))
+
+
+def test_structure_is_muted_in_the_label_grids_and_the_3d_map(viewer, session):
+    from app.viewer.common import PALETTE, instance_color, patch_grid_image, srgb_to_lab
+    from app.viewer.images import legend_html
+
+    names = viewer._names()
+    structure = {i: n for i, n in names.items() if n in ("floor", "wall", "ceiling")}
+    objects = {i: n for i, n in names.items() if i not in structure}
+    assert {"floor", "wall", "ceiling"} <= set(structure.values()) and objects
+    for i, n in structure.items():  # the old floor (id 1): crimson (230, 25, 75), saturation 0.9
+        assert _saturation(instance_color(i, n)) <= 0.15, (n, instance_color(i, n))
+        c = viewer.map.meshes[i].color  # the 3D map's label colouring
+        assert _saturation(c) <= 0.15, (n, c)
+        assert min(np.linalg.norm(srgb_to_lab(instance_color(i, n)) - srgb_to_lab(ref))
+                   for ref in ([0, 0, 0], [255, 255, 255])) >= 15  # not "none" nor a patch border
+    for i, n in objects.items():  # objects keep their palette colours
+        assert instance_color(i, n) == tuple(int(x) for x in PALETTE[i - 1]) == tuple(viewer.map.meshes[i].color)
+    floor = next(i for i, n in structure.items() if n == "floor")
+    ids = np.full((9, 16), floor)
+    ids[:, 8:] = next(iter(objects))
+    img = patch_grid_image(ids, 480, labels=names)
+    assert _saturation(img[45, 105]) <= 0.15 and tuple(img[45, 315]) == instance_color(next(iter(objects)))
+    assert "#%02x%02x%02x" % instance_color(floor, "floor") in legend_html([floor], names)
+    session.step("frame").result(timeout=60)  # the drawn grids: no pixel of the floor's old crimson
+    drawn(viewer, session)
+    from app.viewer.images import label_overlay
+
+    over = label_overlay(np.full((90, 160, 3), 128, np.uint8), ids, alpha=1.0, labels=names)
+    assert _saturation(over[10, 10]) <= 0.15
 
 
 def test_label_grids_write_the_object_names_into_their_regions():

@@ -30,8 +30,11 @@ ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-f
         "--disable-background-networking", "--disable-component-update", "--disable-sync",
         "--enable-unsafe-swiftshader"]
 ARTIFACTS = Path(__file__).resolve().parents[1] / "test-artifacts"
-# viser's client revokes an image's blob URL when a newer image replaces it; an <img> still
-# loading the old one logs this. Harmless (the newer image shows), and not ours to fix.
+# viser's client revokes an image's blob URL when a newer image replaces it (or the panel holding
+# it remounts); an <img> still loading the old one logs this. The explorer no longer causes it at
+# open or on steps (panels docked before their images exist, unchanged images not re-sent): the
+# tests here assert all_errors() == []; flows that swap many images at once (the learned encoder's
+# first frame) can still log it, so the other browser tests keep tolerating it.
 BENIGN = re.compile(r"^Failed to load resource: net::ERR_FILE_NOT_FOUND$")
 
 
@@ -86,6 +89,10 @@ class Page:
 
     def errors(self) -> list[str]:
         return [t for k, t in self.console if k in ("error", "pageerror") and not BENIGN.match(t)]
+
+    def all_errors(self) -> list[str]:
+        """Every console error, the revoked-blob ones included."""
+        return [t for k, t in self.console if k in ("error", "pageerror")]
 
 
 def wait_viewer_ready(page, srv):
@@ -157,7 +164,7 @@ def test_viewer_renders_the_scene(viewer, srv, api):
         return n; }""")
     assert n == st.json()["n_particles"]
     assert viewer.page.evaluate("() => !!window.__viserMutable.nodeRefFromName['/map/obj_10']")
-    assert viewer.errors() == [], viewer.errors()
+    assert viewer.all_errors() == [], viewer.all_errors()  # not even a revoked image blob
 
 
 def test_step_button_advances_the_filter(viewer, api):
@@ -201,7 +208,7 @@ def test_run_to_end_and_screenshot(viewer, api):
     page.get_by_role("button", name="Run to end", exact=True).click()
     done = poll(lambda: (s := api.get(f"/api/sessions/{viewer.sid}/state").json())["done"] and s, 60, "the run")
     assert done["phase"] == "done"
-    page.get_by_text("phase done").first.wait_for(timeout=20_000)
+    page.get_by_text("run finished").first.wait_for(timeout=20_000)
     page.wait_for_timeout(1500)
     ARTIFACTS.mkdir(exist_ok=True)
     path = ARTIFACTS / "browser_explorer_done.png"
@@ -210,6 +217,7 @@ def test_run_to_end_and_screenshot(viewer, api):
 
     img = cv2.imread(str(path))
     assert img is not None and img.shape[:2] == (900, 1400) and float(np.std(img)) > 10
+    assert viewer.all_errors() == [], viewer.all_errors()  # none after the steps and the run either
 
 
 def test_closing_the_tab_ends_its_session(browser_ctx, srv, api):

@@ -73,10 +73,11 @@ def project(cam, xyz, bb):
 
 def clickable_particle(page, cam, snap, bb):
     """(index, u, v) of a displayed particle drawn alone on screen (no other particle within
-    14 px except ones at the same spot), over the three.js canvas and not under a panel."""
+    14 px except ones at the same spot), over the three.js canvas and not under a panel (the
+    panels are docked beside the canvas now, so most of its width is open; elementFromPoint checks)."""
     u, v, z = project(cam, snap.xyz, bb)
     uv = np.stack([u, v], 1)
-    inside = (z > 0.2) & (u > bb["x"] + 0.3 * bb["width"]) & (u < bb["x"] + 0.7 * bb["width"]) \
+    inside = (z > 0.2) & (u > bb["x"] + 0.1 * bb["width"]) & (u < bb["x"] + 0.9 * bb["width"]) \
         & (v > bb["y"] + 0.15 * bb["height"]) & (v < bb["y"] + 0.85 * bb["height"])
     for i in np.flatnonzero(inside):
         d = np.linalg.norm(uv - uv[i], axis=1)

@@ -28,11 +28,14 @@ class Branch:
     note: str = ""  #: what differs from the parent (for the branch picker)
     saved: dict | None = None  #: config, encoder, localizer, window, state while not current
 
-    def label(self) -> str:
+    def label(self, parent_name: str | None = None) -> str:
+        """"fork 2 (from frame 3 · snapshot 8 of main: …)"; ``parent_name``: the parent's own
+        name (a branch may be named at its fork), else its default name."""
         if self.parent is None:
             return self.name
         at = "the start" if self.fork_index is None else f"frame {self.fork_frame()} · snapshot {self.fork_index}"
-        return f"{self.name} (from {at} of {branch_name(self.parent)}{': ' + self.note if self.note else ''})"
+        parent = parent_name or branch_name(self.parent)
+        return f"{self.name} (from {at} of {parent}{': ' + self.note if self.note else ''})"
 
     def fork_frame(self) -> int:
         """The frame (1-based; 0: before the first) of the snapshot this branch continues from."""
@@ -87,7 +90,9 @@ class Timeline:
         with s._lock:
             out = []
             for b in self.branches.values():
-                out.append({"id": b.id, "name": b.name, "label": b.label(), "parent": b.parent,
+                parent = self.branches.get(b.parent) if b.parent is not None else None
+                out.append({"id": b.id, "name": b.name, "label": b.label(parent and parent.name),
+                            "parent": b.parent,
                             "fork_index": b.fork_index, "snapshots": len(b.snapshots) + b.dropped,
                             "note": b.note, "current": b.id == self.current,
                             "compare": b.id == s.compare_id,

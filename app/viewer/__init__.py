@@ -22,7 +22,7 @@ from .compare import CompareView
 from .depth_refine import DepthRefineView, decision_text
 from .controls import Controls
 from .features import KidnapView, RecordingsView, TeachingView
-from .images import ImagesView
+from .images import IMAGE_WIDTH, ImagesView
 from .inspector import InspectorView, pick_particle
 from .particles import SCALES, ParticlesView
 from .plots import PlotsView
@@ -32,6 +32,7 @@ from .timeline import TimelineView
 
 log = logging.getLogger("sg2loc.app")
 PANEL_MARGIN = 40  #: px the docked image panel is wider than its images
+CONTROL_WIDTH = 320  #: px of the docked control panel (viser's "medium"; with the image panel, 3D keeps 616 px at 1280 wide)
 
 PHASE_TEXT = {
     "init": "init: particles spread uniformly over the floor",
@@ -41,8 +42,10 @@ PHASE_TEXT = {
     "resample": "resample: particles redrawn by weight (KLD sets the count)",
     "refine": "refine: the depth refinement (query depth aligned to the map) and/or PnP on rendered views "
               "refine the final pose",
-    "done": "done",
+    "done": "done: the final pose is the last round's estimate (refined where the refinement accepted it)",
 }
+FINISHED = ("**Reset** runs it again; rewind the timeline and **Re-run from here** to try other settings")
+"""What the status says a user can do once the run has ended (steps do nothing then)."""
 
 
 def format_timings(t: dict) -> str:
@@ -63,7 +66,7 @@ def has_estimate(snap) -> bool:
     return snap is not None and snap.phase != "init"
 
 
-STATUS_BOX = '<div style="height: 13.5em; overflow-y: auto">\n\n{}\n\n</div>'
+STATUS_BOX = '<div style="height: 11em; overflow-y: auto">\n\n{}\n\n</div>'
 """The status block's fixed-height box: a fixed line count alone still let long lines wrap into
 one or two screen lines (the Step button moved 18-37 px between phases); the box keeps the
 controls below it still whatever wraps (it scrolls if a decision line makes it overflow)."""
@@ -98,10 +101,15 @@ def status_text(session: Session, snap, draw_ms: float | None = None, live: bool
     t = format_timings(snap.timings)
     draw = "" if draw_ms is None else f" · draw {draw_ms:.0f} ms"
     dr = getattr(snap, "depth_refine", None)
+    if snap.phase == "done":  # not "phase done (next: done)": say that the run has ended
+        where = (f"round **{snap.round + 1}/{snap.n_rounds}** · frame **{snap.frame + 1}/{L}** · **run finished**"
+                 f" · {FINISHED}")
+    else:
+        where = (f"round **{snap.round + 1}/{snap.n_rounds}** · frame **{snap.frame + 1}/{L}** · "
+                 f"phase **{snap.phase}**{nxt} · {rays_short(session.config, snap.stride)}")
     return fixed_lines([
         head or "<small>live: the newest snapshot</small>",
-        f"round **{snap.round + 1}/{snap.n_rounds}** · frame **{snap.frame + 1}/{L}** · "
-        f"phase **{snap.phase}**{nxt} · {rays_short(session.config, snap.stride)}",
+        where,
         f"N **{snap.n_particles}** · ESS {snap.ess:.1f} · entropy {snap.entropy:.2f}{err}",
         "" if dr is None else decision_text(dr),
         f"<small>step {snap.step}: filter {t}{draw}</small>",
@@ -176,6 +184,12 @@ class Viewer:
         self._render_lock = threading.RLock()  #: render() runs on the worker and on GUI callback threads
         g = target.gui
         scenes = scenes or list(session.root.scenes)
+        # The control panel docked right at CONTROL_WIDTH: floating, it covered the right third
+        # of the 3D view, where the room sat at 1280x720; docked, the view is what lies between.
+        # Docked first: moving a built panel remounts its images, and viser's client revokes
+        # their blob URLs while the <img>s still load them (net::ERR_FILE_NOT_FOUND).
+        g.main_panel.dock_right()
+        g.main_panel.set_width(CONTROL_WIDTH)
 
         self.map = MapView(target)
         self.map.load(session.graph)
@@ -186,11 +200,11 @@ class Viewer:
         self.status_head = ""  #: a one-off first status line (a teleport's notice) until the next step
         self.status = g.add_markdown(fixed_lines(["starting…"]))
         self.encoder_line = g.add_markdown("")  #: the learned encoder's training progress, while it trains
-        self.particles = ParticlesView(target)
         self.controls = Controls(self, scenes)
         self.controls.build_run()
         self.teaching = TeachingView(self)  # the lesson card right after the Run buttons
         self.explain_md = self.teaching.explain_md
+        self.particles = ParticlesView(target)  # its count and colour bar after the card, above the plots
         # viser 1.1.1 docks panels only at the left/right edges (or split in a side column): no
         # full-width strip under the 3D view, so the plots come right after the Run buttons and
         # the lesson card (Step stays above the fold at 1280x720).
@@ -239,13 +253,13 @@ class Viewer:
         self.follow.on_update(lambda ev: self._follow_toggled(ev))
 
         self.image_panel = g.add_panel()
+        self.image_panel.dock_left()  # docked before its images exist (see the main panel above)
+        self.image_panel.set_width(IMAGE_WIDTH + PANEL_MARGIN)
         with self.image_panel.add_tab("Query and patch labels", viser.Icon.PHOTO):
             self.images = ImagesView(target, self._names(), on_resize=self._images_resized)
         with self.image_panel.add_tab("Inspector", viser.Icon.ZOOM_IN):
             self.inspector = InspectorView(self)
-        self.image_panel.dock_left()
         target.scene.on_click()(self._scene_click)
-        self.image_panel.set_width(self.images.width + PANEL_MARGIN)
 
         if set_camera:
             self.home_camera(client)
@@ -526,11 +540,10 @@ class Viewer:
             self.images.reset()
             self.header.content = self._header()
             self.controls.sync_from_session()
-        elif kind == "reset":
-            self.cursor = None
+        elif kind == "reset":  # same window and frames: the images' keys still hold (re-sending
+            self.cursor = None  # them made the client revoke blobs still loading, e.g. at a lesson's start)
             self.header.content = self._header()
             self.cameras.reset()
-            self.images.reset()
             self.controls.sync_from_session()
         elif kind == "config":
             self.controls.sync_from_session(skip=info.get("origin") if info.get("source") == "viewer" else None)

@@ -73,13 +73,17 @@ def colorize(values: np.ndarray) -> np.ndarray:
     return WEIGHT_LUT[idx]
 
 
-def colorbar(scale: str, lo: float, hi: float, width: int = 300, height: int = 46) -> np.ndarray:
-    """A horizontal colour bar legend (H, W, 3) uint8 with end labels."""
+def colorbar(scale: str, lo: float, hi: float, width: int = 300, height: int = 46,
+             numbers: bool = True) -> np.ndarray:
+    """A horizontal colour bar legend (H, W, 3) uint8 with end labels: ``lo`` and ``hi`` on the
+    log scale, or (``numbers=False``, a bar that never changes within a scale) "light" / "heavy"."""
     img = np.full((height, width, 3), 255, np.uint8)
     bar = np.linspace(0, 1, width - 20)
     img[4:20, 10:width - 10] = colorize(bar)[None]
     if scale == "rank":
         left, right, mid = "lowest", "highest weight", "rank"
+    elif not numbers:
+        left, right, mid = "light", "heavy", "weight (log)"
     else:
         left, right, mid = f"{lo:.0e}", f"{hi:.0e}", "weight (log)"
     font = cv2.FONT_HERSHEY_SIMPLEX
@@ -125,14 +129,30 @@ def _glasbey(n: int = 64) -> np.ndarray:
 PALETTE = _glasbey(64)  #: the instance colours; ids 1..64 get 64 colours >= 23 ΔE apart (1..40: >= 28)
 
 
-def instance_color(instance_id: int) -> tuple[int, int, int]:
+STRUCTURE_COLORS = {"floor": (150, 142, 130), "wall": (178, 176, 170), "ceiling": (205, 204, 200)}
+"""Muted greys for the room's structure: the floor fills most label grids and the 3D view, so a
+palette colour there (the first is a loud crimson) drowns the objects' colours."""
+
+
+def instance_color(instance_id: int, label: str | None = None) -> tuple[int, int, int]:
     """The explorer's colour of an object (3D map, label grids, legend): a function of the id
-    alone, so it is the same in every frame; 0 (no object) is black. Ids 1..64 get distinct,
-    well-separated colours (:data:`PALETTE`); beyond 64 the palette repeats."""
+    (and label) alone, so it is the same in every frame; 0 (no object) is black. Structure
+    (``label`` floor / wall / ceiling) gets a muted grey (:data:`STRUCTURE_COLORS`; walls a few
+    shades apart by id); ids 1..64 of objects get distinct, well-separated colours
+    (:data:`PALETTE`); beyond 64 the palette repeats."""
     if instance_id <= 0:
         return (0, 0, 0)
+    if label in STRUCTURE_COLORS:
+        shade = 0 if label != "wall" else 8 * (int(instance_id) % 3) - 8
+        return tuple(int(min(max(c + shade, 0), 255)) for c in STRUCTURE_COLORS[label])
     r, g, b = PALETTE[(int(instance_id) - 1) % len(PALETTE)]
     return int(r), int(g), int(b)
+
+
+def label_lut(ids: np.ndarray, labels: dict[int, str] | None = None) -> dict[int, tuple[int, int, int]]:
+    """Instance id -> colour for the ids in ``ids``; ``labels`` (id -> label) mutes structure."""
+    labels = labels or {}
+    return {int(i): instance_color(int(i), labels.get(int(i))) for i in np.unique(ids)}
 
 
 def class_color(semantic_class: int) -> tuple[int, int, int]:
@@ -162,13 +182,15 @@ def resize_width(img: np.ndarray, width: int, nearest: bool = False) -> np.ndarr
     return np.ascontiguousarray(cv2.resize(img, (width, height), interpolation=interp))
 
 
-def patch_grid_image(ids: np.ndarray, width: int = 288, names: dict[int, str] | None = None) -> np.ndarray:
+def patch_grid_image(ids: np.ndarray, width: int = 288, names: dict[int, str] | None = None,
+                     labels: dict[int, str] | None = None) -> np.ndarray:
     """(rows, cols) instance ids -> upscaled colour image with thin white patch borders; with
     ``names`` (id -> label), each object's region carries its name (:func:`draw_region_names`:
-    viser's images have no hover, so the grid names its objects itself)."""
+    viser's images have no hover, so the grid names its objects itself); ``labels`` (default
+    ``names``) colour structure muted (:func:`instance_color`)."""
     ids = np.asarray(ids)
     rows, cols = ids.shape
-    lut = {int(i): instance_color(int(i)) for i in np.unique(ids)}
+    lut = label_lut(ids, labels if labels is not None else names)
     small = np.array([[lut[int(v)] for v in row] for row in ids], np.uint8).reshape(rows, cols, 3)
     big = upscale_nearest(small, width)
     f = big.shape[1] // cols
@@ -226,4 +248,4 @@ def draw_region_names(img: np.ndarray, ids: np.ndarray, names: dict[int, str]) -
 
 __all__ = ["GT_COLOR", "MLE_COLOR", "BOX_COLOR", "pose_to_viser", "look_at", "weight_values",
            "colorize", "colorbar", "class_color", "hex_color", "upscale_nearest", "resize_width",
-           "patch_grid_image", "instance_color", "srgb_to_lab", "PALETTE", "draw_region_names", "region_names"]
+           "patch_grid_image", "instance_color", "label_lut", "STRUCTURE_COLORS", "srgb_to_lab", "PALETTE", "draw_region_names", "region_names"]

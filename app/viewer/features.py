@@ -54,17 +54,19 @@ class TeachingView:
         self.viewer = viewer
         g = viewer.target.gui
         on = teaching_default(viewer.session)
+        # The card first (what the phase did, then the lesson's text), so at 1280x720 it shows
+        # under the Run buttons; the lesson picker and the key (read once) come after it.
         with g.add_folder("Teaching", expand_by_default=on):
+            self.explain_md = g.add_markdown("")
+            self.lesson_md = g.add_markdown("")
             self.on = g.add_checkbox("teaching mode", initial_value=on,
                                      hint="Explain each phase with its live numbers")
-            self.key_md = g.add_markdown(VIEW_KEY, visible=on)
-            self.explain_md = g.add_markdown("")
             self.lesson = g.add_dropdown("lesson", options=tuple(ls.title for ls in LESSONS),
                                          initial_value=LESSONS[0].title)
             self.btn_lesson = g.add_button("Start lesson", icon=viser.Icon.SCHOOL, color="violet")
             self.btn_contrast = g.add_button("Compare with the contrast (A/B)", icon=viser.Icon.ARROWS_SPLIT,
                                              hint="Run the lesson's healthy setting as B, same seed, in lockstep")
-            self.lesson_md = g.add_markdown("")
+            self.key_md = g.add_markdown(VIEW_KEY, visible=on)
         self.current = None  #: the lesson started last
         # Teaching mode marks the weight's separated modes in 3D ("mode 1 · 45 %").
         self.mode_labels = [viewer.target.scene.add_label(

@@ -13,10 +13,10 @@ import numpy as np
 from sg2loc.io.visualize import depth_image
 
 from ..session import predicted_confidence
-from .common import hex_color, instance_color, patch_grid_image, resize_width, upscale_nearest
+from .common import hex_color, instance_color, label_lut, patch_grid_image, resize_width, upscale_nearest
 
 PANEL_WIDTH = 320  #: px; the inspector's images (GUI images show at natural size up to the panel width)
-IMAGE_WIDTH = 320  #: px; the query and label images by default (the size slider changes it; 400+ squeezes the 3D view at 1280x720)
+IMAGE_WIDTH = 304  #: px; the query and label images by default (twice the old 151; the size slider changes it; 360+ squeezes the 3D view at 1280x720)
 WIDTH_RANGE = (240, 800)
 OVERLAY_ALPHA = 0.45  #: opacity of the predicted labels drawn over the query RGB
 AGREE_COLOR = (40, 200, 80)
@@ -53,7 +53,7 @@ def query_strip(frame, width: int = PANEL_WIDTH) -> np.ndarray:
 
 
 def label_overlay(rgb: np.ndarray, pred: np.ndarray, ref: np.ndarray | None = None,
-                  alpha: float = OVERLAY_ALPHA) -> np.ndarray:
+                  alpha: float = OVERLAY_ALPHA, labels: dict[int, str] | None = None) -> np.ndarray:
     """The query RGB (H, W, 3) uint8 with the predicted patch labels (rows, cols) blended over
     it in instance colours (patches with no prediction left clear); with ``ref`` (the labels
     rendered at the MLE), each predicted patch also gets a border: green where it agrees with
@@ -62,7 +62,7 @@ def label_overlay(rgb: np.ndarray, pred: np.ndarray, ref: np.ndarray | None = No
     H, W = rgb.shape[:2]
     pred = np.asarray(pred)
     rows, cols = pred.shape
-    lut = {int(i): instance_color(int(i)) for i in np.unique(pred)}
+    lut = label_lut(pred, labels)  # labels (id -> label): structure muted
     small = np.array([[lut[int(v)] for v in row] for row in pred], np.uint8).reshape(rows, cols, 3)
     big = cv2.resize(small, (W, H), interpolation=cv2.INTER_NEAREST)
     on = cv2.resize((pred > 0).astype(np.uint8), (W, H), interpolation=cv2.INTER_NEAREST).astype(bool)
@@ -131,7 +131,7 @@ def legend_html(ids, names: dict[int, str]) -> str:
     for i in sorted(int(v) for v in ids):
         if i <= 0:
             continue
-        c = hex_color(instance_color(i))
+        c = hex_color(instance_color(i, names.get(i)))
         items.append(f'<span style="display:inline-block;margin:1px 6px 1px 0;white-space:nowrap">'
                      f'<span style="display:inline-block;width:11px;height:11px;background:{c};'
                      f'border:1px solid #555;vertical-align:middle;margin-right:3px"></span>'
@@ -160,18 +160,22 @@ class ImagesView:
                                              "MLE's render sees there, red where not")
         self.show_names = g.add_checkbox("object names in the label grids", initial_value=True,
                                          hint="Each object's patches carry its name (viser images have no hover)")
-        self.query = g.add_image(blank(self.width), label="query RGB", format="jpeg")
-        self.depth = g.add_image(blank(self.width), label="query depth (turbo, 0–6 m)", format="jpeg")
-        self.predicted = g.add_image(blank(), label=predicted_title("simulated"), format="png")
+        # Hidden until their first content: a placeholder replaced at once made viser's client
+        # revoke its blob URL before the <img> had loaded it ("net::ERR_FILE_NOT_FOUND" at open).
+        self.query = g.add_image(blank(self.width), label="query RGB", format="jpeg", visible=False)
+        self.depth = g.add_image(blank(self.width), label="query depth (turbo, 0–6 m)", format="jpeg",
+                                 visible=False)
+        self.predicted = g.add_image(blank(), label=predicted_title("simulated"), format="png", visible=False)
         self.confidence = g.add_image(blank(), label="encoder confidence per patch (top object probability: "
                                                      "dark 0 … yellow 1)", format="png", visible=False)
-        self.mle = g.add_image(blank(), label="rendered patch labels at the MLE", format="png")
-        self.gt = g.add_image(blank(), label="rendered patch labels at GT", format="png")
+        self.mle = g.add_image(blank(), label="rendered patch labels at the MLE", format="png", visible=False)
+        self.gt = g.add_image(blank(), label="rendered patch labels at GT", format="png", visible=False)
         self.stats = g.add_markdown("")
         self.legend = g.add_html(legend_html([], {}))
         self._frame_key = None
         self._pred_key = None
         self._conf_key = None
+        self._mle_key = self._gt_key = None  #: what the MLE / GT label grids show now
         self._legend_ids: tuple = ()
         self.size.on_update(lambda ev: self.set_width(int(self.size.value)))
         self.overlay.on_update(lambda ev: self._options_changed())
@@ -187,17 +191,20 @@ class ImagesView:
     def _options_changed(self) -> None:
         self._frame_key = None
         self._pred_key = None
+        self._mle_key = self._gt_key = None
         if self._on_resize is not None:
             self._on_resize(self.width)
 
     def set_names(self, names: dict[int, str]) -> None:
         self.names = dict(names)
         self._legend_ids = ()
+        self._mle_key = self._gt_key = None
 
     def reset(self) -> None:
         self._frame_key = None
         self._pred_key = None
         self._conf_key = None
+        self._mle_key = self._gt_key = None
 
     def prepare(self, session, snap) -> ImagePayload:
         win = session.window
@@ -217,7 +224,7 @@ class ImagesView:
             if over or agree:
                 base = query if over else query.copy()
                 query = label_overlay(base, pl, snap.rendered_labels_mle if agree else None,
-                                      alpha=OVERLAY_ALPHA if over else 0.0)
+                                      alpha=OVERLAY_ALPHA if over else 0.0, labels=self.names)
             d = fr.depth if fr.depth is not None else np.zeros(fr.rgb.shape[:2], np.float32)
             depth = np.ascontiguousarray(cv2.resize(depth_image(d), (W, query.shape[0]),
                                                     interpolation=cv2.INTER_NEAREST))
@@ -226,14 +233,22 @@ class ImagesView:
         nm = self.names if self.show_names.value else None
         pkey = (key, W, nm is not None, None if pl is None else pl.tobytes())
         if pl is not None and pkey != self._pred_key:
-            pred = patch_grid_image(pl, W, nm)
+            pred = patch_grid_image(pl, W, nm, self.names)
             self._pred_key = pkey
-        if snap.phase == "init":  # no estimate before the first update
-            mle = blank(W)
-        elif snap.rendered_labels_mle is not None:
-            mle = patch_grid_image(snap.rendered_labels_mle, W, nm)
-        if snap.rendered_labels_gt is not None:
-            gt = patch_grid_image(snap.rendered_labels_gt, W, nm)
+        # Each grid is sent only when it changed: a re-sent image costs the browser a decode, and
+        # viser's client revokes the old blob URL at once, which a busy page then fails to load
+        # ("net::ERR_FILE_NOT_FOUND" in the console).
+        mle_ids = None if snap.phase == "init" else snap.rendered_labels_mle
+        mkey = (W, nm is not None, "init" if snap.phase == "init" else
+                None if mle_ids is None else (mle_ids.shape, mle_ids.tobytes()))
+        if mkey != self._mle_key and (snap.phase == "init" or mle_ids is not None):
+            mle = blank(W) if snap.phase == "init" else patch_grid_image(mle_ids, W, nm, self.names)
+            self._mle_key = mkey
+        gt_ids = snap.rendered_labels_gt
+        gkey = (W, nm is not None, None if gt_ids is None else (gt_ids.shape, gt_ids.tobytes()))
+        if gt_ids is not None and gkey != self._gt_key:
+            gt = patch_grid_image(gt_ids, W, nm, self.names)
+            self._gt_key = gkey
         ids = set()
         for a in (snap.predicted_labels, snap.rendered_labels_mle, snap.rendered_labels_gt):
             if a is not None:
@@ -258,6 +273,8 @@ class ImagesView:
                        (self.mle, p.mle), (self.gt, p.gt)):
             if img is not None:
                 h.image = img
+                if not h.visible:
+                    h.visible = True
         if p.confidence is not None:
             self.confidence.image = p.confidence
         if self.confidence.visible != p.show_confidence:

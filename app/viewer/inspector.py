@@ -209,7 +209,7 @@ def pair(a: np.ndarray, b: np.ndarray, width: int = PANEL_WIDTH) -> np.ndarray:
     return np.ascontiguousarray(np.hstack([ims[0], gap, ims[1]]))
 
 
-def images_of(ins) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def images_of(ins, labels: dict[int, str] | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(colour pair, depth pair, labels pair) images: query left, rendered right."""
     q = np.asarray(ins.query_rgb, float)
     if q.shape[-1] == 1:
@@ -218,9 +218,9 @@ def images_of(ins) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     rgb = pair(to8(q), to8(ins.rgb))
     qd = ins.query_depth if ins.query_depth is not None else np.zeros_like(ins.depth)
     dep = pair(depth_image(qd), depth_image(ins.depth))
-    lab = np.hstack([patch_grid_image(ins.predicted, PANEL_WIDTH // 2 - 2), np.full(
-        (patch_grid_image(ins.predicted, PANEL_WIDTH // 2 - 2).shape[0], 4, 3), 255, np.uint8),
-        patch_grid_image(ins.labels, PANEL_WIDTH // 2 - 2)])
+    pred = patch_grid_image(ins.predicted, PANEL_WIDTH // 2 - 2, labels=labels)  # labels: structure muted
+    lab = np.hstack([pred, np.full((pred.shape[0], 4, 3), 255, np.uint8),
+                     patch_grid_image(ins.labels, PANEL_WIDTH // 2 - 2, labels=labels)])
     return rgb, dep, np.ascontiguousarray(lab)
 
 
@@ -312,7 +312,7 @@ class InspectorView:
         return {name: float(getattr(o, name)) for _, _, name in TERMS}
 
     def show(self, res: dict) -> None:
-        rgb, dep, lab = images_of(res["inspection"])
+        rgb, dep, lab = images_of(res["inspection"], self.viewer._names())
         with self.viewer.target.atomic():
             self.md.content = table_markdown(res, self._lambdas())
             self.img_rgb.image = rgb

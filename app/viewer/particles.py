@@ -27,6 +27,7 @@ class ParticlePayload:
     shown: int
     total: int
     cap: int
+    weight_range: str = ""  #: "weights 5e-09 … 5e-03" (the colour bar's ends)
 
 
 class ParticlesView:
@@ -40,8 +41,9 @@ class ParticlesView:
         self.ticks = target.scene.add_line_segments(
             "/particle_ticks", np.zeros((1, 2, 3), np.float32), (0, 0, 0), thickness=0.012, visible=False)
         self.count_md = target.gui.add_markdown("particles: –")
-        self.legend = target.gui.add_image(colorbar("log", 1e-6, 1.0), label=None, format="png")
-        self._legend_key: tuple = ("log", "", "")
+        self.legend = target.gui.add_image(colorbar("log", 1e-6, 1.0, numbers=False), label=None, format="png",
+                                           visible=False)  # shown with its first draw (see ImagesView)
+        self._legend_key: tuple = ()
         self._last = None  # (snapshot, tilt) to recolour without a new step
 
     def prepare(self, snap, tilt: np.ndarray | None) -> ParticlePayload:
@@ -60,13 +62,13 @@ class ParticlesView:
             fwd = np.where(n > 1e-6, fwd / np.maximum(n, 1e-9), 0.0)
             ticks = np.stack([xyz[:k], xyz[:k] + TICK_LEN * fwd.astype(np.float32)], 1).astype(np.float32)
             tcols = np.repeat(colors[:k, None, :], 2, axis=1)
-        if self.scale == "log":
-            key = ("log", f"{lo:.0e}", f"{hi:.0e}")
-        else:
-            key = ("rank", "", "")
-        legend = colorbar(self.scale, lo, hi) if key != self._legend_key else None
+        # The bar's image changes only with the scale; its numbers go in the count line: a new
+        # image every step made viser's client revoke the one still loading (console errors).
+        key = (self.scale,)
+        legend = colorbar(self.scale, lo, hi, numbers=False) if key != self._legend_key else None
+        rng = f"weights {lo:.0e} … {hi:.0e}" if self.scale == "log" else "weights by rank"
         return ParticlePayload(xyz, colors, ticks, tcols, legend, key, len(xyz), int(snap.n_particles),
-                               int(len(xyz)))
+                               int(len(xyz)), rng)
 
     def apply(self, p: ParticlePayload) -> None:
         if p.shown:
@@ -84,10 +86,13 @@ class ParticlesView:
         if p.legend is not None:
             self.legend.image = p.legend
             self._legend_key = p.legend_key
+            if not self.legend.visible:
+                self.legend.visible = True
         # Always two lines (the second blank when all are shown): a wrapping note would move
         # the Run buttons below by a line whenever the count crosses the display cap.
         note = f"<small>the {p.shown} heaviest (display cap)</small>" if p.shown < p.total else "&nbsp;"
-        self.count_md.content = f"particles: showing **{p.shown}** of **{p.total}**  \n{note}"
+        self.count_md.content = (f"particles: showing **{p.shown}** of **{p.total}** · "
+                                 f"<small>{p.weight_range}</small>  \n{note}")
 
     def redraw(self) -> None:
         """Recolour the last snapshot (after a scale or tick toggle)."""

@@ -125,10 +125,12 @@ class MapView:
 
     def _color(self, o) -> tuple[int, int, int]:
         if self.color_mode == "class":
+            if o.label in STRUCTURE_LABELS:  # muted in every label colouring
+                return instance_color(int(o.instance_id), o.label)
             return class_color(int(o.semantic_class))
         if self.color_mode == "RGB":
             return object_rgb(o)[0]
-        return instance_color(int(o.instance_id))
+        return instance_color(int(o.instance_id), o.label)
 
     def _rgb_glb(self, o):
         """A per-vertex-coloured copy of an object (only for objects with varying colours)."""

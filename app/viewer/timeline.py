@@ -15,7 +15,9 @@ import time
 
 import viser
 
-SCRUB_SETTLE_S = 0.04  #: a drag's values arriving within this are coalesced: only the last is drawn
+SCRUB_SETTLE_S = 0.15  #: a drag is drawn once its values pause this long (only the newest value)
+SCRUB_MAX_WAIT_S = 1.0  #: a long drag that never pauses still draws its newest value this often
+SCRUB_POLL_S = 0.02
 
 
 class TimelineView:
@@ -46,6 +48,7 @@ class TimelineView:
         self.pending: dict = {}  #: parameter changes made while rewound (for the next re-run)
         self._scrub_lock = threading.Lock()
         self._want: int | None = None  #: the newest scrubbed index not drawn yet
+        self._want_t = 0.0  #: when it arrived (perf_counter)
         self._drawing = False
         self.draws = 0  #: scrub draws made (a drag over many values draws O(1) times)
         self.slider.on_update(self._guard(lambda ev: self.scrub(int(self.slider.value))))
@@ -64,28 +67,43 @@ class TimelineView:
         return cb
 
     def scrub(self, index: int) -> None:
-        """Show snapshot ``index`` soon: a drag sends every value it passes; each redraws
-        everything (~0.1-0.3 s), so only the newest value is drawn once the values settle, and
-        values arriving during a draw are drawn once after it."""
+        """Show snapshot ``index`` soon. A drag sends every value it passes, and each draw sends
+        the browser ~0.3 MB (images, plots) that a slow client takes seconds to apply, so draws
+        during a drag pile up there (16-31 s in the tour): a value only replaces the pending
+        newest one, which is drawn once the values pause for :data:`SCRUB_SETTLE_S` (or the
+        drag has gone on for :data:`SCRUB_MAX_WAIT_S`); values arriving during a draw are
+        drawn once after it, never as a backlog."""
         with self._scrub_lock:
-            self._want = int(index)
+            self._want, self._want_t = int(index), time.perf_counter()
             if self._drawing:
                 return
             self._drawing = True
         threading.Thread(target=self._draw_latest, daemon=True, name="sg2loc-scrub").start()
 
-    def _draw_latest(self) -> None:
+    def _next_settled(self) -> int | None:
+        """Wait until the pending value has settled; take it (None: nothing pending)."""
+        t0 = time.perf_counter()
         while True:
-            time.sleep(SCRUB_SETTLE_S)
             with self._scrub_lock:
-                want, self._want = self._want, None
-                if want is None:
+                if self._want is None:
                     self._drawing = False
-                    return
+                    return None
+                now = time.perf_counter()
+                if now - self._want_t >= SCRUB_SETTLE_S or now - t0 >= SCRUB_MAX_WAIT_S:
+                    want, self._want = self._want, None
+                    return want
+            time.sleep(SCRUB_POLL_S)
+
+    def _draw_latest(self) -> None:
+        while (want := self._next_settled()) is not None:
             try:
                 self.viewer.show_index(want)
             finally:
                 self.draws += 1
+
+    def dragging(self) -> bool:
+        """A scrubbed value waits to be drawn (the user is still moving the slider)."""
+        return self._want is not None
 
     def _live(self) -> None:
         self.viewer.show_index(None)
@@ -160,8 +178,8 @@ class TimelineView:
             hi = max(n - 1, 1)
             if self.slider.max != hi:
                 self.slider.max = hi
-            if self.slider.value != index:
-                self.slider.value = index
+            if self.slider.value != index and not self.dragging():
+                self.slider.value = index  # not mid-drag: that would pull the handle back
             self.md.content = (f"snapshot **{index}** of {n - 1} · branch **{s.branch.name}** · "
                                + ("live" if live else "**rewound** (the filter goes on from the newest; "
                                   "**Re-run from here** continues from this one)"))
