@@ -435,7 +435,7 @@ def test_panel_and_status_name_the_same_ray_spacing(viser_server, root, preset):
             words = f"stride {sp[0]} px"
         assert words in v.status.content and f"round **1/{len(sp)}**" in v.status.content
         assert f"round 1: {words}" in v.controls.rays_md.content
-        assert f"round 2: " in v.controls.rays_md.content
+        assert "round 2: " in v.controls.rays_md.content
         v.controls.widgets["rounds.strides"].value = "20,8,4"  # the panel line follows the config
         wait_for(lambda: "round 3: " in v.controls.rays_md.content, what="rays line")
 
