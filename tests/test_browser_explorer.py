@@ -31,10 +31,11 @@ ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-f
         "--enable-unsafe-swiftshader"]
 ARTIFACTS = Path(__file__).resolve().parents[1] / "test-artifacts"
 # viser's client revokes an image's blob URL when a newer image replaces it (or the panel holding
-# it remounts); an <img> still loading the old one logs this. The explorer no longer causes it at
-# open or on steps (panels docked before their images exist, unchanged images not re-sent): the
-# tests here assert all_errors() == []; flows that swap many images at once (the learned encoder's
-# first frame) can still log it, so the other browser tests keep tolerating it.
+# it remounts); an <img> still loading the old one logs ERR_FILE_NOT_FOUND with that blob: URL.
+# The explorer avoids it at open and on steps (panels docked before their images exist, unchanged
+# images not re-sent), but it is a race in the client: a loaded CI machine still saw two at open.
+# So only that message *with a blob: URL* is tolerated; the same error for any other URL (a
+# missing file of ours) fails the tests.
 BENIGN = re.compile(r"^Failed to load resource: net::ERR_FILE_NOT_FOUND$")
 
 
@@ -83,16 +84,18 @@ class Page:
 
     def __init__(self, page):
         self.page = page
-        self.console: list[tuple[str, str]] = []
-        page.on("console", lambda m: self.console.append((m.type, m.text)))
-        page.on("pageerror", lambda e: self.console.append(("pageerror", str(e))))
+        self.console: list[tuple[str, str, str]] = []  # (type, text, URL of the resource)
+        page.on("console", lambda m: self.console.append((m.type, m.text, (m.location or {}).get("url", ""))))
+        page.on("pageerror", lambda e: self.console.append(("pageerror", str(e), "")))
 
     def errors(self) -> list[str]:
-        return [t for k, t in self.console if k in ("error", "pageerror") and not BENIGN.match(t)]
+        """Console errors but viser's revoked image blobs (see BENIGN)."""
+        return [f"{t} ({u})" for k, t, u in self.console
+                if k in ("error", "pageerror") and not (BENIGN.match(t) and u.startswith("blob:"))]
 
     def all_errors(self) -> list[str]:
         """Every console error, the revoked-blob ones included."""
-        return [t for k, t in self.console if k in ("error", "pageerror")]
+        return [f"{t} ({u})" for k, t, u in self.console if k in ("error", "pageerror")]
 
 
 def wait_viewer_ready(page, srv):
@@ -164,7 +167,7 @@ def test_viewer_renders_the_scene(viewer, srv, api):
         return n; }""")
     assert n == st.json()["n_particles"]
     assert viewer.page.evaluate("() => !!window.__viserMutable.nodeRefFromName['/map/obj_10']")
-    assert viewer.all_errors() == [], viewer.all_errors()  # not even a revoked image blob
+    assert viewer.errors() == [], viewer.errors()  # nothing but (racy) revoked image blobs
 
 
 def test_step_button_advances_the_filter(viewer, api):
@@ -217,7 +220,7 @@ def test_run_to_end_and_screenshot(viewer, api):
 
     img = cv2.imread(str(path))
     assert img is not None and img.shape[:2] == (900, 1400) and float(np.std(img)) > 10
-    assert viewer.all_errors() == [], viewer.all_errors()  # none after the steps and the run either
+    assert viewer.errors() == [], viewer.errors()  # none after the steps and the run either
 
 
 def test_closing_the_tab_ends_its_session(browser_ctx, srv, api):
