@@ -22,8 +22,7 @@ from scipy.special import ndtri
 
 from .config import LearnedEncoderConfig
 from .model import PatchNet
-from .views import PATCH_MIN_FRACTION, TrainingViews
-from sg2loc.core.encoders import patch_majority
+from .views import TrainingViews, patch_labels
 
 DEPTH_SCALE = 0.25  #: depth channel = Z (m) x this
 
@@ -189,8 +188,7 @@ def paste_occluders(ids: np.ndarray, labels: np.ndarray, rng: np.random.Generato
                 box = cv2.boxPoints(((float(c[0]), float(c[1])), (2.0 * ax[0], 2.0 * ax[1]), ang))
                 cv2.fillPoly(mask, [np.round(box).astype(np.int32)], 1)
         ids[i][mask > 0] = -1
-        lab, frac = patch_majority(ids[i].astype(np.int32), tuple(grid))
-        labels[i] = np.where((lab >= 0) & (frac >= PATCH_MIN_FRACTION), lab, n_objects)
+        labels[i] = patch_labels(ids[i], grid, n_objects)
     return ids, labels
 
 

@@ -112,6 +112,14 @@ def sample_poses(scene: SceneGraph, n: int, rng: np.random.Generator,
     return T
 
 
+def patch_labels(ids: np.ndarray, grid: tuple[int, int], n_objects: int) -> np.ndarray:
+    """(H, W) object index per pixel (-1: nothing) -> (P,) int64 label per patch by the ray
+    casts' rule: the majority object covering >= PATCH_MIN_FRACTION, else ``n_objects``
+    ("none" / mixed)."""
+    lab, share = patch_majority(ids.astype(np.int32), tuple(grid))
+    return np.where((lab >= 0) & (share >= PATCH_MIN_FRACTION), lab, n_objects).astype(np.int64)
+
+
 def render_views(scene: SceneGraph, poses: np.ndarray, intr: Intrinsics, grid: tuple[int, int],
                  chunk: int = 32, progress=None) -> tuple[TrainingViews, np.ndarray]:
     """Render every pose at ``intr`` -> (views, hit fraction (N,) float32)."""
@@ -138,8 +146,7 @@ def render_views(scene: SceneGraph, poses: np.ndarray, intr: Intrinsics, grid: t
         normals[a:a + n] = np.clip(ncam * 127, -127, 127).astype(np.int8).reshape(n, H, W, 3)
         ids[a:a + n] = h.mesh_index.reshape(n, H, W)
         for k in range(n):
-            lab, share = patch_majority(ids[a + k].astype(np.int32), tuple(grid))
-            labels[a + k] = np.where((lab >= 0) & (share >= PATCH_MIN_FRACTION), lab, O)
+            labels[a + k] = patch_labels(ids[a + k], grid, O)
         if progress:
             progress("render", min(a + chunk, N), N)
     return TrainingViews(rgb, depth, normals, ids, labels, poses.astype(np.float32)), hitfrac
