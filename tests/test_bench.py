@@ -133,27 +133,37 @@ def test_bench_ratio_is_update_over_raw(studio_bench, monkeypatch):
 def test_bench_raw_cast_is_the_updates_rays_on_its_threads(studio_bench, monkeypatch):
     import threading
 
-    from sg2loc.experiments.bench import measure_config
+    from sg2loc.experiments.bench import Bench, measure_config
 
     phases = _spy_steps(monkeypatch)
     upd, raw = [], []  # (thread name, rays, ray origins)
-    real_chunk, real_scene = RayCaster.cast_chunk, RayCaster.embree_scene
+    real_chunk, real_trace, real_raw = RayCaster.cast_chunk, RayCaster.trace, Bench.raw_cast
+    timing_raw = threading.Event()  # set while the raw callable runs (on the pool's threads)
 
     def cast_chunk(self, world_from_cam, bundle, **kw):
         T = np.asarray(world_from_cam, np.float32).reshape(-1, 4, 4)
         upd.append((threading.current_thread().name, len(T) * bundle.n_rays, T[:, :3, 3].copy()))
         return real_chunk(self, world_from_cam, bundle, **kw)
 
-    class CountingScene:  # what the raw cast runs: Embree alone
-        def __init__(self, scene):
-            self.scene = scene
+    def trace(self, orig, dirs, per_origin=1, **kw):  # what the raw cast runs: the Embree call alone
+        if timing_raw.is_set():
+            raw.append((threading.current_thread().name, len(dirs), np.unique(orig, axis=0)))
+        return real_trace(self, orig, dirs, per_origin, **kw)
 
-        def run(self, orig, dirs, **kw):
-            raw.append((threading.current_thread().name, len(orig), np.unique(orig, axis=0)))
-            return self.scene.run(orig, dirs, **kw)
+    def raw_cast(self, *a, **kw):
+        fn, rays = real_raw(self, *a, **kw)
+
+        def timed():
+            timing_raw.set()
+            try:
+                fn()
+            finally:
+                timing_raw.clear()
+        return timed, rays
 
     monkeypatch.setattr(RayCaster, "cast_chunk", cast_chunk)
-    monkeypatch.setattr(RayCaster, "embree_scene", property(lambda self: CountingScene(real_scene.fget(self))))
+    monkeypatch.setattr(RayCaster, "trace", trace)
+    monkeypatch.setattr(Bench, "raw_cast", raw_cast)
     res = measure_config(studio_bench, 150, 20, "global", 2)  # 150 particles: 3 chunks of <= 57
     n_updates, n_raw = phases.count("update"), 1 + 2  # warm-up + repeats
     assert res["rays"] == 150 * 576

@@ -388,13 +388,24 @@ def load() -> bool:
             return False
         g = globals()
         for name in _COMPILED:
-            fn = g[name]
-            try:
-                g[name] = numba.njit(nogil=True, cache=True, fastmath=False, error_model="numpy")(fn)
-            except RuntimeError:  # "cannot cache function ...: no locator available for file"
-                g[name] = numba.njit(nogil=True, cache=False, fastmath=False, error_model="numpy")(fn)
+            g[name] = _njit(numba, g[name])
         _state.update(loaded=True, error=None)
         return True
+
+
+def _njit(numba, fn):
+    try:
+        return numba.njit(nogil=True, cache=True, fastmath=False, error_model="numpy")(fn)
+    except RuntimeError:  # "cannot cache function ...: no locator available for file"
+        return numba.njit(nogil=True, cache=False, fastmath=False, error_model="numpy")(fn)
+
+
+def compile_function(fn):
+    """``fn`` compiled as the kernels here are (nogil, cached, numpy's error model), for
+    kernels of other modules (sg2loc/core/embree_calls.py). Raises ImportError without numba."""
+    if not load():
+        raise ImportError(f"numba is not importable ({_state['error']})")
+    return _njit(_import_numba(), fn)
 
 
 def resolve(kind: str) -> str:

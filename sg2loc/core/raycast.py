@@ -2,8 +2,14 @@
 
 One Embree geometry per mesh, so Embree's ``geomID`` *is* the mesh (object) index and no
 face-to-object lookup is needed (docs/performance.md). Particles are cast in chunks on
-two Python threads: embreex >= 4.4 releases the GIL inside ``run()``, so threads scale ~2x
-while chunks keep the working set in cache and memory bounded.
+two Python threads; both Embree calls release the GIL, so threads scale ~2x while chunks
+keep the working set in cache and memory bounded.
+
+Two ways to call Embree, with bit-identical hits (``backend``): "direct" (the default when
+numba imports) calls ``rtcIntersect1`` from a compiled loop (sg2loc/core/embree_calls.py),
+"embreex" goes through embreex's ``EmbreeScene.run``, which fills six output arrays per ray
+(the fallback, and the reference in tests). ``SG2LOC_RAYCAST=embreex`` picks the fallback
+for every caster of a process (A/B timing).
 """
 
 from __future__ import annotations
@@ -19,9 +25,13 @@ import numpy as np
 from embreex import rtcore_scene
 from embreex.mesh_construction import TriangleMesh
 
+from . import embree_calls
 from .geometry import RayBundle
 
 MISS = -1
+
+#: Ray-casting backends of :class:`RayCaster` ("auto": direct when available, else embreex).
+BACKENDS = ("auto", "direct", "embreex")
 
 
 @dataclass(frozen=True, eq=False)
@@ -55,11 +65,18 @@ class RayCaster:
     """
 
     def __init__(self, meshes: Sequence[Mesh], robust: bool = True, threads: int | None = None,
-                 chunk: int = 96):
+                 chunk: int = 96, backend: str | None = None):
         if not meshes:
             raise ValueError("RayCaster needs at least one mesh")
+        backend = backend or os.environ.get("SG2LOC_RAYCAST") or "auto"
+        if backend not in BACKENDS:
+            raise ValueError(f"ray-casting backend must be one of {BACKENDS}, got {backend!r}")
+        if backend == "auto":
+            backend = "direct" if embree_calls.available() else "embreex"
         t0 = time.perf_counter()
-        self._scene = rtcore_scene.EmbreeScene(robust=robust)
+        self.backend = backend
+        self._scene = rtcore_scene.EmbreeScene(robust=robust) if backend == "embreex" else None
+        self._direct = None
         self._keep = []
         offsets, colors, faces_all = [0], [], []
         for m in meshes:
@@ -69,7 +86,8 @@ class RayCaster:
                 # Keep geomIDs aligned with mesh indices: a degenerate single triangle far away.
                 V = np.zeros((3, 3), np.float32) + 1e6
                 F = np.array([[0, 1, 2]], np.int32)
-            TriangleMesh(self._scene, V, F)
+            if self._scene is not None:
+                TriangleMesh(self._scene, V, F)
             self._keep.append((V, F))
             faces_all.append(len(F))
             offsets.append(offsets[-1] + len(F))
@@ -91,8 +109,12 @@ class RayCaster:
             self.flat_colors = np.vstack(first + [np.zeros(3, np.float32)]).astype(np.float32)
         self.n_triangles = int(self.face_offset[-1])
         self.n_vertices = int(sum(len(v) for v, _ in self._keep))
-        # Embree commits (builds the BVH) lazily on the first run: do it now to time it.
-        self._scene.run(np.zeros((1, 3), np.float32), np.array([[0, 0, 1]], np.float32))
+        if self._scene is not None:
+            # embreex commits (builds the BVH) lazily on the first run: do it now to time it.
+            self._scene.run(np.zeros((1, 3), np.float32), np.array([[0, 0, 1]], np.float32))
+        else:
+            self._direct = embree_calls.DirectScene(self._keep, robust=robust)  # committed
+            embree_calls.warm_up_in_background()  # the compiled loop, before the first cast
         self.build_seconds = time.perf_counter() - t0
         self.threads = threads or default_threads()
         self.chunk = chunk
@@ -133,7 +155,7 @@ class RayCaster:
                 for i in range(a // R, (b - 1) // R + 1):  # the poses that [a, b) touches
                     lo, hi = max(a, i * R) - i * R, min(b, (i + 1) * R) - i * R
                     dirs = bundle.dirs_cam[lo:hi] @ T[i, :3, :3].T
-                    orig = np.ascontiguousarray(np.broadcast_to(T[i, :3, 3], dirs.shape), np.float32)
+                    orig = np.ascontiguousarray(T[i, :3, 3][None], np.float32)
                     h = self._trace(orig, np.ascontiguousarray(dirs, np.float32), 1, rgb, normals)
                     o = i * R + lo
                     mesh2[o:o + hi - lo], rng2[o:o + hi - lo] = h.mesh_index[0], h.range[0]
@@ -155,9 +177,7 @@ class RayCaster:
 
     def any_hit(self, origins: np.ndarray, directions: np.ndarray) -> np.ndarray:
         """(N,) bool: does the ray from each origin (N, 3) along each direction (N, 3) hit?"""
-        prim = self._scene.run(np.ascontiguousarray(origins, np.float32),
-                               np.ascontiguousarray(directions, np.float32))
-        return np.asarray(prim) >= 0
+        return self.trace(origins, directions)["geomID"] >= 0
 
     def map_chunks(self, fn, n: int, chunk: int) -> None:
         """Run ``fn(start, stop)`` over [0, n) in chunks, on the caster's worker threads."""
@@ -241,10 +261,24 @@ class RayCaster:
         for f in futures:
             f.result()  # re-raises a worker's exception here
 
-    @property
-    def embree_scene(self):
-        """The embreex scene (for benchmarks that time Embree alone)."""
-        return self._scene
+    def trace(self, origins: np.ndarray, dirs: np.ndarray, per_origin: int = 1, *, uv: bool = False,
+              normals: bool = False) -> dict:
+        """The Embree call itself: closest hits of rays dirs (n k, 3) from origins (n, 3), each
+        origin casting ``per_origin`` = k consecutive rays, tfar from inf. -> dict "geomID"
+        (n k,) int32 (-1 on a miss), "tfar" (n k,) float32 (inf on a miss), with ``uv``
+        "primID", "u", "v", with ``normals`` "Ng" (n k, 3) float32 (unnormalised). Benchmarks
+        time this call alone as the raw cast."""
+        orig = np.ascontiguousarray(origins, np.float32).reshape(-1, 3)
+        dirs = np.ascontiguousarray(dirs, np.float32).reshape(-1, 3)
+        if self._scene is None:
+            return self._direct.trace(orig, dirs, per_origin, uv=uv, normals=normals)
+        if per_origin != 1:
+            orig = np.ascontiguousarray(np.repeat(orig, per_origin, axis=0))
+        if len(orig) != len(dirs):
+            raise ValueError(f"trace: {len(orig)} origins for {len(dirs)} directions")
+        res = self._scene.run(orig, dirs, dists=np.inf, output=1)
+        return {k: np.asarray(res[k]) for k in ("geomID", "tfar") + (("primID", "u", "v") if uv else ())
+                + (("Ng",) if normals else ())}
 
     #: Rays per chunk of a filter update (``update_chunk``): 57 particles at stride 20 on a
     #: 640 x 360 image, 2 at stride 4. Chunks of ~33k rays keep the per-ray arrays (~100 B
@@ -257,20 +291,21 @@ class RayCaster:
         return int(max(1, min(self.chunk, round(self.chunk_rays_target / max(n_rays, 1)))))
 
     def chunk_rays(self, T: np.ndarray, bundle: RayBundle) -> tuple[np.ndarray, np.ndarray]:
-        """World ray origins and directions (n R, 3) float32 of poses T (n, 4, 4)."""
+        """Camera centres (n, 3) and world ray directions (n R, 3), float32, of poses T (n, 4, 4):
+        pose i casts rays i R ... (i + 1) R - 1 (``trace(..., per_origin=R)``)."""
         # (R, 3) @ (n, 3, 3)^T as one batched float32 matmul (einsum here was 15x slower).
         dirs = np.matmul(bundle.dirs_cam[None], np.swapaxes(T[:, :3, :3], 1, 2)).reshape(-1, 3)
-        orig = np.ascontiguousarray(np.repeat(T[:, :3, 3], bundle.n_rays, axis=0), dtype=np.float32)
-        return orig, dirs
+        return np.ascontiguousarray(T[:, :3, 3], dtype=np.float32), dirs
 
     def _cast_chunk(self, T, bundle, rgb: bool, normals: bool) -> Hits:
         orig, dirs = self.chunk_rays(T, bundle)
         return self._trace(orig, dirs, len(T), rgb, normals)
 
     def _trace(self, orig: np.ndarray, dirs: np.ndarray, n: int, rgb: bool, normals: bool) -> Hits:
-        """Cast rays (n R, 3) of n poses; -> Hits over (n, R)."""
-        # tfar starts at inf, so a miss keeps range = inf; embreex reports geomID -1 on a miss.
-        res = self._scene.run(orig, dirs, dists=np.inf, output=1)
+        """Cast rays (n R, 3) of n poses from their centres orig (n, 3); -> Hits over (n, R)."""
+        # tfar starts at inf, so a miss keeps range = inf; Embree reports geomID -1 on a miss.
+        uv = rgb and self.flat_colors is None
+        res = self.trace(orig, dirs, len(dirs) // max(len(orig), 1), uv=uv, normals=normals)
         geom = res["geomID"].reshape(n, -1)
         rng = res["tfar"].reshape(n, -1)
         col = nrm = None
@@ -296,6 +331,9 @@ class RayCaster:
         return Hits(mesh_index=geom, range=rng, rgb=col, normal=nrm)
 
     def close(self) -> None:
+        if self._direct is not None:
+            self._direct.close()
+            self._direct = None
         if self._pool is not None:
             self._pool.shutdown(wait=False)
             self._pool = None

@@ -214,14 +214,13 @@ class Bench:
             raise RuntimeError("bench: the update cast nothing through Localizer.caster; cannot record its rays")
         c = self.caster
         rays = [c.chunk_rays(T, b) for T, b in rec.chunks]
-        scene = c.embree_scene
 
         def work(a: int, e: int) -> None:
             for i in range(a, e):
                 o, d = rays[i]
-                scene.run(o, d, dists=np.inf, output=1)  # as RayCaster._trace
+                c.trace(o, d, len(d) // len(o))  # the Embree call of RayCaster._trace
 
-        return (lambda: c.map_chunks(work, len(rays), 1)), int(sum(len(o) for o, _ in rays))
+        return (lambda: c.map_chunks(work, len(rays), 1)), int(sum(len(d) for _, d in rays))
 
 
 def measure_config(bench: Bench, n: int, stride: int | None, where: str, repeats: int,

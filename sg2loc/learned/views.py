@@ -94,9 +94,8 @@ def sample_poses(scene: SceneGraph, n: int, rng: np.random.Generator,
         if len(xyz):
             xyz = xyz[above_geometry(scene, xyz)]
         if len(xyz):
-            orig = np.repeat(xyz.astype(np.float32), len(_DIRS), axis=0)
             dirs = np.tile(_DIRS, (len(xyz), 1))
-            t = np.asarray(caster.embree_scene.run(orig, dirs, dists=np.inf, output=1)["tfar"])
+            t = caster.trace(xyz.astype(np.float32), dirs, len(_DIRS))["tfar"]
             xyz = xyz[t.reshape(len(xyz), -1).min(1) >= cfg.min_clearance]
         kept.append(xyz)
         total += len(xyz)
