@@ -351,6 +351,28 @@ def test_cascade_keeps_fine_scores_for_the_best(tiny_scene):
     # The best particle (pose 0 is the query's pose) is among the re-scored.
     assert fine_mask[0] and int(np.argmax(half.log_likelihood)) == 0
 
+    # mass: the fewest best (at least 64) holding that share of the coarse posterior get fine
+    # scores, the rest a log-likelihood CASCADE_DROP below the lowest of them.
+    from sg2loc.core.observation import CASCADE_DROP
+
+    assert np.array_equal(score_poses_cascade(caster, T, obs_f, obs_c, cfg, O, 0.25, mass=1.0).log_likelihood,
+                          full_f.log_likelihood)
+    log_w = rng.normal(0, 0.5, n)
+    tim: dict = {}
+    got = score_poses_cascade(caster, T, obs_f, obs_c, cfg, O, 0.25, log_w, timings=tim, mass=0.9)
+    prio = full_c.log_likelihood + log_w
+    order = np.argsort(-prio, kind="stable")
+    p = np.exp(prio[order] - prio[order].max())
+    share = np.cumsum(p) / p.sum()
+    k = max(64, int(np.argmax(share >= 0.9)) + 1)
+    assert tim["cascade_rescored"] == k < n
+    kept = np.zeros(n, bool)
+    kept[order[:k]] = True
+    assert np.array_equal(got.semantic[kept], full_f.semantic[kept])
+    assert np.array_equal(got.log_likelihood[kept], full_f.log_likelihood[kept])
+    assert np.all(got.log_likelihood[~kept] == full_f.log_likelihood[kept].min() - CASCADE_DROP)
+    assert int(np.argmax(got.log_likelihood + log_w)) in set(order[:k])
+
 
 def test_cascade_config_is_off_in_presets_and_validated():
     for name in ("paper", "reference", "teaching", "ci"):
@@ -359,6 +381,10 @@ def test_cascade_config_is_off_in_presets_and_validated():
     assert cfg.rounds.cascade_stride == 20 and cfg.rounds.cascade_keep == 0.3
     with pytest.raises(ConfigError, match="cascade_keep"):
         with_overrides(preset("paper"), {"rounds.cascade_keep": "0"})
+    assert preset("paper").rounds.cascade_mass is None
+    assert with_overrides(preset("paper"), {"rounds.cascade_mass": "0.999"}).rounds.cascade_mass == 0.999
+    with pytest.raises(ConfigError, match="cascade_mass"):
+        with_overrides(preset("paper"), {"rounds.cascade_mass": "1.5"})
 
 
 def test_torch_backend_scores_match_numpy(tiny_scene):

@@ -158,6 +158,11 @@ class RoundConfig:
     cascade_keep: float = 0.25
     """Fraction of the particles (at least 64, at most all) the cascade re-scores at the fine
     stride."""
+    cascade_mass: float | None = None
+    """With the cascade: None = re-score the ``cascade_keep`` fraction, the rest keep their
+    coarse scores; a share in (0, 1] = re-score the fewest best particles holding that share of
+    the coarse posterior (at least 64), and give the rest a negligible weight, so that no
+    particle scored only at the coarse stride can become the MLE (docs/performance.md)."""
 
 
 @dataclass(frozen=True)
@@ -463,6 +468,7 @@ def validate(cfg: LocalizerConfig) -> None:
         (r.reinit_modes >= 1, "rounds.reinit_modes must be >= 1"),
         (r.cascade_stride is None or r.cascade_stride >= 1, "rounds.cascade_stride must be None or >= 1"),
         (0 < r.cascade_keep <= 1, "rounds.cascade_keep must be in (0, 1]"),
+        (r.cascade_mass is None or 0 < r.cascade_mass <= 1, "rounds.cascade_mass must be None or in (0, 1]"),
         (1 <= rs.min_particles <= rs.max_particles, "resample: need 1 <= min_particles <= max_particles"),
         (0 < rs.epsilon < 1, "resample.epsilon must be in (0, 1)"),
         (rs.bin_xyz > 0 and rs.bin_yaw > 0, "resample bin sizes must be > 0"),

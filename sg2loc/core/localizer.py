@@ -295,7 +295,7 @@ class Localizer:
         if rc.cascade_stride is not None and obs.bundle.stride < rc.cascade_stride:  # speed option
             return score_poses_cascade(self.caster, T, obs, self.observation_at(k, rc.cascade_stride),
                                        cfg.observation, self.n_objects, rc.cascade_keep,
-                                       state.particles.log_w, timings=timings)
+                                       state.particles.log_w, timings=timings, mass=rc.cascade_mass)
         scores, _ = score_poses(self.caster, T, obs, cfg.observation, self.n_objects, timings=timings)
         return scores
 

@@ -511,29 +511,44 @@ def _kernel_array(a: np.ndarray, dtype) -> np.ndarray:
 
 
 CASCADE_MIN_KEEP = 64  #: the cascade re-scores at least this many particles at the fine stride
+#: With ``rounds.cascade_mass``: how far (in log-likelihood) below the lowest re-scored particle
+#: the particles left at the coarse stride are put (a weight ratio of e^-50 ~ 2e-22).
+CASCADE_DROP = 50.0
 
 
 def score_poses_cascade(caster: RayCaster, world_from_cam: np.ndarray, obs: FrameObservation,
                         coarse: FrameObservation, cfg: ObservationConfig, n_objects: int, keep: float,
-                        log_w: np.ndarray | None = None, timings: dict | None = None) -> Scores:
+                        log_w: np.ndarray | None = None, timings: dict | None = None,
+                        mass: float | None = None) -> Scores:
     """Coarse-to-fine scoring of one update (``rounds.cascade_stride``, off in the paper preset).
 
     Every pose (N, 4, 4) is scored with the ``coarse`` observation's rays; the best
     ``keep`` fraction (at least CASCADE_MIN_KEEP) by prior log-weight ``log_w`` (N,) + coarse
     log-likelihood is cast and scored again with ``obs``'s (finer) rays, and the others keep
-    their coarse terms. -> Scores over all N, combined as in :func:`score_poses`.
-    ``timings`` gets the stage thread-seconds of both passes, summed.
+    their coarse terms. With ``mass`` (``rounds.cascade_mass``) the best are instead the fewest
+    holding that share of the coarse posterior (at least CASCADE_MIN_KEEP), and the others get
+    a log-likelihood CASCADE_DROP below the lowest re-scored one: a negligible weight, so no
+    particle scored only at the coarse stride can become the MLE. -> Scores over all N,
+    combined as in :func:`score_poses`. ``timings`` gets the stage thread-seconds of both
+    passes, summed.
     """
     T = np.asarray(world_from_cam, np.float32)
     N = len(T)
     k = int(min(N, max(CASCADE_MIN_KEEP, int(np.ceil(keep * N)))))
-    if k >= N:  # every particle would be re-scored: the coarse pass buys nothing
+    if (k >= N and mass is None) or N <= CASCADE_MIN_KEEP or (mass is not None and mass >= 1.0):
+        # every particle would be re-scored: the coarse pass buys nothing
         return score_poses(caster, T, obs, cfg, n_objects, timings=timings)[0]
     tc: dict = {}
     sc, _ = score_poses(caster, T, coarse, cfg, n_objects, timings=tc)
     tf: dict = {}
     prio = sc.log_likelihood + (0.0 if log_w is None else np.asarray(log_w, float))
-    sel = np.sort(np.argpartition(-prio, k - 1)[:k])
+    if mass is None:
+        sel = np.sort(np.argpartition(-prio, k - 1)[:k])
+    else:
+        order = np.argsort(-prio, kind="stable")
+        p = np.exp(prio[order] - prio[order[0]])
+        k = int(np.searchsorted(np.cumsum(p) / p.sum(), mass) + 1)
+        sel = np.sort(order[:min(N, max(CASCADE_MIN_KEEP, k))])
     fine, _ = score_poses(caster, T[sel], obs, cfg, n_objects, timings=tf)
     terms = []
     for a, b in ((sc.semantic, fine.semantic), (sc.depth, fine.depth), (sc.rgb, fine.rgb)):
@@ -546,5 +561,10 @@ def score_poses_cascade(caster: RayCaster, world_from_cam: np.ndarray, obs: Fram
         for d in (tc, tf):
             for name, v in d.items():
                 timings[name] = timings.get(name, 0.0) + v
+        timings["cascade_rescored"] = float(len(sel))
     combined, loglik, smax = combine(sem, dep, col, cfg)
+    if mass is not None and len(sel) < N:
+        rest = np.ones(N, bool)
+        rest[sel] = False
+        loglik[rest] = loglik[sel].min() - CASCADE_DROP
     return Scores(semantic=sem, depth=dep, rgb=col, combined=combined, log_likelihood=loglik, s_max=smax)
