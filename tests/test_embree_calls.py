@@ -82,9 +82,21 @@ def test_backend_choice(monkeypatch, tiny_scene):
     monkeypatch.setenv("SG2LOC_RAYCAST", "optix")
     with pytest.raises(ValueError, match="backend must be one of"):
         RayCaster(meshes)
-    monkeypatch.setattr(embree_calls, "available", lambda: False)
     monkeypatch.delenv("SG2LOC_RAYCAST")
+
+    def no_device(*a, **k):
+        raise embree_calls.EmbreeUnavailable("rtcNewDevice failed (test)")
+
+    with monkeypatch.context() as m:  # auto falls back when the scene cannot be built ...
+        m.setattr(embree_calls, "DirectScene", no_device)
+        c = RayCaster(meshes)
+        assert c.backend == "embreex" and c.trace(np.zeros((1, 3), np.float32), np.ones((1, 3), np.float32))
+        with pytest.raises(embree_calls.EmbreeUnavailable):  # ... an explicit choice does not
+            RayCaster(meshes, backend="direct")
+    monkeypatch.setattr(embree_calls, "available", lambda: False)
     assert RayCaster(meshes).backend == "embreex"
+    with pytest.raises(ValueError, match="'direct' needs numba"):
+        RayCaster(meshes, backend="direct")
 
 
 def test_without_numba_the_caster_falls_back_to_embreex():

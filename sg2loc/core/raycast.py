@@ -71,8 +71,11 @@ class RayCaster:
         backend = backend or os.environ.get("SG2LOC_RAYCAST") or "auto"
         if backend not in BACKENDS:
             raise ValueError(f"ray-casting backend must be one of {BACKENDS}, got {backend!r}")
-        if backend == "auto":
+        auto = backend == "auto"
+        if auto:
             backend = "direct" if embree_calls.available() else "embreex"
+        elif backend == "direct" and not embree_calls.available():
+            raise ValueError("ray-casting backend 'direct' needs numba and the libembree4 of embreex's wheel")
         t0 = time.perf_counter()
         self.backend = backend
         self._scene = rtcore_scene.EmbreeScene(robust=robust) if backend == "embreex" else None
@@ -113,8 +116,18 @@ class RayCaster:
             # embreex commits (builds the BVH) lazily on the first run: do it now to time it.
             self._scene.run(np.zeros((1, 3), np.float32), np.array([[0, 0, 1]], np.float32))
         else:
-            self._direct = embree_calls.DirectScene(self._keep, robust=robust)  # committed
-            embree_calls.warm_up_in_background()  # the compiled loop, before the first cast
+            try:
+                self._direct = embree_calls.DirectScene(self._keep, robust=robust)  # committed
+            except (embree_calls.EmbreeUnavailable, OSError):
+                if not auto:
+                    raise
+                self.backend = "embreex"  # e.g. no device: the embreex scene instead
+                self._scene = rtcore_scene.EmbreeScene(robust=robust)
+                for V, F in self._keep:
+                    TriangleMesh(self._scene, V, F)
+                self._scene.run(np.zeros((1, 3), np.float32), np.array([[0, 0, 1]], np.float32))
+            else:
+                embree_calls.warm_up_in_background()  # the compiled loop, before the first cast
         self.build_seconds = time.perf_counter() - t0
         self.threads = threads or default_threads()
         self.chunk = chunk
