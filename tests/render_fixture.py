@@ -68,3 +68,16 @@ def write_native_root(scene, root, n=6):
         cv2.imwrite(str(seq / "depth" / f"{f.frame_id}.png"), np.round(f.depth * 1000).astype(np.uint16))
         cv2.imwrite(str(seq / "labels" / f"{f.frame_id}.png"), f.labels.astype(np.uint8))
     return root
+
+
+def assert_same_snapshots(a, b):
+    """Two localizer runs' snapshot lists agree exactly: phase, round, frame and particle
+    count of every step, the MLE pose, the displayed scores and the weights."""
+    assert len(a) == len(b) and sum(s.phase == "update" for s in a) >= 3
+    for sa, sb in zip(a, b):
+        assert (sa.phase, sa.round, sa.frame, sa.n_particles) == (sb.phase, sb.round, sb.frame, sb.n_particles)
+        if sa.mle_pose is not None:
+            assert np.array_equal(sb.mle_pose, sa.mle_pose)
+        if sa.score_semantic is not None:
+            assert np.array_equal(sb.score_semantic, sa.score_semantic)
+            assert np.array_equal(sb.score_rgb, sa.score_rgb) and np.array_equal(sb.weight, sa.weight)

@@ -117,7 +117,7 @@ def test_localizer_snapshots_same_with_both_backends(monkeypatch):
     """The tiny window under the ci preset, PnP refinement included (full-resolution renders):
     every snapshot's particle count, MLE pose, scores and weights identical on both backends."""
     from conftest import make_tiny_scene
-    from render_fixture import tiny_window
+    from render_fixture import assert_same_snapshots, tiny_window
     from sg2loc.core.config import preset
     from sg2loc.core.encoders import SimulatedEncoder, SimulatedEncoderConfig
     from sg2loc.core.localizer import Localizer
@@ -131,14 +131,7 @@ def test_localizer_snapshots_same_with_both_backends(monkeypatch):
         enc = SimulatedEncoder(scene, (16, 9), SimulatedEncoderConfig(accuracy=0.8))
         runs[backend] = list(Localizer(scene, win, enc, preset("ci")).run(seed=1))
     a, b = runs["embreex"], runs["direct"]
-    assert len(a) == len(b) and sum(s.phase == "update" for s in a) >= 3
-    for sa, sb in zip(a, b):
-        assert (sa.phase, sa.round, sa.frame, sa.n_particles) == (sb.phase, sb.round, sb.frame, sb.n_particles)
-        if sa.mle_pose is not None:
-            assert np.array_equal(sb.mle_pose, sa.mle_pose)
-        if sa.score_semantic is not None:
-            assert np.array_equal(sb.score_semantic, sa.score_semantic)
-            assert np.array_equal(sb.score_rgb, sa.score_rgb) and np.array_equal(sb.weight, sa.weight)
+    assert_same_snapshots(a, b)
     assert raycast.BACKENDS == ("auto", "direct", "embreex")
 
 

@@ -161,7 +161,7 @@ def test_random_images_ssim_and_depth(channels):
 def test_localizer_snapshots_same_with_both_kernels(tiny_scene):
     """The tiny window under the ci preset (depth, SSIM, three rounds): every snapshot's
     particle count, MLE pose, displayed scores and weights identical with numba and numpy kernels."""
-    from render_fixture import tiny_window
+    from render_fixture import assert_same_snapshots, tiny_window
     from sg2loc.core.encoders import SimulatedEncoder, SimulatedEncoderConfig
     from sg2loc.core.localizer import Localizer
 
@@ -172,14 +172,7 @@ def test_localizer_snapshots_same_with_both_kernels(tiny_scene):
         cfg = with_overrides(preset("ci"), {"observation.kernels": kind, "refine.enabled": "false"})
         runs[kind] = list(Localizer(tiny_scene, win, enc, cfg).run(seed=1))
     a, b = runs["numpy"], runs["numba"]
-    assert len(a) == len(b) and sum(s.phase == "update" for s in a) >= 3
-    for sa, sb in zip(a, b):
-        assert (sa.phase, sa.round, sa.frame, sa.n_particles) == (sb.phase, sb.round, sb.frame, sb.n_particles)
-        if sa.mle_pose is not None:
-            assert np.array_equal(sb.mle_pose, sa.mle_pose)
-        if sa.score_semantic is not None:
-            assert np.array_equal(sb.score_semantic, sa.score_semantic)
-            assert np.array_equal(sb.score_rgb, sa.score_rgb) and np.array_equal(sb.weight, sa.weight)
+    assert_same_snapshots(a, b)
 
 
 def test_fallback_without_numba(monkeypatch, tiny_scene):
