@@ -192,3 +192,13 @@ def panel_viewer(viser_server, panel_session):
     v.close()
     viser_server.gui.reset()
     viser_server.scene.reset()
+
+
+def run_without_numba(code: str) -> None:
+    """Run ``code`` in a fresh interpreter where ``import numba`` fails; it must print 'ok'."""
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-c", "import sys; sys.modules['numba'] = None\n" + code],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0 and "ok" in out.stdout, out.stderr

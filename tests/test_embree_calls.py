@@ -3,9 +3,6 @@
 Tolerance: none. Both build the same Embree scene (one triangle geometry per mesh, robust
 flag, default build quality) from the same library, so every hit field must be bit-identical.
 """
-import subprocess
-import sys
-
 import numpy as np
 import pytest
 
@@ -101,16 +98,15 @@ def test_backend_choice(monkeypatch, tiny_scene):
 
 def test_without_numba_the_caster_falls_back_to_embreex():
     """The real import path: a process where ``import numba`` fails still casts."""
-    code = ("import sys; sys.modules['numba'] = None\n"
-            "import numpy as np\n"
-            "from sg2loc.core.raycast import Mesh, RayCaster\n"
-            "V = np.array([[0, 0, 1], [1, 0, 1], [0, 1, 1]], np.float32)\n"
-            "c = RayCaster([Mesh(V, np.array([[0, 1, 2]], np.int32), np.zeros((3, 3), np.uint8))])\n"
-            "h = c.trace(np.zeros((1, 3), np.float32), np.array([[0.1, 0.1, 1]], np.float32))\n"
-            "assert c.backend == 'embreex' and h['geomID'][0] == 0, (c.backend, h)\n"
-            "print('ok')\n")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
-    assert out.returncode == 0 and "ok" in out.stdout, out.stderr
+    from conftest import run_without_numba
+
+    run_without_numba("import numpy as np\n"
+                      "from sg2loc.core.raycast import Mesh, RayCaster\n"
+                      "V = np.array([[0, 0, 1], [1, 0, 1], [0, 1, 1]], np.float32)\n"
+                      "c = RayCaster([Mesh(V, np.array([[0, 1, 2]], np.int32), np.zeros((3, 3), np.uint8))])\n"
+                      "h = c.trace(np.zeros((1, 3), np.float32), np.array([[0.1, 0.1, 1]], np.float32))\n"
+                      "assert c.backend == 'embreex' and h['geomID'][0] == 0, (c.backend, h)\n"
+                      "print('ok')\n")
 
 
 def test_localizer_snapshots_same_with_both_backends(monkeypatch):

@@ -7,8 +7,6 @@ float32 values are exact in float64, so their order does not matter) before the 
 float32 formula. A difference could only come from OpenCV's running sums rounding (values
 some 2^29 apart in one column of a chunk); none occurs on the renders and random images here.
 """
-import subprocess
-import sys
 import warnings
 
 import numpy as np
@@ -198,16 +196,16 @@ def test_fallback_without_numba(monkeypatch, tiny_scene):
 
 def test_fallback_when_numba_cannot_be_imported():
     """The real import path: a process where ``import numba`` fails still scores."""
-    code = ("import sys, warnings; sys.modules['numba'] = None\n"
-            "from sg2loc.core import kernels\n"
-            "assert not kernels.load()\n"
-            "with warnings.catch_warnings(record=True) as w:\n"
-            "    warnings.simplefilter('always')\n"
-            "    assert kernels.resolve('numba') == 'numpy'\n"
-            "assert any('numba is not importable' in str(x.message) for x in w)\n"
-            "print('ok')\n")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
-    assert out.returncode == 0 and "ok" in out.stdout, out.stderr
+    from conftest import run_without_numba
+
+    run_without_numba("import warnings\n"
+                      "from sg2loc.core import kernels\n"
+                      "assert not kernels.load()\n"
+                      "with warnings.catch_warnings(record=True) as w:\n"
+                      "    warnings.simplefilter('always')\n"
+                      "    assert kernels.resolve('numba') == 'numpy'\n"
+                      "assert any('numba is not importable' in str(x.message) for x in w)\n"
+                      "print('ok')\n")
 
 
 def test_kernels_config_validated():
