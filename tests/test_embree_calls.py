@@ -84,10 +84,12 @@ def test_backend_choice(monkeypatch, tiny_scene):
     def no_device(*a, **k):
         raise embree_calls.EmbreeUnavailable("rtcNewDevice failed (test)")
 
+    o, d = _random_rays(2000, 3, hi=(3.7, 2.7, 2.0))
+    want = RayCaster(meshes, backend="direct").trace(o, d)["tfar"]
     with monkeypatch.context() as m:  # auto falls back when the scene cannot be built ...
         m.setattr(embree_calls, "DirectScene", no_device)
         c = RayCaster(meshes)
-        assert c.backend == "embreex" and c.trace(np.zeros((1, 3), np.float32), np.ones((1, 3), np.float32))
+        assert c.backend == "embreex" and np.array_equal(c.trace(o, d)["tfar"], want)
         with pytest.raises(embree_calls.EmbreeUnavailable):  # ... an explicit choice does not
             RayCaster(meshes, backend="direct")
     monkeypatch.setattr(embree_calls, "available", lambda: False)

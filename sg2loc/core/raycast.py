@@ -78,8 +78,8 @@ class RayCaster:
             raise ValueError("ray-casting backend 'direct' needs numba and the libembree4 of embreex's wheel")
         t0 = time.perf_counter()
         self.backend = backend
-        self._scene = rtcore_scene.EmbreeScene(robust=robust) if backend == "embreex" else None
-        self._direct = None
+        self._scene = None  # the embreex scene (backend "embreex")
+        self._direct = None  # the direct scene (backend "direct")
         self._keep = []
         offsets, colors, faces_all = [0], [], []
         for m in meshes:
@@ -89,8 +89,6 @@ class RayCaster:
                 # Keep geomIDs aligned with mesh indices: a degenerate single triangle far away.
                 V = np.zeros((3, 3), np.float32) + 1e6
                 F = np.array([[0, 1, 2]], np.int32)
-            if self._scene is not None:
-                TriangleMesh(self._scene, V, F)
             self._keep.append((V, F))
             faces_all.append(len(F))
             offsets.append(offsets[-1] + len(F))
@@ -112,22 +110,20 @@ class RayCaster:
             self.flat_colors = np.vstack(first + [np.zeros(3, np.float32)]).astype(np.float32)
         self.n_triangles = int(self.face_offset[-1])
         self.n_vertices = int(sum(len(v) for v, _ in self._keep))
-        if self._scene is not None:
-            # embreex commits (builds the BVH) lazily on the first run: do it now to time it.
-            self._scene.run(np.zeros((1, 3), np.float32), np.array([[0, 0, 1]], np.float32))
-        else:
+        if backend == "direct":
             try:
                 self._direct = embree_calls.DirectScene(self._keep, robust=robust)  # committed
+                embree_calls.warm_up_in_background()  # the compiled loop, before the first cast
             except (embree_calls.EmbreeUnavailable, OSError):
                 if not auto:
                     raise
                 self.backend = "embreex"  # e.g. no device: the embreex scene instead
-                self._scene = rtcore_scene.EmbreeScene(robust=robust)
-                for V, F in self._keep:
-                    TriangleMesh(self._scene, V, F)
-                self._scene.run(np.zeros((1, 3), np.float32), np.array([[0, 0, 1]], np.float32))
-            else:
-                embree_calls.warm_up_in_background()  # the compiled loop, before the first cast
+        if self.backend == "embreex":
+            self._scene = rtcore_scene.EmbreeScene(robust=robust)
+            for V, F in self._keep:
+                TriangleMesh(self._scene, V, F)
+            # embreex commits (builds the BVH) lazily on the first run: do it now to time it.
+            self._scene.run(np.zeros((1, 3), np.float32), np.array([[0, 0, 1]], np.float32))
         self.build_seconds = time.perf_counter() - t0
         self.threads = threads or default_threads()
         self.chunk = chunk
