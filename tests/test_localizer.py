@@ -87,3 +87,56 @@ def test_back_propagation_through_odometry(setup):
     x0, y0 = loc.back_to_first(xyz[None], np.array([yaw]), L - 1)
     g0, gy, _ = state_from_pose(win.gt(0))
     assert np.allclose(x0[0], g0, atol=1e-4) and abs(y0[0] - gy) < 1e-4
+
+
+def test_mode_pool_merges_modes_of_the_round(setup):
+    """rounds.mode_pool = "round" (the reference code's pass-wide list): modes of every update
+    are brought back to frame 0 and merged; a nearby mode replaces an entry only if heavier."""
+    from sg2loc.core.filter import ParticleSet
+
+    scene, win, enc, cfg = setup
+    cfg8 = with_overrides(cfg, {"rounds.reinit_modes": "8", "rounds.mode_pool": "round"})
+    loc = Localizer(scene, win, enc, cfg8)
+    L = len(win)
+    xyz, yaw, _ = state_from_pose(win.gt(L - 1))
+    far = xyz + np.array([2.0, 0.0, 0.0])
+    # Two modes at the last frame: 0.7 of the mass at the GT pose, 0.3 two metres away.
+    ps = ParticleSet(np.array([xyz, xyz + 0.01, far]), np.array([yaw, yaw, yaw]), np.log([0.4, 0.3, 0.3]))
+    pool = loc._pooled_modes((), ps, L - 1)
+    assert len(pool) == 2 and np.isclose(pool[0][2], 0.7) and np.isclose(pool[1][2], 0.3)
+    x0, y0 = loc.back_to_first(xyz[None], np.array([yaw]), L - 1)
+    assert np.allclose(pool[0][0], x0[0]) and np.isclose(pool[0][1], y0[0])  # at frame 0
+    # A lighter mode near an entry is dropped, a heavier one replaces it; a new place is appended.
+    lighter = loc._pooled_modes(pool, ParticleSet(np.array([xyz]), np.array([yaw]), np.log([0.5])), L - 1)
+    assert len(lighter) == 2 and np.isclose(lighter[0][2], 0.7)
+    ps2 = ParticleSet(np.array([far, xyz + [0.0, 3.0, 0.0]]), np.array([yaw, yaw]), np.log([0.9, 0.1]))
+    merged = loc._pooled_modes(pool, ps2, L - 1)
+    assert len(merged) == 3 and np.isclose(merged[1][2], 0.9) and np.isclose(merged[2][2], 0.1)
+
+
+def test_mode_pool_round_keeps_modes_and_reseeds_from_them(setup):
+    scene, win, enc, cfg = setup
+    cfg8 = with_overrides(cfg, {"rounds.reinit_modes": "8", "rounds.mode_pool": "round"})
+    loc = Localizer(scene, win, enc, cfg8)
+    st = loc.initial_state(seed=2)
+    seen = 0
+    while st.next_phase != "reinit":
+        st, snap = loc.step(st)
+        if snap.phase == "update":
+            seen += 1
+            assert 1 <= len(st.round_modes) and all(m[2] > 0 for m in st.round_modes)
+    assert seen == len(win)
+    pool = sorted(st.round_modes, key=lambda m: -m[2])[:8]
+    st2, snap = loc.step(st)  # the re-initialisation: the heaviest pooled mode is its box centre
+    assert snap.phase == "reinit" and st2.round_modes == ()
+    assert np.allclose(snap.box[0], pool[0][0])
+    # The final round pools nothing; "last" (the default) never pools.
+    done = loc.localize(seed=2)
+    assert done.state.round_modes == ()
+    st_last = Localizer(scene, win, enc, cfg).initial_state(seed=2)
+    loc_last = Localizer(scene, win, enc, cfg)
+    for _ in range(4):
+        st_last, _ = loc_last.step(st_last)
+    assert st_last.round_modes == ()
+    with pytest.raises(Exception, match="mode_pool"):
+        with_overrides(cfg, {"rounds.mode_pool": "all"})

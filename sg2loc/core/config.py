@@ -148,6 +148,15 @@ class RoundConfig:
     """Mode clustering radius (m) for ``reinit_modes`` > 1. Reference: 0.75."""
     mode_yaw_separation: float = 0.785
     """Mode clustering yaw radius (rad). Reference: 45 degrees."""
+    mode_pool: str = "last"
+    """Where a multi-mode re-initialisation (``reinit_modes`` > 1) takes its modes from.
+    "last": the particles at the round's last frame (by then a round has usually collapsed
+    onto one basin, so this is often the MLE alone). "round" (the reference code): after every
+    update of a non-final round the greedy modes of the weighted particles are brought back to
+    the first frame through the odometry and merged into one list for the round (a mode within
+    ``mode_separation`` / ``mode_yaw_separation`` of an entry replaces it only if heavier);
+    the ``reinit_modes`` heaviest entries seed the next round, so a basin the round held for a
+    while survives its collapse. Not in the paper (one mode)."""
     cascade_stride: int | None = None
     """Cascade (a speed option, not in the paper; None = off, as in every preset): in a round
     whose stride is finer than this, every particle is first scored with the rays of this
@@ -327,7 +336,7 @@ def _reference() -> LocalizerConfig:
                         drop_outside_floor=False),
         observation=ObservationConfig(sigma=0.6, s_max=6.0, depth_mode="reference", rgb_scale=2.0),
         resample=ResampleConfig(inject_count=2000, inject_every=5),
-        rounds=RoundConfig(strides=(20, 12, 20), reinit_modes=8),
+        rounds=RoundConfig(strides=(20, 12, 20), reinit_modes=8, mode_pool="round"),
         depth_refine=DepthRefineConfig(enabled=False),  # not in the authors' code
     )
 
@@ -466,6 +475,7 @@ def validate(cfg: LocalizerConfig) -> None:
         (len(r.yaw_sigmas) >= len(r.strides) - 1, "rounds.yaw_sigmas needs one value per round after the first"),
         (all(b > 0 for b in r.box_sizes), "rounds.box_sizes must be > 0"),
         (r.reinit_modes >= 1, "rounds.reinit_modes must be >= 1"),
+        (r.mode_pool in ("last", "round"), f"rounds.mode_pool must be 'last' or 'round', got {r.mode_pool!r}"),
         (r.cascade_stride is None or r.cascade_stride >= 1, "rounds.cascade_stride must be None or >= 1"),
         (0 < r.cascade_keep <= 1, "rounds.cascade_keep must be in (0, 1]"),
         (r.cascade_mass is None or 0 < r.cascade_mass <= 1, "rounds.cascade_mass must be None or in (0, 1]"),

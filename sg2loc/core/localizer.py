@@ -29,7 +29,7 @@ from .encoders import PatchEmbeddings, PatchEncoder
 from .filter import (ParticleSet, ResampleInfo, init_box_in_scene, init_uniform, inject, kld_resample,
                      predict, top_modes, update)
 from .geometry import (Intrinsics, RayBundle, gravity_in_camera, oplus, pose_errors,
-                       pose_from_state, ray_bundle, relative_motion, tilt_from_gravity)
+                       pose_from_state, ray_bundle, relative_motion, tilt_from_gravity, wrap_angle)
 from .observation import FrameObservation, Scores, prepare_frame, score_poses, score_poses_cascade
 from .raycast import patch_labels
 from .refine import RefineSummary, refine_window
@@ -92,6 +92,7 @@ class FilterState:
     w_slow: float = 0.0  #: augmented MCL: slow average of the mean measurement likelihood
     w_fast: float = 0.0  #: augmented MCL: fast average
     injected: int = 0  #: random particles injected by the last resample (augmented MCL or inject_count)
+    round_modes: tuple = ()  #: (xyz (3,) at frame 0, yaw at frame 0, mass) modes of this round so far (mode_pool "round")
 
     @property
     def done(self) -> bool:
@@ -257,7 +258,7 @@ class Localizer:
 
     def _start_round(self, state: FilterState, ps: ParticleSet) -> FilterState:
         return replace(state, frame=0, particles=ps, next_phase="update", last_scores=None,
-                       last_resample=None, w_slow=0.0, w_fast=0.0, injected=0)
+                       last_resample=None, w_slow=0.0, w_fast=0.0, injected=0, round_modes=())
 
     def _step_predict(self, state: FilterState, rng: np.random.Generator, timings: dict):
         k = state.frame + 1
@@ -276,6 +277,8 @@ class Localizer:
                       round_particles=state.round_particles + (len(ps),))
         if cfg.resample.alpha_slow > 0 or cfg.resample.alpha_fast > 0:
             new = replace(new, **self._recovery_averages(state, scores.log_likelihood))
+        if cfg.rounds.reinit_modes > 1 and cfg.rounds.mode_pool == "round" and r + 1 < self.n_rounds:
+            new = replace(new, round_modes=self._pooled_modes(state.round_modes, ps, k))
         if k == len(self.window) - 1:  # the round ends: its MLE is that of the last frame
             new = replace(new, round_mles=state.round_mles + (mle,))
             if nxt == "reinit":
@@ -387,20 +390,46 @@ class Localizer:
         ysig = float(rc.yaw_sigmas[r - 1])
         n = rc.reinit_count if rc.reinit_count is not None else len(prev)
         n = int(np.clip(n, cfg.resample.min_particles, cfg.resample.max_particles))
-        modes = top_modes(prev, rc.reinit_modes, rc.mode_separation, rc.mode_yaw_separation)
-        idx = np.array([i for i, _ in modes])
-        mass = np.array([m for _, m in modes])
+        if rc.reinit_modes > 1 and rc.mode_pool == "round" and state.round_modes:
+            pool = sorted(state.round_modes, key=lambda m: -m[2])[:rc.reinit_modes]
+            xyz0 = np.array([m[0] for m in pool], float)
+            yaw0 = np.array([m[1] for m in pool], float)
+            mass = np.array([m[2] for m in pool], float)
+        else:
+            modes = top_modes(prev, rc.reinit_modes, rc.mode_separation, rc.mode_yaw_separation)
+            idx = np.array([i for i, _ in modes])
+            mass = np.array([m for _, m in modes])
+            xyz0, yaw0 = self.back_to_first(prev.xyz[idx], prev.yaw[idx], L - 1)
         mass = mass / mass.sum()
-        if len(modes) > 1:
-            floor = n // (4 * len(modes))
+        if len(mass) > 1:
+            floor = n // (4 * len(mass))
             counts = np.maximum(floor, np.round(mass * n)).astype(int)
         else:
             counts = np.array([n])
         counts[0] += n - counts.sum()  # the heaviest mode absorbs the rounding
         counts = np.maximum(counts, 0)
-        xyz0, yaw0 = self.back_to_first(prev.xyz[idx], prev.yaw[idx], L - 1)
         ps = init_box_in_scene(self.scene, xyz0, yaw0, counts, edge, ysig, rng)
         return ps, (xyz0[0].copy(), edge)
+
+    def _pooled_modes(self, pool: tuple, ps: ParticleSet, k: int) -> tuple:
+        """The round's mode list with the greedy modes of ``ps`` (frame k) merged in, each
+        brought back to frame 0: a mode within the clustering radii of an entry replaces it
+        only if heavier, else it is dropped; a mode near none is appended (the reference
+        code's pass-wide list)."""
+        rc = self.config.rounds
+        modes = top_modes(ps, rc.reinit_modes, rc.mode_separation, rc.mode_yaw_separation)
+        idx = np.array([i for i, _ in modes])
+        xyz0, yaw0 = self.back_to_first(ps.xyz[idx], ps.yaw[idx], k)
+        out = list(pool)
+        for (_, mass), p, y in zip(modes, xyz0, yaw0):
+            near = [j for j, (q, qy, _) in enumerate(out)
+                    if np.linalg.norm(p - q) < rc.mode_separation
+                    and abs(float(wrap_angle(y - qy))) < rc.mode_yaw_separation]
+            if not near:
+                out.append((p.copy(), float(y), float(mass)))
+            elif mass > out[near[0]][2]:
+                out[near[0]] = (p.copy(), float(y), float(mass))
+        return tuple(out)
 
     def _refine(self, state: FilterState) -> tuple[RefineSummary | None, DepthRefineSummary | None, np.ndarray]:
         """The enabled refinement stages in ``depth_refine.order``, each from the pose the one
