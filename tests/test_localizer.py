@@ -140,3 +140,13 @@ def test_mode_pool_round_keeps_modes_and_reseeds_from_them(setup):
     assert st_last.round_modes == ()
     with pytest.raises(Exception, match="mode_pool"):
         with_overrides(cfg, {"rounds.mode_pool": "all"})
+
+
+def test_multimode_preset_is_paper_with_pooled_modes():
+    from sg2loc.core.config import preset as P
+
+    paper, multi = P("paper").to_dict(), P("multimode").to_dict()
+    assert multi["rounds"]["reinit_modes"] == 8 and multi["rounds"]["mode_pool"] == "round"
+    multi["rounds"].update(reinit_modes=1, mode_pool="last")
+    assert multi == paper
+    assert P("reference").rounds.mode_pool == "round" and P("paper").rounds.mode_pool == "last"

@@ -330,6 +330,15 @@ def _refined() -> LocalizerConfig:
     return LocalizerConfig(depth_refine=DepthRefineConfig(enabled=True))
 
 
+def _multimode() -> LocalizerConfig:
+    # The paper's method, re-initialising rounds 2 and 3 around up to 8 modes pooled over the
+    # round (the authors' code, D8 of docs/reference.md) instead of the MLE alone: a basin the
+    # round held for a while survives its collapse. Chosen for the learned encoder on the
+    # sample tuning set (docs/learned-encoder.md), whose confident regional mistakes collapse
+    # round 1 onto look-alike places.
+    return LocalizerConfig(rounds=RoundConfig(reinit_modes=8, mode_pool="round"))
+
+
 def _reference() -> LocalizerConfig:
     return LocalizerConfig(
         init=InitConfig(cell_size=0.1, samples_per_cell=4, drop_inside_objects=False,
@@ -367,7 +376,8 @@ def _ci() -> LocalizerConfig:
     )
 
 
-PRESETS = {"paper": _paper, "refined": _refined, "reference": _reference, "teaching": _teaching, "ci": _ci}
+PRESETS = {"paper": _paper, "refined": _refined, "multimode": _multimode, "reference": _reference,
+           "teaching": _teaching, "ci": _ci}
 
 
 class ConfigError(ValueError):
