@@ -385,7 +385,10 @@ def snapshot_out(snap, index: int, n_particles: int) -> dict:
     d = snapshot_summary(snap)
     m = min(n_particles, len(snap.xyz))
     d.update(index=index, box=None if snap.box is None else {
-        "centre": [float(x) for x in snap.box[0]], "edge": float(snap.box[1])},
+        "centre": [float(x) for x in snap.box[0]], "edge": float(snap.box[1]),
+        # every mode the re-initialisation seeded (one unless rounds.reinit_modes > 1)
+        "modes": [{"centre": [float(x) for x in c], "yaw": float(y), "mass": float(m), "particles": int(n)}
+                  for c, y, m, n in snap.state.round_seeds]},
         predicted_labels=_ids(snap.predicted_labels), rendered_labels_mle=_ids(snap.rendered_labels_mle),
         rendered_labels_gt=_ids(snap.rendered_labels_gt),
         depth_refine=summary_json(getattr(snap, "depth_refine", None)),

@@ -11,7 +11,9 @@ landing_recordings (the landing page's recordings list), replay (a recording ope
 landing page's upload), export_gif_frame (one frame of the server-side GIF), learned_encoder
 (the encoder picker on "learned": its predictions and confidence; the map's shipped or cached
 weights, else trained first, minutes), depth_refine (a refined run at the refine phase: the depth
-points before and after, the decision in the status line; 1600 x 1000). Each shot is
+points before and after, the decision in the status line; 1600 x 1000), multimode (the
+learned encoder on office/seq1 with the multimode preset at round 2's start: a cube per seeded
+mode). Each shot is
 driven through the UI (buttons, sliders, dropdowns, the landing page's file upload); Python
 waits on the session's state and places this client's camera (closer to the room or to the
 particles). Prints one line per screenshot.
@@ -29,7 +31,7 @@ from pathlib import Path
 from .bench import ARGS, _wait, wait_viewer_ready
 
 SHOTS = ("timeline", "branches", "inspector", "compare", "kidnap", "teaching", "lessons", "recordings",
-         "landing", "export", "learned", "depth_refine")
+         "landing", "export", "learned", "depth_refine", "multimode")
 # The refined preset at the teaching preset's sizes (depth_refine shot): minutes, not an hour, on 2 vCPUs.
 REFINED_SHOT = {"init.cell_size": 0.4, "init.heights": "1.6", "init.samples_per_cell": 3, "observation.ssim_gray": True,
                 "observation.ssim_window": 3, "patch_centre_rays": True, "resample.min_particles": 200,
@@ -353,6 +355,24 @@ def main(argv=None) -> int:
                 src = d.session.encoder_source or {}
                 print(f"  learned encoder: {src.get('source')} {src.get('path')} held-out {src.get('held_out_accuracy')}")
                 d.shot("learned_encoder")
+
+            if "multimode" in only:
+                # The learned encoder on office/seq1 (the window the multimode preset fixes on the
+                # sample benchmark): round 2 starts around the modes pooled over round 1.
+                d.open("?scene=office&sequence=seq1&length=10&preset=multimode")
+                d.folder("Encoder", True)
+                d.choose("encoder", "learned")
+                wait(lambda: d.session.encoder_kind == "learned", 3600, "the learned encoder")
+                d.session.step("round").result(timeout=1800)
+                snap = d.session.step("phase").result(timeout=600)  # the re-initialisation
+                d.idle(600)
+                print(f"  {snap.phase}: " + ", ".join(f"mass {m:.2g} / {n} particles" for _, _, m, n in
+                                                       snap.state.round_seeds))
+                for f in ("Run", "Timeline", "Plots", "Query", "Encoder"):
+                    d.folder(f, False)
+                d.top()
+                d.zoom(0.9)
+                d.shot("multimode")
 
             if "depth_refine" in only:
                 ctx.set_default_timeout(180_000)  # a loaded 2-vCPU machine renders the studio slowly

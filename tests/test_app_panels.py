@@ -205,6 +205,31 @@ def test_round_marks_and_search_box(viewer, session):
     assert not box.visible  # no search box once done
 
 
+def test_multimode_draws_a_cube_per_seeded_mode(server, root):
+    from app.api import snapshot_out
+
+    s = Session(root, SessionSpec(scene="tiny", preset="ci", overrides={
+        "rounds.reinit_modes": 8, "rounds.mode_pool": "round", "refine.enabled": False}))
+    v = Viewer(server, s)
+    try:
+        s.step("round").result(timeout=30)
+        snap = s.step("phase").result(timeout=30)  # reinit
+        wait_for(lambda: v.renders >= s.n_snapshots, what="render")
+        seeds = snap.state.round_seeds
+        assert snap.phase == "reinit" and len(seeds) >= 2
+        shown = [b for b in v.cameras.mode_boxes if b.visible]
+        assert len(shown) == min(len(seeds) - 1, len(v.cameras.mode_boxes))
+        for b, (c, _, _, _) in zip(shown, seeds[1:]):
+            assert np.allclose(b.position, c) and np.allclose(b.dimensions, (1.2, 1.2, 1.2))
+        modes = snapshot_out(snap, 0, 0)["box"]["modes"]
+        assert [m["particles"] for m in modes] == [n for _, _, _, n in seeds]
+        s.step("all").result(timeout=60)
+        wait_for(lambda: v.renders >= s.n_snapshots, what="render")
+        assert not any(b.visible for b in v.cameras.mode_boxes)  # none once done
+    finally:
+        v.close()
+
+
 def test_display_cap_is_honest(server, root):
     s = Session(root, SessionSpec(scene="tiny", preset="ci", overrides={"display_cap": 40, "refine.enabled": False}))
     v = Viewer(server, s)

@@ -130,6 +130,12 @@ def test_mode_pool_round_keeps_modes_and_reseeds_from_them(setup):
     st2, snap = loc.step(st)  # the re-initialisation: the heaviest pooled mode is its box centre
     assert snap.phase == "reinit" and st2.round_modes == ()
     assert np.allclose(snap.box[0], pool[0][0])
+    # The seeds the round started from (drawn by the viewer, listed by the CLI and the API).
+    seeds = st2.round_seeds
+    assert len(seeds) == min(8, len(pool)) >= 2
+    assert np.allclose(seeds[0][0], snap.box[0]) and np.isclose(sum(m for _, _, m, _ in seeds), 1.0)
+    assert [m for _, _, m, _ in seeds] == sorted((m for _, _, m, _ in seeds), reverse=True)
+    assert sum(n for _, _, _, n in seeds) == len(st2.particles)
     # The final round pools nothing; "last" (the default) never pools.
     done = loc.localize(seed=2)
     assert done.state.round_modes == ()
@@ -138,6 +144,11 @@ def test_mode_pool_round_keeps_modes_and_reseeds_from_them(setup):
     for _ in range(4):
         st_last, _ = loc_last.step(st_last)
     assert st_last.round_modes == ()
+    while st_last.next_phase != "reinit":
+        st_last, _ = loc_last.step(st_last)
+    st_last, _ = loc_last.step(st_last)
+    (c, _, m, n), = st_last.round_seeds  # the paper's one mode: the MLE, all particles
+    assert m == 1.0 and n == len(st_last.particles)
     with pytest.raises(Exception, match="mode_pool"):
         with_overrides(cfg, {"rounds.mode_pool": "all"})
 

@@ -10,7 +10,9 @@ import numpy as np
 
 from sg2loc.io.visualize import render_map
 
-from .common import BOX_COLOR, GT_COLOR, MLE_COLOR, pose_to_viser, resize_width
+from .common import BOX_COLOR, GT_COLOR, MLE_COLOR, MODE_BOX_COLOR, pose_to_viser, resize_width
+
+MAX_MODE_BOXES = 7  #: cubes drawn for the modes after the heaviest (rounds.reinit_modes <= 8 in the presets)
 
 INSPECT_COLOR = (170, 60, 200)  #: the inspector's pose: purple
 IMAGE_WIDTH = 200  #: px of the images drawn on the frustums
@@ -26,6 +28,7 @@ class CameraPayload:
     gt_path: np.ndarray | None  #: (S, 2, 3) or None (hidden)
     est_path: np.ndarray | None
     box: tuple | None  #: (centre (3,), edge) or None (hidden)
+    mode_boxes: tuple = ()  #: ((centre (3,), edge), ...) of the other modes a multi-mode re-initialisation seeded
 
 
 def _segments(points: list) -> np.ndarray | None:
@@ -66,6 +69,10 @@ class CamerasView:
         self.est_path = sc.add_line_segments("/cams/est_path", z, MLE_COLOR, thickness=0.02, visible=False)
         self.box = sc.add_box("/cams/search_box", color=BOX_COLOR, dimensions=(1.0, 1.0, 1.0), wireframe=True,
                               cast_shadow=False, receive_shadow=False, visible=False)
+        # The other modes of a multi-mode re-initialisation (rounds.reinit_modes): fainter cubes.
+        self.mode_boxes = [sc.add_box(f"/cams/mode_box_{i}", color=MODE_BOX_COLOR, dimensions=(1.0, 1.0, 1.0),
+                                      wireframe=True, cast_shadow=False, receive_shadow=False, visible=False)
+                           for i in range(MAX_MODE_BOXES)]
         self._render_intr = intr.scaled(RENDER_WIDTH, max(1, int(round(RENDER_WIDTH * intr.height / intr.width))))
         self._frame_key = None
         self._box = None
@@ -96,12 +103,14 @@ class CamerasView:
         gts = [win.gt(j)[:3, 3] for j in range(k + 1) if win.gt(j) is not None]
         est = [T[:3, 3] for r, f, T in snap.state.frame_mles if r == snap.round] if mle_pose is not None else []
         if snap.box is not None:
-            self._box = (snap.round, np.asarray(snap.box[0], float), float(snap.box[1]))
-        box = None
+            others = tuple(np.asarray(c, float) for c, _, _, _ in snap.state.round_seeds[1:MAX_MODE_BOXES + 1])
+            self._box = (snap.round, np.asarray(snap.box[0], float), float(snap.box[1]), others)
+        box, modes = None, ()
         if self._box is not None and self._box[0] == snap.round and snap.phase not in ("refine", "done") \
                 and snap.round > 0:
             box = (self._box[1], self._box[2])
-        return CameraPayload(gt, mle, gt_img, mle_img, _segments(gts), _segments(est), box)
+            modes = tuple((c, self._box[2]) for c in self._box[3])
+        return CameraPayload(gt, mle, gt_img, mle_img, _segments(gts), _segments(est), box, modes)
 
     def apply(self, p: CameraPayload) -> None:
         for fr, pose, img in ((self.gt_frustum, p.gt, p.gt_image), (self.mle_frustum, p.mle, p.mle_image)):
@@ -125,6 +134,14 @@ class CamerasView:
             self.box.position = tuple(float(v) for v in c)
             self.box.dimensions = (e, e, e)
             self.box.visible = True
+        for i, h in enumerate(self.mode_boxes):
+            if i < len(p.mode_boxes):
+                c, e = p.mode_boxes[i]
+                h.position = tuple(float(v) for v in c)
+                h.dimensions = (e, e, e)
+                h.visible = True
+            elif h.visible:
+                h.visible = False
 
     def reset(self) -> None:
         self._frame_key = None

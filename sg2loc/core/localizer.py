@@ -93,6 +93,7 @@ class FilterState:
     w_fast: float = 0.0  #: augmented MCL: fast average
     injected: int = 0  #: random particles injected by the last resample (augmented MCL or inject_count)
     round_modes: tuple = ()  #: (xyz (3,) at frame 0, yaw at frame 0, mass) modes of this round so far (mode_pool "round")
+    round_seeds: tuple = ()  #: (centre (3,) at frame 0, yaw, mass, particles) of each mode this round was re-initialised around, heaviest first
 
     @property
     def done(self) -> bool:
@@ -253,12 +254,12 @@ class Localizer:
         return self._start_round(state, init_uniform(self.scene, self.config.init, rng)), None, None
 
     def _step_reinit(self, state: FilterState, rng: np.random.Generator, timings: dict):
-        ps, box = self._reinit(state, rng)
-        return self._start_round(state, ps), None, box
+        ps, box, seeds = self._reinit(state, rng)
+        return replace(self._start_round(state, ps), round_seeds=seeds), None, box
 
     def _start_round(self, state: FilterState, ps: ParticleSet) -> FilterState:
         return replace(state, frame=0, particles=ps, next_phase="update", last_scores=None,
-                       last_resample=None, w_slow=0.0, w_fast=0.0, injected=0, round_modes=())
+                       last_resample=None, w_slow=0.0, w_fast=0.0, injected=0, round_modes=(), round_seeds=())
 
     def _step_predict(self, state: FilterState, rng: np.random.Generator, timings: dict):
         k = state.frame + 1
@@ -409,7 +410,9 @@ class Localizer:
         counts[0] += n - counts.sum()  # the heaviest mode absorbs the rounding
         counts = np.maximum(counts, 0)
         ps = init_box_in_scene(self.scene, xyz0, yaw0, counts, edge, ysig, rng)
-        return ps, (xyz0[0].copy(), edge)
+        seeds = tuple((np.asarray(p, float).copy(), float(y), float(m), int(c))
+                      for p, y, m, c in zip(xyz0, yaw0, mass, counts))
+        return ps, (xyz0[0].copy(), edge), seeds
 
     def _pooled_modes(self, pool: tuple, ps: ParticleSet, k: int) -> tuple:
         """The round's mode list with the greedy modes of ``ps`` (frame k) merged in, each
