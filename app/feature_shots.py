@@ -371,7 +371,8 @@ def main(argv=None) -> int:
                 for f in ("Run", "Timeline", "Plots", "Query", "Encoder"):
                     d.folder(f, False)
                 d.top()
-                d.zoom(0.9)
+                import numpy as np
+                d.focus(np.mean([c for c, _, _, _ in snap.state.round_seeds[:2]], axis=0), 6.0)
                 d.shot("multimode")
 
             if "depth_refine" in only:

@@ -223,6 +223,10 @@ def test_multimode_draws_a_cube_per_seeded_mode(server, root):
             assert np.allclose(b.position, c) and np.allclose(b.dimensions, (1.2, 1.2, 1.2))
         modes = snapshot_out(snap, 0, 0)["box"]["modes"]
         assert [m["particles"] for m in modes] == [n for _, _, _, n in seeds]
+        from app.viewer.teaching import explain
+        prev = s.snapshots()[-2]
+        text = explain(prev, snap, s.config, len(s.window))
+        assert f"**{len(seeds)}** heaviest modes" in text and f"**{seeds[0][3]}** around the heaviest" in text
         s.step("all").result(timeout=60)
         wait_for(lambda: v.renders >= s.n_snapshots, what="render")
         assert not any(b.visible for b in v.cameras.mode_boxes)  # none once done

@@ -36,7 +36,7 @@ CONTROL_WIDTH = 320  #: px of the docked control panel (viser's "medium"; with t
 
 PHASE_TEXT = {
     "init": "init: particles spread uniformly over the floor",
-    "reinit": "reinit: particles re-drawn in a cube around the last round's MLE",
+    "reinit": "reinit: particles re-drawn around the last round's MLE (or its modes)",
     "predict": "predict: particles moved by the odometry plus noise",
     "update": "update: particles weighted by how well their rendered view matches the query",
     "resample": "resample: particles redrawn by weight (KLD sets the count)",

@@ -69,7 +69,7 @@ class CamerasView:
         self.est_path = sc.add_line_segments("/cams/est_path", z, MLE_COLOR, thickness=0.02, visible=False)
         self.box = sc.add_box("/cams/search_box", color=BOX_COLOR, dimensions=(1.0, 1.0, 1.0), wireframe=True,
                               cast_shadow=False, receive_shadow=False, visible=False)
-        # The other modes of a multi-mode re-initialisation (rounds.reinit_modes): fainter cubes.
+        # The other modes of a multi-mode re-initialisation (rounds.reinit_modes): darker cubes.
         self.mode_boxes = [sc.add_box(f"/cams/mode_box_{i}", color=MODE_BOX_COLOR, dimensions=(1.0, 1.0, 1.0),
                                       wireframe=True, cast_shadow=False, receive_shadow=False, visible=False)
                            for i in range(MAX_MODE_BOXES)]

@@ -12,7 +12,7 @@ import viser.transforms as vtf
 GT_COLOR = (30, 170, 60)  #: ground truth: green everywhere (frustum, path, plots)
 MLE_COLOR = (40, 100, 235)  #: estimate: blue everywhere
 BOX_COLOR = (235, 140, 20)
-MODE_BOX_COLOR = (240, 200, 140)  #: the other modes' cubes: BOX_COLOR, paler
+MODE_BOX_COLOR = (170, 90, 30)  #: the other modes' cubes: BOX_COLOR, darker
 
 
 def pose_to_viser(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -96,6 +96,15 @@ def explain(prev, snap, config, window_length: int | None = None, earlier=None) 
     if ph == "reinit":
         if snap.box is not None and snap.round > 0 and prev is not None and prev.phase == "update":
             c, e = snap.box
+            seeds = st.round_seeds
+            if len(seeds) > 1:  # rounds.reinit_modes > 1 (the multimode / reference presets)
+                return (f"**Reinit** (round {snap.round + 1}/{snap.n_rounds}, {rays_short(cfg, snap.stride)}): the "
+                        f"previous round ended with its MLE {_err(prev)} from GT. The **{len(seeds)}** heaviest modes "
+                        f"it held over its frames were brought back to the first frame through the odometry, and "
+                        f"**{n}** particles were drawn in {e:g} m cubes around them: **{seeds[0][3]}** around the "
+                        f"heaviest (mass {seeds[0][2]:.2g}, the orange box), the rest around the others (darker boxes; "
+                        f"masses {', '.join(f'{m:.2g}' for _, _, m, _ in seeds[1:])}), so a place the round held for "
+                        f"a while gets another chance at finer rays.")
             return (f"**Reinit** (round {snap.round + 1}/{snap.n_rounds}, {rays_short(cfg, snap.stride)}): the previous "
                     f"round ended with its MLE {_err(prev)} from GT. Its best pose was brought back to the first "
                     f"frame through the odometry, and **{n}** particles were drawn in a {e:g} m cube around it "
