@@ -136,6 +136,9 @@ def test_mode_pool_round_keeps_modes_and_reseeds_from_them(setup):
     assert np.allclose(seeds[0][0], snap.box[0]) and np.isclose(sum(m for _, _, m, _ in seeds), 1.0)
     assert [m for _, _, m, _ in seeds] == sorted((m for _, _, m, _ in seeds), reverse=True)
     assert sum(n for _, _, _, n in seeds) == len(st2.particles)
+    # A user's pose estimate (or a global re-initialisation) replaces the seeds.
+    st3, _ = loc.with_particles(st2, st2.particles, box=(np.zeros(3), 1.0))
+    assert st3.round_seeds == ()
     # The final round pools nothing; "last" (the default) never pools.
     done = loc.localize(seed=2)
     assert done.state.round_modes == ()

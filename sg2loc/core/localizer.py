@@ -352,7 +352,7 @@ class Localizer:
                              "(only during a round)")
         new = replace(state, frame=max(state.frame, 0), particles=particles, next_phase="update",
                       last_scores=None, last_resample=None, w_slow=0.0, w_fast=0.0, injected=0,
-                      step_index=state.step_index + 1)
+                      round_seeds=(), step_index=state.step_index + 1)
         return new, self._snapshot(new, phase, None, box, {"total": 0.0})
 
     # ---- helpers ------------------------------------------------------------------------
