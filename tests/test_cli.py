@@ -43,7 +43,7 @@ def test_localize_record_and_json(root, tmp_path, capsys):
     assert snaps[-1].phase == "done" and meta["result"]["length"] == 4
     assert np.allclose(snaps[-1].mle_pose, res["final_pose"])
     assert snaps[-1].state.particles is not None
-    assert [len(r["modes"]) for r in res["reinit_modes"]] == [1]  # ci: two rounds, the MLE alone
+    assert [len(r["modes"]) for r in res["seeded_modes"]] == [1]  # ci: two rounds, the MLE alone
 
 
 def test_localize_lists_the_seeded_modes(root, tmp_path, capsys):
@@ -52,7 +52,7 @@ def test_localize_lists_the_seeded_modes(root, tmp_path, capsys):
                "--preset", "ci", "--set", "refine.enabled=false", "--set", "rounds.reinit_modes=8",
                "--set", "rounds.mode_pool=round", "--json", str(js)])
     assert rc == 0
-    (r,) = json.loads(js.read_text())["reinit_modes"]
+    (r,) = json.loads(js.read_text())["seeded_modes"]
     assert r["round"] == 2 and 2 <= len(r["modes"]) <= 8
     assert sum(m["particles"] for m in r["modes"]) == json.loads(js.read_text())["particles_per_update"][4]
     assert f"round 2 started around {len(r['modes'])} modes" in capsys.readouterr().out

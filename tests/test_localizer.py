@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from sg2loc.core.config import preset, with_overrides
+from sg2loc.core.config import ConfigError, preset, with_overrides
 from sg2loc.core.encoders import SimulatedEncoder, SimulatedEncoderConfig
 from sg2loc.core.geometry import pose_errors, state_from_pose
 from sg2loc.core.localizer import Localizer
@@ -66,7 +66,6 @@ def test_no_gt_heading_in_particles(setup):
     """Regression for docs/reference.md, B5: the particle rotations use only gravity in the camera
     frame; the odometry frame's arbitrary heading cannot leak into them."""
     scene, win, enc, cfg = setup
-    loc = Localizer(scene, win, enc, cfg)
     for k in range(len(win)):
         _, _, tilt_gt = state_from_pose(win.gt(k))
         assert np.allclose(win.tilt(k), tilt_gt, atol=1e-6)
@@ -124,6 +123,7 @@ def test_mode_pool_round_keeps_modes_and_reseeds_from_them(setup):
         st, snap = loc.step(st)
         if snap.phase == "update":
             seen += 1
+            mid = st if seen == 1 else mid  # round 1, after its first update
             assert 1 <= len(st.round_modes) and all(m[2] > 0 for m in st.round_modes)
     assert seen == len(win)
     pool = sorted(st.round_modes, key=lambda m: -m[2])[:8]
@@ -136,14 +136,15 @@ def test_mode_pool_round_keeps_modes_and_reseeds_from_them(setup):
     assert np.allclose(seeds[0][0], snap.box[0]) and np.isclose(sum(m for _, _, m, _ in seeds), 1.0)
     assert [m for _, _, m, _ in seeds] == sorted((m for _, _, m, _ in seeds), reverse=True)
     assert sum(n for _, _, _, n in seeds) == len(st2.particles)
-    # A user's pose estimate (or a global re-initialisation) replaces the seeds.
+    # A user's pose estimate (or a global re-initialisation) drops the seeds and the pool.
     st3, _ = loc.with_particles(st2, st2.particles, box=(np.zeros(3), 1.0))
     assert st3.round_seeds == ()
+    assert mid.round_modes and loc.with_particles(mid, mid.particles)[0].round_modes == ()
     # The final round pools nothing; "last" (the default) never pools.
     done = loc.localize(seed=2)
     assert done.state.round_modes == ()
-    st_last = Localizer(scene, win, enc, cfg).initial_state(seed=2)
     loc_last = Localizer(scene, win, enc, cfg)
+    st_last = loc_last.initial_state(seed=2)
     for _ in range(4):
         st_last, _ = loc_last.step(st_last)
     assert st_last.round_modes == ()
@@ -152,7 +153,7 @@ def test_mode_pool_round_keeps_modes_and_reseeds_from_them(setup):
     st_last, _ = loc_last.step(st_last)
     (c, _, m, n), = st_last.round_seeds  # the paper's one mode: the MLE, all particles
     assert m == 1.0 and n == len(st_last.particles)
-    with pytest.raises(Exception, match="mode_pool"):
+    with pytest.raises(ConfigError, match="rounds.mode_pool must be 'last' or 'round', got 'all'"):
         with_overrides(cfg, {"rounds.mode_pool": "all"})
 
 

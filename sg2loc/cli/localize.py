@@ -82,7 +82,7 @@ def cmd_localize(args) -> int:
         "depth_refine": None if st.depth_refine is None else {
             k: v for k, v in st.depth_refine.as_dict().items() if k not in ("world_from_cam", "start_pose")},
         "particles_per_update": list(st.round_particles),
-        "reinit_modes": [{"round": int(x.round) + 1, "modes": [
+        "seeded_modes": [{"round": int(x.round) + 1, "modes": [
             {"centre": [round(float(v), 4) for v in c], "yaw_deg": round(float(np.degrees(y)), 2),
              "mass": float(f"{m:.4g}"), "particles": n} for c, y, m, n in x.state.round_seeds]}
             for x in snaps if x.phase == "reinit"],
@@ -110,7 +110,7 @@ def cmd_localize(args) -> int:
               f"{d.rms_before * 100:.1f} -> {d.rms_after * 100:.1f} cm, semantic {d.semantic_before:.3f} -> "
               f"{d.semantic_after:.3f} ({d.points} points, frames {d.frames[0] if d.frames else '-'}.."
               f"{d.frames[-1] if d.frames else '-'}, {d.seconds:.2f} s)")
-    for r in res["reinit_modes"]:
+    for r in res["seeded_modes"]:
         if len(r["modes"]) > 1:  # a multi-mode re-initialisation (rounds.reinit_modes)
             print(f"round {r['round']} started around {len(r['modes'])} modes (mass, particles): "
                   + ", ".join(f"{m['mass']:.2g}/{m['particles']}" for m in r["modes"]))

@@ -240,6 +240,13 @@ def inject(ps: ParticleSet, scene: SceneGraph, count: int, heights: tuple[float,
     return uniform(xyz, yaw)
 
 
+def near_pose(xyz: np.ndarray, yaw: np.ndarray, c_xyz: np.ndarray, c_yaw: float, sep: float,
+              yaw_sep: float) -> np.ndarray:
+    """(N,) bool: states (N, 3), (N,) within ``sep`` m and ``yaw_sep`` rad of (c_xyz, c_yaw)
+    (the mode clustering rule, rounds.mode_separation / mode_yaw_separation)."""
+    return (np.linalg.norm(xyz - c_xyz, axis=1) < sep) & (np.abs(wrap_angle(yaw - c_yaw)) < yaw_sep)
+
+
 def top_modes(ps: ParticleSet, k: int, sep: float, yaw_sep: float) -> list[tuple[int, float]]:
     """Greedy modes: repeatedly take the heaviest remaining particle and remove the particles
     within ``sep`` m and ``yaw_sep`` rad of it. -> [(particle index, mode mass)], ≤ k."""
@@ -249,7 +256,7 @@ def top_modes(ps: ParticleSet, k: int, sep: float, yaw_sep: float) -> list[tuple
         i = int(np.argmax(w))
         if w[i] <= 0:
             break
-        near = (np.linalg.norm(ps.xyz - ps.xyz[i], axis=1) < sep) & (np.abs(wrap_angle(ps.yaw - ps.yaw[i])) < yaw_sep)
+        near = near_pose(ps.xyz, ps.yaw, ps.xyz[i], ps.yaw[i], sep, yaw_sep)
         out.append((i, float(w[near].sum())))
         w[near] = 0.0
     return out

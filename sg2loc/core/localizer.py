@@ -27,9 +27,9 @@ from .config import LocalizerConfig
 from .depth_refine import DepthRefineSummary, refine_depth_window
 from .encoders import PatchEmbeddings, PatchEncoder
 from .filter import (ParticleSet, ResampleInfo, init_box_in_scene, init_uniform, inject, kld_resample,
-                     predict, top_modes, update)
+                     near_pose, predict, top_modes, update)
 from .geometry import (Intrinsics, RayBundle, gravity_in_camera, oplus, pose_errors,
-                       pose_from_state, ray_bundle, relative_motion, tilt_from_gravity, wrap_angle)
+                       pose_from_state, ray_bundle, relative_motion, tilt_from_gravity)
 from .observation import FrameObservation, Scores, prepare_frame, score_poses, score_poses_cascade
 from .raycast import patch_labels
 from .refine import RefineSummary, refine_window
@@ -278,7 +278,7 @@ class Localizer:
                       round_particles=state.round_particles + (len(ps),))
         if cfg.resample.alpha_slow > 0 or cfg.resample.alpha_fast > 0:
             new = replace(new, **self._recovery_averages(state, scores.log_likelihood))
-        if cfg.rounds.reinit_modes > 1 and cfg.rounds.mode_pool == "round" and r + 1 < self.n_rounds:
+        if self._pools_modes and r + 1 < self.n_rounds:
             new = replace(new, round_modes=self._pooled_modes(state.round_modes, ps, k))
         if k == len(self.window) - 1:  # the round ends: its MLE is that of the last frame
             new = replace(new, round_mles=state.round_mles + (mle,))
@@ -346,13 +346,14 @@ class Localizer:
                        box=None) -> tuple[FilterState, Snapshot]:
         """(state', snapshot) with the particle set replaced at the current frame (kidnap,
         global re-initialisation, a user's pose estimate); the next phase scores them there.
-        Pure: ``state`` is not modified. Only during a round (not once it has ended)."""
+        Pure: ``state`` is not modified. Only during a round (not once it has ended). The
+        round's pooled modes and seeds are dropped: they came from the particles replaced."""
         if state.next_phase in ("reinit", "refine", "done") or state.particles is None:
             raise ValueError(f"cannot replace the particles before a {state.next_phase!r} phase "
                              "(only during a round)")
         new = replace(state, frame=max(state.frame, 0), particles=particles, next_phase="update",
                       last_scores=None, last_resample=None, w_slow=0.0, w_fast=0.0, injected=0,
-                      round_seeds=(), step_index=state.step_index + 1)
+                      round_modes=(), round_seeds=(), step_index=state.step_index + 1)
         return new, self._snapshot(new, phase, None, box, {"total": 0.0})
 
     # ---- helpers ------------------------------------------------------------------------
@@ -391,7 +392,7 @@ class Localizer:
         ysig = float(rc.yaw_sigmas[r - 1])
         n = rc.reinit_count if rc.reinit_count is not None else len(prev)
         n = int(np.clip(n, cfg.resample.min_particles, cfg.resample.max_particles))
-        if rc.reinit_modes > 1 and rc.mode_pool == "round" and state.round_modes:
+        if self._pools_modes and state.round_modes:
             pool = sorted(state.round_modes, key=lambda m: -m[2])[:rc.reinit_modes]
             xyz0 = np.array([m[0] for m in pool], float)
             yaw0 = np.array([m[1] for m in pool], float)
@@ -425,14 +426,20 @@ class Localizer:
         xyz0, yaw0 = self.back_to_first(ps.xyz[idx], ps.yaw[idx], k)
         out = list(pool)
         for (_, mass), p, y in zip(modes, xyz0, yaw0):
-            near = [j for j, (q, qy, _) in enumerate(out)
-                    if np.linalg.norm(p - q) < rc.mode_separation
-                    and abs(float(wrap_angle(y - qy))) < rc.mode_yaw_separation]
-            if not near:
+            near = np.flatnonzero(near_pose(np.array([q for q, _, _ in out]).reshape(-1, 3),
+                                            np.array([qy for _, qy, _ in out]), p, y,
+                                            rc.mode_separation, rc.mode_yaw_separation))
+            if not len(near):
                 out.append((p.copy(), float(y), float(mass)))
             elif mass > out[near[0]][2]:
                 out[near[0]] = (p.copy(), float(y), float(mass))
         return tuple(out)
+
+    @property
+    def _pools_modes(self) -> bool:
+        """Whether non-final rounds pool their modes (rounds.mode_pool "round", > 1 mode)."""
+        rc = self.config.rounds
+        return rc.reinit_modes > 1 and rc.mode_pool == "round"
 
     def _refine(self, state: FilterState) -> tuple[RefineSummary | None, DepthRefineSummary | None, np.ndarray]:
         """The enabled refinement stages in ``depth_refine.order``, each from the pose the one
