@@ -118,12 +118,13 @@ def test_mode_pool_round_keeps_modes_and_reseeds_from_them(setup):
     cfg8 = with_overrides(cfg, {"rounds.reinit_modes": "8", "rounds.mode_pool": "round"})
     loc = Localizer(scene, win, enc, cfg8)
     st = loc.initial_state(seed=2)
-    seen = 0
+    seen, mid = 0, None
     while st.next_phase != "reinit":
         st, snap = loc.step(st)
         if snap.phase == "update":
             seen += 1
-            mid = st if seen == 1 else mid  # round 1, after its first update
+            if seen == 1:
+                mid = st  # round 1, after its first update
             assert 1 <= len(st.round_modes) and all(m[2] > 0 for m in st.round_modes)
     assert seen == len(win)
     pool = sorted(st.round_modes, key=lambda m: -m[2])[:8]
