@@ -45,7 +45,8 @@ from learned_encoder_accuracy import gt_patches  # noqa: E402
 from sg2loc.experiments.evaluate import pairings  # noqa: E402
 from sg2loc.io.datasets.native import SampleRoot  # noqa: E402
 from sg2loc.learned import LearnedEncoderConfig  # noqa: E402
-from sg2loc.learned.train import augment_rgb, resize_rgb  # noqa: E402
+from sg2loc.learned.train import augment_rgb  # noqa: E402
+from sg2loc.learned.views import resize_rgb  # noqa: E402
 from sg2loc.learned.views import make_views, training_camera  # noqa: E402
 
 FEATURE_BLOCKS = (4, 10, 14)

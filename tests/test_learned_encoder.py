@@ -204,5 +204,33 @@ def test_pasted_occluders_label_what_they_cover_none_and_leave_the_rest():
     again = paste_occluders(ids, labels, np.random.default_rng(1), 0.5, grid, O)
     assert np.array_equal(again[0], new_ids) and np.array_equal(again[1], new_lab)
     assert LearnedEncoderConfig().weights_dict() == {k: v for k, v in LearnedEncoderConfig().to_dict().items()
-                                                    if k != "occluders"}
+                                                    if k not in config_module.LATER_FIELDS}
     assert "occluders" in replace(LearnedEncoderConfig(), occluders=0.3).weights_dict()
+
+
+def test_supersampled_renders_are_downsampled_like_photos(scene, camera):
+    """views.render_views(supersample=2) equals the 2x render resampled by the photos' own
+    functions (area-mean RGB, hole-aware depth), labels from the fine object ids; the
+    default (1) keeps the old cache key, another value is a new one."""
+    from sg2loc.learned.views import render_views, resize_depth, resize_rgb, sample_poses
+
+    cfg = preset("tiny")
+    intr = training_camera(GRID, cfg, camera)
+    W, H = intr.width, intr.height
+    poses = sample_poses(scene, 6, np.random.default_rng(5), cfg)
+    got, hf = render_views(scene, poses, intr, GRID, supersample=2)
+    fine, hf_fine = render_views(scene, poses, intr.scaled(2 * W, 2 * H), GRID)
+    assert got.rgb.shape == (6, H, W, 3) and got.ids.shape == (6, H, W)
+    assert np.array_equal(hf, hf_fine) and np.array_equal(got.labels, fine.labels)
+    assert np.array_equal(got.ids, fine.ids[:, 1::2, 1::2])
+    for k in range(6):
+        assert np.array_equal(got.rgb[k], resize_rgb(fine.rgb[k], (W, H)))
+        assert np.allclose(got.depth[k], resize_depth(fine.depth[k], (W, H)), atol=1e-5)
+    mean_n = fine.normals.astype(np.float32).reshape(6, H, 2, W, 2, 3).mean((2, 4))
+    mean_n *= 127 / np.maximum(np.linalg.norm(mean_n, axis=-1, keepdims=True), 1e-6)
+    assert np.abs(got.normals.astype(np.float32) - mean_n).max() <= 3  # int8 rounding of the fine ones
+    plain, _ = render_views(scene, poses, intr, GRID)
+    assert not np.array_equal(plain.labels, got.labels) or not np.array_equal(plain.rgb, got.rgb)
+    assert "render_supersample" not in LearnedEncoderConfig().weights_dict()
+    two = replace(LearnedEncoderConfig(), render_supersample=2)
+    assert two.weights_dict()["render_supersample"] == 2 and cache_key(scene, GRID, two, intr) != cache_key(scene, GRID, LearnedEncoderConfig(), intr)

@@ -13,7 +13,7 @@ from dataclasses import asdict, dataclass, fields, replace
 OUTPUT_FIELDS = ("min_confidence", "embedding_mode")
 #: Training fields added after the key format: left out of the key at their default (which
 #: trains exactly as before they existed), so earlier cache and shipped files stay valid.
-LATER_FIELDS = ("occluders",)
+LATER_FIELDS = ("occluders", "render_supersample")
 
 
 @dataclass(frozen=True)
@@ -37,6 +37,9 @@ class LearnedEncoderConfig:
     """A view whose rays hit the map less often than this is rejected (outside the room, holes)."""
     hfov_deg: float = 60.0
     """Horizontal field of view of the training camera when no query camera is given."""
+    render_supersample: int = 1
+    """Rays per view pixel along each axis (s x s): > 1 renders finer and downsamples as a
+    photo is (area mean), so renders and photos are resampled alike (views.render_views)."""
     input_width: int = 64
     """Network input width (px); the input is (cols s) x (rows s) for the patch grid
     (cols, rows), s = 2 or a multiple of 4, closest to input_width / cols."""
@@ -126,6 +129,7 @@ class LearnedEncoderConfig:
             (0 <= self.min_hit_fraction <= 1, "min_hit_fraction must be in [0, 1]"),
             (1 < self.hfov_deg < 170, "hfov_deg must be in (1, 170)"),
             (self.input_width >= 16, "input_width must be >= 16"),
+            (1 <= self.render_supersample <= 8, "render_supersample must be in 1..8"),
             (self.width >= 4 and self.emb_dim >= 2, "width must be >= 4 and emb_dim >= 2"),
             (self.steps >= 1 and self.batch_size >= 1, "steps and batch_size must be >= 1"),
             (self.lr > 0 and self.weight_decay >= 0, "lr must be > 0, weight_decay >= 0"),

@@ -32,8 +32,8 @@ from sg2loc.core.geometry import Intrinsics
 from sg2loc.core.scene import SceneGraph, _savez_deterministic
 from .config import LearnedEncoderConfig
 from .model import PatchNet
-from .train import build_net, patch_accuracy, prepare_input, resize_depth, resize_rgb, torch_threads, train_net
-from .views import make_views, training_camera
+from .train import build_net, patch_accuracy, prepare_input, torch_threads, train_net
+from .views import make_views, resize_depth, resize_rgb, training_camera
 
 #: Bump when the network, preprocessing or file layout changes: old cache files are ignored.
 FORMAT_VERSION = 1

@@ -31,26 +31,6 @@ DEPTH_SCALE = 0.25  #: depth channel = Z (m) x this
 # Preprocessing (renders and photos)
 
 
-def resize_rgb(rgb: np.ndarray, size: tuple[int, int]) -> np.ndarray:
-    """(H, W, 3) uint8 -> (h, w, 3) uint8 at size (w, h), area-averaged like a camera."""
-    if rgb.shape[1] == size[0] and rgb.shape[0] == size[1]:
-        return rgb
-    return cv2.resize(np.ascontiguousarray(rgb), size, interpolation=cv2.INTER_AREA)
-
-
-def resize_depth(depth: np.ndarray, size: tuple[int, int]) -> np.ndarray:
-    """Hole-aware area resize of Z-depth (0 = invalid): a pixel is the mean of the valid
-    depths it covers, or 0 when fewer than half are valid."""
-    d = np.asarray(depth, np.float32)
-    if d.shape[1] == size[0] and d.shape[0] == size[1]:
-        return d
-    valid = (d > 1e-3).astype(np.float32)
-    interp = cv2.INTER_AREA if d.shape[1] >= size[0] else cv2.INTER_NEAREST
-    s = cv2.resize(d * valid, size, interpolation=interp)
-    v = cv2.resize(valid, size, interpolation=interp)
-    return np.where(v >= 0.5, s / np.maximum(v, 1e-6), 0.0).astype(np.float32)
-
-
 def in_channels(cfg: LearnedEncoderConfig) -> int:
     return 5 if cfg.use_depth else 3
 

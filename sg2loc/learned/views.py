@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from sg2loc.core.encoders import patch_majority
@@ -45,6 +46,26 @@ class TrainingViews:
     def subset(self, idx) -> "TrainingViews":
         return TrainingViews(self.rgb[idx], self.depth[idx], self.normals[idx], self.ids[idx],
                              self.labels[idx], self.poses[idx])
+
+
+def resize_rgb(rgb: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """(H, W, 3) uint8 -> (h, w, 3) uint8 at size (w, h), area-averaged like a camera."""
+    if rgb.shape[1] == size[0] and rgb.shape[0] == size[1]:
+        return rgb
+    return cv2.resize(np.ascontiguousarray(rgb), size, interpolation=cv2.INTER_AREA)
+
+
+def resize_depth(depth: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """Hole-aware area resize of Z-depth (0 = invalid): a pixel is the mean of the valid
+    depths it covers, or 0 when fewer than half are valid."""
+    d = np.asarray(depth, np.float32)
+    if d.shape[1] == size[0] and d.shape[0] == size[1]:
+        return d
+    valid = (d > 1e-3).astype(np.float32)
+    interp = cv2.INTER_AREA if d.shape[1] >= size[0] else cv2.INTER_NEAREST
+    s = cv2.resize(d * valid, size, interpolation=interp)
+    v = cv2.resize(valid, size, interpolation=interp)
+    return np.where(v >= 0.5, s / np.maximum(v, 1e-6), 0.0).astype(np.float32)
 
 
 def pixels_per_patch(grid: tuple[int, int], input_width: int) -> int:
@@ -120,11 +141,17 @@ def patch_labels(ids: np.ndarray, grid: tuple[int, int], n_objects: int) -> np.n
 
 
 def render_views(scene: SceneGraph, poses: np.ndarray, intr: Intrinsics, grid: tuple[int, int],
-                 chunk: int = 32, progress=None) -> tuple[TrainingViews, np.ndarray]:
-    """Render every pose at ``intr`` -> (views, hit fraction (N,) float32)."""
+                 chunk: int = 32, progress=None, supersample: int = 1) -> tuple[TrainingViews, np.ndarray]:
+    """Render every pose at ``intr`` -> (views, hit fraction (N,) float32).
+
+    ``supersample`` s > 1 casts s x s rays per pixel and downsamples as a photo is (area mean
+    of RGB, hole-aware mean of depth, mean normal); patch labels come from the fine object
+    ids, the per-pixel ids of the views are the fine ones at each pixel's centre."""
     caster = scene.caster
-    b = ray_bundle(intr, 1, tuple(grid))
+    s = int(supersample)
     N, H, W = len(poses), intr.height, intr.width
+    fine = intr if s == 1 else intr.scaled(W * s, H * s)
+    b = ray_bundle(fine, 1, tuple(grid))
     O = len(scene.objects)
     rgb = np.zeros((N, H, W, 3), np.uint8)
     depth = np.zeros((N, H, W), np.float32)
@@ -132,20 +159,33 @@ def render_views(scene: SceneGraph, poses: np.ndarray, intr: Intrinsics, grid: t
     ids = np.zeros((N, H, W), np.int16)
     labels = np.zeros((N, grid[0] * grid[1]), np.int64)
     hitfrac = np.zeros(N, np.float32)
+    Hf, Wf = fine.height, fine.width
     for a in range(0, N, chunk):
         T = poses[a:a + chunk]
         h = caster.cast(T, b, rgb=True, normals=True)
         n = len(T)
         hit = h.mesh_index >= 0
         hitfrac[a:a + n] = hit.mean(1)
-        rgb[a:a + n] = np.clip(h.rgb * 255 + 0.5, 0, 255).astype(np.uint8).reshape(n, H, W, 3)
-        depth[a:a + n] = np.where(hit, h.range * b.z_factor[None], 0.0).reshape(n, H, W)
+        c_rgb = np.clip(h.rgb * 255 + 0.5, 0, 255).astype(np.uint8).reshape(n, Hf, Wf, 3)
+        c_depth = np.where(hit, h.range * b.z_factor[None], 0.0).astype(np.float32).reshape(n, Hf, Wf)
         # Camera-frame normals: n_cam = R^T n_world, i.e. row vectors n_world @ R.
-        ncam = np.einsum("nrk,nkj->nrj", h.normal, T[:, :3, :3])
-        normals[a:a + n] = np.clip(ncam * 127, -127, 127).astype(np.int8).reshape(n, H, W, 3)
-        ids[a:a + n] = h.mesh_index.reshape(n, H, W)
+        # (matmul is ~40x faster; einsum stays for s = 1, whose int8 normals the shipped
+        # encoders were trained on: a last-bit difference could flip one.)
+        rot = np.matmul if s > 1 else (lambda nw, R: np.einsum("nrk,nkj->nrj", nw, R))
+        c_norm = rot(h.normal, T[:, :3, :3]).reshape(n, Hf, Wf, 3)
+        c_ids = h.mesh_index.reshape(n, Hf, Wf)
         for k in range(n):
-            labels[a + k] = patch_labels(ids[a + k], grid, O)
+            labels[a + k] = patch_labels(c_ids[k], grid, O)
+        if s > 1:
+            c_rgb = np.stack([cv2.resize(c_rgb[k], (W, H), interpolation=cv2.INTER_AREA) for k in range(n)])
+            c_depth = np.stack([resize_depth(c_depth[k], (W, H)) for k in range(n)])
+            c_norm = c_norm.reshape(n, H, s, W, s, 3).mean((2, 4))
+            c_norm /= np.maximum(np.linalg.norm(c_norm, axis=-1, keepdims=True), 1e-6)
+            c_ids = c_ids[:, s // 2::s, s // 2::s]
+        rgb[a:a + n] = c_rgb
+        depth[a:a + n] = c_depth
+        normals[a:a + n] = np.clip(c_norm * 127, -127, 127).astype(np.int8)
+        ids[a:a + n] = c_ids
         if progress:
             progress("render", min(a + chunk, N), N)
     return TrainingViews(rgb, depth, normals, ids, labels, poses.astype(np.float32)), hitfrac
@@ -166,7 +206,7 @@ def make_views(scene: SceneGraph, n: int, intr: Intrinsics, grid: tuple[int, int
         for z in np.unique(zoom):
             sel = np.flatnonzero(zoom == z)
             zi = Intrinsics(intr.fx * z, intr.fy * z, intr.cx, intr.cy, intr.width, intr.height)
-            v, hf = render_views(scene, poses[sel], zi, grid,
+            v, hf = render_views(scene, poses[sel], zi, grid, supersample=cfg.render_supersample,
                                  progress=(lambda s, d, t, base=got: progress(s, min(n, base + d), n)) if progress else None)
             v = v.subset(np.flatnonzero(hf >= cfg.min_hit_fraction))
             out.append(v)
