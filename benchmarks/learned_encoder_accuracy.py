@@ -11,6 +11,9 @@ Metrics over the patches whose true object is in the map ("labelled"):
   precision  of the valid patches (all of them), the share whose object is right
   coverage   valid patches / all patches
 
+``--ceiling`` adds ``map_at_gt``: the map itself ray cast at each frame's ground-truth pose,
+scored like top1 -- what an encoder that had learned the map perfectly would reach.
+
 Targets (--target): scannet (the same-scan map /tmp/sg_scannet), scannet_rescan (the
 rescan map /tmp/sg_scannet_rescan; its matched instances carry the query scan's ids),
 samples (sample_scenes/, cross-temporal pairings as sg2loc eval; ``--dataset DIR`` scores
@@ -80,17 +83,39 @@ def score_frames(enc, frames, grid, index_of_id) -> dict:
             "encode_ms_median": float(np.median(times)) * 1e3 / 2, "encode_ms_mean": float(np.mean(times)) * 1e3 / 2}
 
 
+def map_ceiling(sg, frames, grid, map_from_query: np.ndarray, camera) -> dict:
+    """The ceiling of any encoder trained from the map: the map ray cast at each frame's GT
+    pose (brought into the map's frame), its patch labels by the ray casts' rule, scored
+    against the frame's true patch objects like top1 (views.render_views, the training
+    renders' own code)."""
+    from sg2loc.learned.views import render_views
+
+    hit = total = 0
+    for a in range(0, len(frames), 16):
+        chunk = [f for _, f in frames[a:a + 16]]
+        poses = np.stack([map_from_query @ f.world_from_cam_gt for f in chunk]).astype(np.float32)
+        views, _ = render_views(sg, poses, camera, grid)
+        for f, lab in zip(chunk, views.labels):
+            gt = gt_patches(f.labels, grid, sg.index_of_id)
+            m = gt >= 0
+            total += int(m.sum())
+            hit += int((lab[m] == gt[m]).sum())
+    return {"frames": len(frames), "labelled_patches": total, "map_at_gt_top1": hit / max(total, 1)}
+
+
 def run_target(name: str, cfg: LearnedEncoderConfig, cache_dir: Path, tune_seq: str, tune_only: bool,
-               maps: list[str] | None = None, dataset: str | None = None) -> dict:
+               maps: list[str] | None = None, dataset: str | None = None, ceiling: bool = False) -> dict:
     root_dir, grid_default = TARGETS[name]
     root_dir = dataset or root_dir
     root = SampleRoot(root_dir)
     grid = grid_default or root.patch_grid_hint() or (16, 9)
     out = {"target": name, "dataset": str(root_dir), "grid": list(grid), "maps": {}}
     by_map: dict[str, list] = {}
+    map_from = {}
     for pr in pairings(root):
         if root.scenes[pr.query_scene].sequences:
             by_map.setdefault(pr.map_scene, []).append(pr.query_scene)
+            map_from[pr.query_scene] = pr.map_from_query
     for map_name, queries in by_map.items():
         if maps and map_name not in maps:
             continue
@@ -120,6 +145,13 @@ def run_target(name: str, cfg: LearnedEncoderConfig, cache_dir: Path, tune_seq: 
             res["tuning_sequence"] = {"name": tune_seq, **score_frames(enc, tune_frames, grid, sg.index_of_id)}
         if not tune_only:
             res["eval"] = score_frames(enc, eval_frames, grid, sg.index_of_id)
+        if ceiling:
+            if len(queries) != 1:
+                raise SystemExit(f"--ceiling needs one query scene per map ({map_name}: {', '.join(queries)})")
+            T = np.asarray(map_from[queries[0]], float)
+            for part, fr in (("tuning_sequence", tune_frames), ("eval", eval_frames)):
+                if fr and part in res:
+                    res[part]["map_at_gt"] = map_ceiling(sg, fr, grid, T, cam)
         res["sequences"] = seen
         out["maps"][map_name] = res
         print(json.dumps({map_name: {k: v for k, v in res.items() if k not in ("sequences",)}}, indent=1), flush=True)
@@ -163,6 +195,8 @@ def main() -> None:
     ap.add_argument("--maps", nargs="*", help="only these maps (default: every map of the target)")
     ap.add_argument("--dataset", help="score this folder instead of the target's own (one --target)")
     ap.add_argument("--out", help="write the results JSON here")
+    ap.add_argument("--ceiling", action="store_true",
+                    help="also score the map itself ray cast at each frame's GT pose (what a perfect encoder of the map gives)")
     args = ap.parse_args()
     if args.dataset and len(args.target) != 1:
         raise SystemExit("--dataset needs exactly one --target")
@@ -172,7 +206,7 @@ def main() -> None:
     res["uptime_before"] = subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()
     for t in args.target:
         res["targets"].append(run_target(t, cfg, Path(args.cache_dir), args.tune_seq, args.tune_only, args.maps,
-                                             args.dataset))
+                                             args.dataset, args.ceiling))
     res["uptime_after"] = subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()
     res["total_seconds"] = time.perf_counter() - t0
     res["cpu_count"] = os.cpu_count()

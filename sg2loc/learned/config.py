@@ -145,9 +145,13 @@ class LearnedEncoderConfig:
         return self
 
 
-#: Named presets: "default" (the measured configuration), "tiny" (a few seconds, for tests).
+#: Named presets: "default" (the measured configuration), "coarse" (for maps of convex-hull
+#: pieces or boxes, whose flat colours carry little: the query's depth as well; chosen on
+#: the rescan map's set-aside ScanNet sequence, docs/learned-encoder.md), "tiny" (a few
+#: seconds, for tests).
 PRESETS = {
     "default": LearnedEncoderConfig(),
+    "coarse": LearnedEncoderConfig(use_depth=True),
     "tiny": LearnedEncoderConfig(n_views=100, n_holdout=30, steps=100, batch_size=8, width=16,
                                  emb_dim=16, lr=1e-2, photometric=0.3, depth_noise=0.5),
 }
