@@ -245,3 +245,21 @@ def test_coarse_preset_is_the_default_with_depth():
     assert learned_config("coarse", {"steps": "10"}).steps == 10
     with pytest.raises(ValueError, match=r"unknown learned encoder preset 'hull' \(use default, coarse, tiny\)"):
         learned_config("hull")
+
+
+def test_shipped_encoders_are_what_save_writes_now(root, tmp_path):
+    """A shipped sample encoder, loaded and saved again, is byte-identical to the shipped file:
+    the stored config record leaves fields added later out at their defaults, so `samples
+    build` (the same training, bit-identical weights) reproduces the shipped files."""
+    import json
+    from pathlib import Path
+
+    files = sorted(Path(default_root()).glob("*/map/encoders/*.npz"))
+    assert len(files) == 4
+    for f in files:
+        with np.load(f) as z:
+            meta = json.loads(bytes(z["meta"]))
+        assert "render_supersample" not in meta["config"]
+        enc = LearnedEncoder.load(f, root.scene_graph(meta["map"]))
+        enc.save(tmp_path / f.name, meta["key"])
+        assert (tmp_path / f.name).read_bytes() == f.read_bytes(), f.name

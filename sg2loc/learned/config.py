@@ -97,15 +97,23 @@ class LearnedEncoderConfig:
     def to_dict(self) -> dict:
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items()}
 
-    def weights_dict(self) -> dict:
-        """``to_dict`` with the output fields at their defaults and ``LATER_FIELDS`` at their
-        defaults left out: what the trained weights depend on, keyed as before those existed."""
+    def stable_dict(self) -> dict:
+        """``to_dict`` without the ``LATER_FIELDS`` that are at their defaults: the record a
+        weights file stores, so a file trained the same way is byte-identical to one written
+        before those fields existed (the shipped encoders)."""
         d = self.to_dict()
         defaults = LearnedEncoderConfig()
-        d.update({f: getattr(defaults, f) for f in OUTPUT_FIELDS})
         for f in LATER_FIELDS:
             if d[f] == getattr(defaults, f):
                 del d[f]
+        return d
+
+    def weights_dict(self) -> dict:
+        """``stable_dict`` with the output fields at their defaults: what the trained weights
+        depend on (the cache key)."""
+        d = self.stable_dict()
+        defaults = LearnedEncoderConfig()
+        d.update({f: getattr(defaults, f) for f in OUTPUT_FIELDS})
         return d
 
     def with_output_of(self, other: "LearnedEncoderConfig") -> "LearnedEncoderConfig":

@@ -171,7 +171,7 @@ class LearnedEncoder:
                   for k, v in sd.items()}
         meta = {"format": "sg2loc-learned-encoder", "version": FORMAT_VERSION, "key": key,
                 "map": self.scene.name, "map_hash": map_content_hash(self.scene), "grid": list(self.grid),
-                "n_objects": self.n_objects, "config": self.config.to_dict(), "camera": self.camera.to_dict(),
+                "n_objects": self.n_objects, "config": self.config.stable_dict(), "camera": self.camera.to_dict(),
                 "held_out_accuracy": None if self.report is None else self.report.held_out_accuracy}
         arrays["meta"] = np.frombuffer(json.dumps(meta, sort_keys=True).encode(), np.uint8)
         with atomic_path(path) as tmp:
