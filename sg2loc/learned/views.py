@@ -1,7 +1,8 @@
 """Training data from the map alone: camera poses in free space and their renders.
 
 Poses are of the kind the filter considers (hand-held heights, pitch/roll ranges, any yaw);
-each view is cast through the map's Embree caster at the network's input size, giving RGB
+each view is cast through the map's Embree caster at the network's input size (or s x s finer
+and downsampled as photos are: ``render_supersample``), giving RGB
 (vertex colours), Z-depth, camera-frame normals, per-pixel object index and per-patch labels
 with the ray casts' majority / "mixed" rule (raycast.patch_labels, min fraction 0.5).
 """
@@ -146,7 +147,7 @@ def render_views(scene: SceneGraph, poses: np.ndarray, intr: Intrinsics, grid: t
 
     ``supersample`` s > 1 casts s x s rays per pixel and downsamples as a photo is (area mean
     of RGB, hole-aware mean of depth, mean normal); patch labels come from the fine object
-    ids, the per-pixel ids of the views are the fine ones at each pixel's centre."""
+    ids; a view's per-pixel id is that of the fine ray at offset (s // 2, s // 2) in its block."""
     caster = scene.caster
     s = int(supersample)
     N, H, W = len(poses), intr.height, intr.width
