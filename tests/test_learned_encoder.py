@@ -236,17 +236,6 @@ def test_supersampled_renders_are_downsampled_like_photos(scene, camera):
     assert two.weights_dict()["render_supersample"] == 2 and cache_key(scene, GRID, two, intr) != cache_key(scene, GRID, LearnedEncoderConfig(), intr)
 
 
-def test_coarse_preset_is_the_default_with_depth():
-    """The "coarse" preset (hull-piece and box maps) changes exactly one field of the default,
-    and an unknown preset's one-line error names it among the choices."""
-    from sg2loc.learned.choice import learned_config
-
-    assert preset("coarse") == replace(preset("default"), use_depth=True)
-    assert learned_config("coarse", {"steps": "10"}).steps == 10
-    with pytest.raises(ValueError, match=r"unknown learned encoder preset 'hull' \(use default, coarse, tiny\)"):
-        learned_config("hull")
-
-
 def test_shipped_encoders_are_what_save_writes_now(root, tmp_path):
     """A shipped sample encoder, loaded and saved again, is byte-identical to the shipped file:
     the stored config record leaves fields added later out at their defaults, so `samples

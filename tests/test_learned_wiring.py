@@ -142,14 +142,16 @@ def test_factory_pickles_and_gives_each_window_its_maps_encoder(root, cache):
 
 
 def test_output_fields_reuse_the_weights_and_apply_on_loading(root, cache):
-    """min_confidence / embedding_mode only change how probabilities become embeddings: the
-    same cache file serves them (no retraining), and the loaded encoder applies the asked ones."""
+    """min_confidence / embedding_mode (how probabilities become embeddings) and
+    encode_threads (torch threads while encoding): the same cache file serves them (no
+    retraining), and the loaded encoder applies the asked ones."""
     import numpy as np
 
     r = SampleRoot(root)
     sg, seq = r.scene_graph("tiny"), r.sequence("tiny", "walk")
     base, _ = learned_encoder(sg, None, (16, 9), seq.intrinsics, fast())
-    strict_cfg = learned_config("tiny", {**FAST, "min_confidence": "0.9", "embedding_mode": "top"})
+    strict_cfg = learned_config("tiny", {**FAST, "min_confidence": "0.9", "embedding_mode": "top",
+                                         "encode_threads": "2"})
     key0 = locate_learned(sg, None, (16, 9), seq.intrinsics, fast())[0]
     key1, path1, source = locate_learned(sg, None, (16, 9), seq.intrinsics, strict_cfg)
     assert key1 == key0 and source == "cache"
@@ -157,9 +159,16 @@ def test_output_fields_reuse_the_weights_and_apply_on_loading(root, cache):
                           learned_config("tiny", {**FAST, "steps": "11"}))[0] != key0  # a training field does
     strict, src = learned_encoder(sg, None, (16, 9), seq.intrinsics, strict_cfg)
     assert src.source == "cache" and src.path == str(path1)
-    assert (strict.config.min_confidence, strict.config.embedding_mode) == (0.9, "top")
+    assert (strict.config.min_confidence, strict.config.embedding_mode, strict.config.encode_threads) == (0.9, "top", 2)
     frame = seq.frame(0)
+    import torch
+
+    seen = []
+    for enc in (base, strict):
+        enc.net.register_forward_pre_hook(lambda *_: seen.append(torch.get_num_threads()))
+    before = torch.get_num_threads()
     a, b = base.encode(frame, "tiny/walk"), strict.encode(frame, "tiny/walk")
+    assert seen == [1, 2] and torch.get_num_threads() == before  # encode_threads, then restored
     conf_ok = (b.confidence >= 0.9) & a.valid
     assert np.array_equal(b.valid, conf_ok) and b.valid.sum() < a.valid.sum()
     top = sg.embeddings[b.pred_index[b.valid]]

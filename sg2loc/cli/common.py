@@ -116,4 +116,4 @@ def add_run_options(sp) -> None:
 def add_learned_options(sp) -> None:
     """--encoder-preset."""
     sp.add_argument("--encoder-preset", default="default", metavar="NAME",
-                    help="learned encoder config preset: default; coarse (hull-piece or box maps: RGB + depth); tiny (seconds; tests)")
+                    help="learned encoder config preset: default, or tiny (seconds; tests)")

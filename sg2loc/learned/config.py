@@ -10,10 +10,10 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, fields, replace
 
 #: Fields read only when encoding: not part of the weights' cache key (encoder.cache_key).
-OUTPUT_FIELDS = ("min_confidence", "embedding_mode")
+OUTPUT_FIELDS = ("min_confidence", "embedding_mode", "encode_threads")
 #: Training fields added after the key format: left out of the key at their default (which
 #: trains exactly as before they existed), so earlier cache and shipped files stay valid.
-LATER_FIELDS = ("occluders", "render_supersample")
+LATER_FIELDS = ("occluders", "render_supersample", "encode_threads")
 
 
 @dataclass(frozen=True)
@@ -86,10 +86,14 @@ class LearnedEncoderConfig:
     """Patches whose top object probability is below this are invalid (as "none" ones)."""
     embedding_mode: str = "weighted"
     """"weighted": the probability-weighted map embeddings; "top": the top object's."""
+    encode_threads: int = 1
+    """Torch threads while encoding a frame (restored afterwards). One: the network is small,
+    and a second OpenMP thread that must wait for a core busy with other work makes every
+    frame many times slower (docs/learned-encoder.md, "Time")."""
     seed: int = 0
     """Seed of pose sampling, augmentation and weight initialisation."""
     threads: int = 2
-    """Torch threads while training and encoding (restored afterwards). Two on an idle
+    """Torch threads while training (restored afterwards). Two on an idle
     2-core machine: 0.17 s per ScanNet step against 0.20 s with one (augmentation shares the
     cores on its own thread); on a machine busy with other jobs one thread can be faster,
     because OpenMP threads wait for each other."""
@@ -113,7 +117,11 @@ class LearnedEncoderConfig:
         depend on (the cache key)."""
         d = self.stable_dict()
         defaults = LearnedEncoderConfig()
-        d.update({f: getattr(defaults, f) for f in OUTPUT_FIELDS})
+        for f in OUTPUT_FIELDS:
+            if f in LATER_FIELDS:
+                d.pop(f, None)  # output fields added later never enter the key
+            else:
+                d[f] = getattr(defaults, f)  # the older ones are in it, at their defaults
         return d
 
     def with_output_of(self, other: "LearnedEncoderConfig") -> "LearnedEncoderConfig":
@@ -145,7 +153,7 @@ class LearnedEncoderConfig:
             (0 <= self.min_confidence <= 1, "min_confidence must be in [0, 1]"),
             (0 <= self.occluders <= 1, "occluders must be in [0, 1]"),
             (self.embedding_mode in ("weighted", "top"), "embedding_mode must be 'weighted' or 'top'"),
-            (self.threads >= 1, "threads must be >= 1"),
+            (self.threads >= 1 and self.encode_threads >= 1, "threads and encode_threads must be >= 1"),
         ]
         for ok, msg in checks:
             if not ok:
@@ -153,13 +161,9 @@ class LearnedEncoderConfig:
         return self
 
 
-#: Named presets: "default" (the measured configuration), "coarse" (for maps of convex-hull
-#: pieces or boxes, whose flat colours carry little: the query's depth as well; chosen on
-#: the rescan map's set-aside ScanNet sequence, docs/learned-encoder.md), "tiny" (a few
-#: seconds, for tests).
+#: Named presets: "default" (the measured configuration), "tiny" (a few seconds, for tests).
 PRESETS = {
     "default": LearnedEncoderConfig(),
-    "coarse": LearnedEncoderConfig(use_depth=True),
     "tiny": LearnedEncoderConfig(n_views=100, n_holdout=30, steps=100, batch_size=8, width=16,
                                  emb_dim=16, lr=1e-2, photometric=0.3, depth_noise=0.5),
 }

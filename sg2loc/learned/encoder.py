@@ -133,7 +133,7 @@ class LearnedEncoder:
     def probabilities(self, frame, key: str = "frame") -> np.ndarray:
         """(P, O + 1) float32 softmax over the map's objects and "none" (last), row-major."""
         x = torch.from_numpy(self._input(frame, key))[None]
-        with torch_threads(self.config.threads), torch.no_grad():
+        with torch_threads(self.config.encode_threads), torch.no_grad():
             logits = self.net(x)[0]
         p = torch.softmax(logits, 0).reshape(logits.shape[0], -1).T
         return np.ascontiguousarray(p.numpy(), dtype=np.float32)
