@@ -11,7 +11,7 @@ The learned encoder is trained per map; :func:`learned_encoder` finds it in this
 
 The key hashes the map's content, the patch grid, the training camera and every config
 field that training reads, so a file is used only when it is what training would produce
-now; the output fields (``min_confidence``, ``embedding_mode``) are applied on loading.
+now; the output fields (``min_confidence``, ``embedding_mode``, ``encode_threads``) are applied on loading.
 
 :class:`LearnedEncoderFactory` gives every evaluation window its map's encoder in whichever
 process runs it (sequential, a process pool, Ray): it pickles as its config, and each
