@@ -171,14 +171,15 @@ def render_views(scene: SceneGraph, poses: np.ndarray, intr: Intrinsics, grid: t
         c_depth = np.where(hit, h.range * b.z_factor[None], 0.0).astype(np.float32).reshape(n, Hf, Wf)
         # Camera-frame normals: n_cam = R^T n_world, i.e. row vectors n_world @ R.
         # (matmul is ~40x faster; einsum stays for s = 1, whose int8 normals the shipped
-        # encoders were trained on: a last-bit difference could flip one.)
+        # encoders were trained on: matmul flips 42 of the 133 M int8 values of the four
+        # sample maps' training views, so the shipped weights would not reproduce.)
         rot = np.matmul if s > 1 else (lambda nw, R: np.einsum("nrk,nkj->nrj", nw, R))
         c_norm = rot(h.normal, T[:, :3, :3]).reshape(n, Hf, Wf, 3)
         c_ids = h.mesh_index.reshape(n, Hf, Wf)
         for k in range(n):
             labels[a + k] = patch_labels(c_ids[k], grid, O)
         if s > 1:
-            c_rgb = np.stack([cv2.resize(c_rgb[k], (W, H), interpolation=cv2.INTER_AREA) for k in range(n)])
+            c_rgb = np.stack([resize_rgb(c_rgb[k], (W, H)) for k in range(n)])
             c_depth = np.stack([resize_depth(c_depth[k], (W, H)) for k in range(n)])
             c_norm = c_norm.reshape(n, H, s, W, s, 3).mean((2, 4))
             c_norm /= np.maximum(np.linalg.norm(c_norm, axis=-1, keepdims=True), 1e-6)
