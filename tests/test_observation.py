@@ -110,3 +110,20 @@ def test_prepare_frame_rejects_grid_mismatch():
     with pytest.raises(ValueError, match="patch grids differ"):
         prepare_frame(emb, np.eye(3, dtype=np.float32), b, np.zeros((32, 64, 3), np.uint8), None, None,
                       ObservationConfig())
+
+
+def test_unit_rgb_table_matches_division():
+    """The uint8 table gives exactly float32(v) / 255 (bit for bit), on a strided crop too;
+    other dtypes take the division."""
+    from sg2loc.core.observation import unit_rgb
+
+    rng = np.random.default_rng(3)
+    img = rng.integers(0, 256, (37, 53, 3), dtype=np.uint8)
+    img[0, :3] = [[0, 0, 0], [255, 255, 255], [1, 128, 254]]
+    for a in (img, img[2:30, 5:41], np.arange(256, dtype=np.uint8).reshape(16, 16, 1).repeat(3, 2)):
+        got = unit_rgb(a)
+        want = np.asarray(a, np.float32) / 255.0
+        assert got.dtype == np.float32 and got.shape == a.shape
+        assert np.array_equal(got.view(np.uint32), want.view(np.uint32))
+    f = img.astype(np.float64)
+    assert np.array_equal(unit_rgb(f), np.asarray(f, np.float32) / 255.0)
