@@ -111,3 +111,22 @@ def test_init_drops_samples_outside_the_room(tiny_scene):
     assert x.min() > -0.05 and x.max() < 4.05 and y.min() > -0.05 and y.max() < 3.05  # walls are 2 cm thick
     kept = init_uniform(wide, InitConfig(drop_outside_floor=False), np.random.default_rng(0))
     assert len(kept) > 3 * len(ps)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(st.one_of(st.floats(-800.0, 50.0), st.sampled_from([-np.inf, -3.0, 0.0])), min_size=1, max_size=60),
+       st.integers(0, 3))
+def test_logsumexp_is_scipys_bit_for_bit(values, ties):
+    """The filter's logsumexp gives scipy.special.logsumexp's value exactly, with ties at the
+    maximum (several equal maxima), -inf entries and all -inf; wrong shapes go to scipy."""
+    from scipy.special import logsumexp as scipy_lse
+
+    from sg2loc.core.filter import logsumexp
+
+    a = np.array(values + [max(values)] * ties, dtype=np.float64)
+    ours, ref = logsumexp(a), float(scipy_lse(a))
+    assert (np.isnan(ours) and np.isnan(ref)) or np.float64(ours).tobytes() == np.float64(ref).tobytes()
+    # log-weights as the filter holds them (1000 particles, normalised)
+    lw = np.random.default_rng(len(values)).normal(0, 30, 1000)
+    lw -= scipy_lse(lw)
+    assert logsumexp(2.0 * lw) == float(scipy_lse(2.0 * lw))

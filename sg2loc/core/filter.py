@@ -11,11 +11,31 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.special import logsumexp
+from scipy.special import logsumexp as _scipy_logsumexp
 
 from .config import MAX_PARTICLES, InitConfig, MotionConfig, ResampleConfig
 from .geometry import oplus, wrap_angle
 from .scene import STRUCTURE_LABELS, SceneGraph
+
+
+def logsumexp(a: np.ndarray) -> float:
+    """log Σ exp(a) of a 1-D float64 array: scipy.special.logsumexp's arithmetic (the maxima
+    taken out of the sum, log1p of the rest over their count), so the value is the same bit for
+    bit (tests/test_filter.py), without its array-API dispatch (0.4 ms a call at 1000
+    particles; an update and its two snapshots make three calls). Non-finite maxima (all -inf,
+    nan, +inf) go to scipy."""
+    a = np.asarray(a, dtype=np.float64)
+    if a.ndim != 1 or a.size == 0:
+        return float(_scipy_logsumexp(a))
+    amax = a.max()
+    if not np.isfinite(amax):
+        return float(_scipy_logsumexp(a))
+    top = a == amax
+    m = np.sum(top, dtype=np.float64)
+    s = np.sum(np.exp(np.where(top, -np.inf, a) - amax))
+    if s != 0:
+        s = s / m
+    return float(np.log1p(s) + np.log(m) + amax)
 
 
 @dataclass(frozen=True, eq=False)

@@ -27,7 +27,7 @@ from .config import LocalizerConfig
 from .depth_refine import DepthRefineSummary, refine_depth_window
 from .encoders import PatchEmbeddings, PatchEncoder
 from .filter import (ParticleSet, ResampleInfo, init_box_in_scene, init_uniform, inject, kld_resample,
-                     near_pose, predict, top_modes, update)
+                     logsumexp, near_pose, predict, top_modes, update)
 from .geometry import (Intrinsics, RayBundle, gravity_in_camera, oplus, pose_errors,
                        pose_from_state, ray_bundle, relative_motion, tilt_from_gravity)
 from .observation import FrameObservation, Scores, prepare_frame, score_poses, score_poses_cascade
@@ -361,8 +361,6 @@ class Localizer:
         """Augmented MCL: w_avg = Σ w_i L_i (the weighted mean measurement likelihood, the
         prior weights w_i), then w_slow += α_slow (w_avg - w_slow), w_fast likewise (the first
         update after a restart starts both at w_avg, as ROS AMCL)."""
-        from scipy.special import logsumexp
-
         rs = self.config.resample
         w_avg = float(np.exp(logsumexp(state.particles.log_w + np.asarray(log_likelihood, float))))
         if state.w_slow <= 0.0:
