@@ -21,8 +21,8 @@ from .scene import STRUCTURE_LABELS, SceneGraph
 def logsumexp(a: np.ndarray) -> float:
     """log Σ exp(a) of a 1-D float64 array: scipy.special.logsumexp's arithmetic (the maxima
     taken out of the sum, log1p of the rest over their count), so the value is the same bit for
-    bit (tests/test_filter.py), without its array-API dispatch (0.4 ms a call at 1000
-    particles; an update and its two snapshots make three calls). Non-finite maxima (all -inf,
+    bit (tests/test_filter.py), without its array-API dispatch (0.18 -> 0.03 ms a call at
+    1000 particles; an update and its two snapshots make three calls). Non-finite maxima (all -inf,
     nan, +inf) go to scipy."""
     a = np.asarray(a, dtype=np.float64)
     if a.ndim != 1 or a.size == 0:
