@@ -164,10 +164,14 @@ def test_output_fields_reuse_the_weights_and_apply_on_loading(root, cache):
     import torch
 
     seen = []
-    for enc in (base, strict):
-        enc.net.register_forward_pre_hook(lambda *_: seen.append(torch.get_num_threads()))
+    hooks = [enc.net.register_forward_pre_hook(lambda *_: seen.append(torch.get_num_threads()))
+             for enc in (base, strict)]
     before = torch.get_num_threads()
-    a, b = base.encode(frame, "tiny/walk"), strict.encode(frame, "tiny/walk")
+    try:
+        a, b = base.encode(frame, "tiny/walk"), strict.encode(frame, "tiny/walk")
+    finally:
+        for h in hooks:  # the encoders may be shared with other tests
+            h.remove()
     assert seen == [1, 2] and torch.get_num_threads() == before  # encode_threads, then restored
     conf_ok = (b.confidence >= 0.9) & a.valid
     assert np.array_equal(b.valid, conf_ok) and b.valid.sum() < a.valid.sum()

@@ -106,7 +106,7 @@ def to_gray(rgb: np.ndarray) -> np.ndarray:
 # uint8 -> float32 in [0, 1] by table: the same values as ``np.float32(v) / 255.0`` (the table is
 # that expression), at a tenth of the cost (3.5 ms -> 0.3 ms a 640 x 360 frame, once per frame
 # and stride: about a tenth of a teaching update).
-_UNIT_LUT = (np.arange(256, dtype=np.float32) / 255.0).astype(np.float32)
+_UNIT_LUT = np.arange(256, dtype=np.float32) / 255.0
 
 
 def unit_rgb(rgb: np.ndarray) -> np.ndarray:

@@ -113,16 +113,11 @@ class LearnedEncoderConfig:
         return d
 
     def weights_dict(self) -> dict:
-        """``stable_dict`` with the output fields at their defaults: what the trained weights
-        depend on (the cache key)."""
-        d = self.stable_dict()
+        """What the trained weights depend on (the cache key): ``stable_dict`` of this config
+        with the output fields at their defaults (so the older ones are keyed at their
+        defaults and ``encode_threads``, a later field, is left out)."""
         defaults = LearnedEncoderConfig()
-        for f in OUTPUT_FIELDS:
-            if f in LATER_FIELDS:
-                d.pop(f, None)  # output fields added later never enter the key
-            else:
-                d[f] = getattr(defaults, f)  # the older ones are in it, at their defaults
-        return d
+        return replace(self, **{f: getattr(defaults, f) for f in OUTPUT_FIELDS}).stable_dict()
 
     def with_output_of(self, other: "LearnedEncoderConfig") -> "LearnedEncoderConfig":
         """This (training) config with ``other``'s output fields."""
