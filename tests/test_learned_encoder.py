@@ -252,3 +252,44 @@ def test_shipped_encoders_are_what_save_writes_now(root, tmp_path):
         enc = LearnedEncoder.load(f, root.scene_graph(meta["map"]))
         enc.save(tmp_path / f.name, meta["key"])
         assert (tmp_path / f.name).read_bytes() == f.read_bytes(), f.name
+
+
+def test_an_ensemble_averages_its_members_which_are_the_single_network_files(trained, scene, camera, root):
+    """ensemble=2: members with seeds 0 and 1, each cached as an ordinary single-network file
+    (member 0 is the fixture's file, key unchanged), softmax outputs averaged."""
+    enc, cache, _ = trained
+    cfg = replace(preset("tiny"), ensemble=2)
+    intr = training_camera(GRID, cfg, camera)
+    assert cache_key(scene, GRID, replace(cfg, ensemble=1), intr) == cache_key(scene, GRID, preset("tiny"), intr)
+    ens = load_or_train(scene, GRID, cfg, cache, camera=camera)
+    assert len(ens.nets) == 2 and not ens.report.loaded  # member 1 was trained now
+    assert ens.member_reports[0].loaded and ens.member_reports[0].path == enc.report.path
+    one = load_or_train(scene, GRID, replace(preset("tiny"), seed=1), cache, camera=camera)
+    assert one.report.loaded and one.report.path == ens.member_reports[1].path
+    f = _frame(root, 10)
+    p = ens.probabilities(f, "k")
+    want = (enc.probabilities(f, "k") + one.probabilities(f, "k")) / 2
+    assert np.allclose(p, want, atol=1e-6) and not np.allclose(p, enc.probabilities(f, "k"), atol=1e-3)
+    assert np.allclose(p.sum(1), 1.0, atol=1e-5)
+    again = load_or_train(scene, GRID, cfg, cache, camera=camera)
+    assert again.report.loaded and np.array_equal(again.encode(f, "k").embeddings, ens.encode(f, "k").embeddings)
+    # The encoder still reads RGB only: frames without labels and pose give the same output.
+    bare = replace(f, labels=None, world_from_cam_gt=None, odom_from_cam=np.eye(4))
+    assert np.array_equal(ens.encode(bare, "k").embeddings, ens.encode(f, "k").embeddings)
+    with pytest.raises(ValueError, match="members' files"):
+        ens.save(cache / "x.npz", "k")
+    with pytest.raises(ValueError, match="ensemble must be in 1..8") as e:
+        replace(preset("tiny"), ensemble=0).validate()
+    assert "\n" not in str(e.value)
+
+
+def test_an_ensemble_through_the_lookup_names_every_member(trained, scene, camera):
+    from sg2loc.learned.choice import learned_encoder, locate_learned
+
+    _, cache, _ = trained
+    cfg = replace(preset("tiny"), ensemble=2)
+    key, path, source = locate_learned(scene, None, GRID, camera, cfg, cache)
+    enc, src = learned_encoder(scene, None, GRID, camera, cfg, cache)
+    assert len(enc.nets) == 2 and src.key == key and len(key.split("+")) == 2
+    assert src.source in ("cache", "trained") and src.path.count(" + ") == 1
+    assert locate_learned(scene, None, GRID, camera, cfg, cache)[2] == "cache"

@@ -142,6 +142,14 @@ def _recorded_accuracy(path: Path) -> float | None:
     return None if acc is None else float(acc)
 
 
+def _combined_source(sources: list[str]) -> str:
+    """An ensemble's source: "trained" if any member is, else the members' common source,
+    else "cache" (some shipped, some cached)."""
+    if "trained" in sources:
+        return "trained"
+    return sources[0] if len(set(sources)) == 1 else "cache"
+
+
 def locate_learned(scene, map_folder: str | Path | None, grid, camera, config,
                    cache_dir: str | Path | None = None) -> tuple[str, Path, str]:
     """(key, path, source) of the file the lookup would use: "shipped" or "cache" when it
@@ -149,6 +157,11 @@ def locate_learned(scene, map_folder: str | Path | None, grid, camera, config,
     from . import default_cache_dir
     from .encoder import cache_path
 
+    if config.ensemble > 1:  # each member is an ordinary single-network file
+        found = [locate_learned(scene, map_folder, grid, camera, m, cache_dir) for m in config.members()]
+        missing = [f for f in found if f[2] == "trained"]
+        return ("+".join(f[0] for f in found), (missing or found)[0][1],
+                _combined_source([f[2] for f in found]))
     key = learned_key(scene, grid, camera, config)
     if map_folder is not None:
         p = cache_path(shipped_dir(map_folder), scene, key)
@@ -169,6 +182,14 @@ def learned_encoder(scene, map_folder: str | Path | None, grid, camera, config=N
 
     cfg = (config or LearnedEncoderConfig()).validate()
     t0 = time.perf_counter()
+    if cfg.ensemble > 1:
+        got = [learned_encoder(scene, map_folder, grid, camera, m, cache_dir, progress, force) for m in cfg.members()]
+        accs = [src.held_out_accuracy for _, src in got]
+        enc = LearnedEncoder.ensemble_of([e for e, _ in got], cfg, time.perf_counter() - t0)
+        acc = None if any(a is None for a in accs) else float(np.mean(accs))
+        return enc, LearnedSource(scene.name, "+".join(src.key for _, src in got),
+                                  _combined_source([src.source for _, src in got]),
+                                  " + ".join(src.path for _, src in got), time.perf_counter() - t0, acc)
     key, path, source = locate_learned(scene, map_folder, grid, camera, cfg, cache_dir)
     if force and source != "trained":
         key, path, source = locate_learned(scene, None, grid, camera, cfg, cache_dir)

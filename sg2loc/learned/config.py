@@ -13,7 +13,7 @@ from dataclasses import asdict, dataclass, fields, replace
 OUTPUT_FIELDS = ("min_confidence", "embedding_mode", "encode_threads")
 #: Training fields added after the key format: left out of the key at their default (which
 #: trains exactly as before they existed), so earlier cache and shipped files stay valid.
-LATER_FIELDS = ("occluders", "render_supersample", "encode_threads")
+LATER_FIELDS = ("occluders", "render_supersample", "encode_threads", "ensemble")
 
 
 @dataclass(frozen=True)
@@ -92,6 +92,12 @@ class LearnedEncoderConfig:
     frame many times slower (docs/learned-encoder.md, "Time")."""
     seed: int = 0
     """Seed of pose sampling, augmentation and weight initialisation."""
+    ensemble: int = 1
+    """Networks whose softmax outputs are averaged: members trained exactly as a single
+    network with seeds ``seed``, ``seed + 1``, ... (each its own cache file, the first the
+    single network's), so K networks take K times the training and encoding time. Averaging
+    members reduces the spread between training runs of one recipe, which decides rotations
+    at the 2° threshold (docs/learned-encoder.md, "Instances")."""
     threads: int = 2
     """Torch threads while training (restored afterwards). Two on an idle
     2-core machine: 0.17 s per ScanNet step against 0.20 s with one (augmentation shares the
@@ -118,6 +124,13 @@ class LearnedEncoderConfig:
         defaults and ``encode_threads``, a later field, is left out)."""
         defaults = LearnedEncoderConfig()
         return replace(self, **{f: getattr(defaults, f) for f in OUTPUT_FIELDS}).stable_dict()
+
+    def members(self) -> list["LearnedEncoderConfig"]:
+        """The single-network configs of an ensemble (seeds ``seed``, ``seed + 1``, ...);
+        ``[self]`` when ``ensemble`` is 1."""
+        if self.ensemble == 1:
+            return [self]
+        return [replace(self, ensemble=1, seed=self.seed + i) for i in range(self.ensemble)]
 
     def with_output_of(self, other: "LearnedEncoderConfig") -> "LearnedEncoderConfig":
         """This (training) config with ``other``'s output fields."""
@@ -149,6 +162,7 @@ class LearnedEncoderConfig:
             (0 <= self.occluders <= 1, "occluders must be in [0, 1]"),
             (self.embedding_mode in ("weighted", "top"), "embedding_mode must be 'weighted' or 'top'"),
             (self.threads >= 1 and self.encode_threads >= 1, "threads and encode_threads must be >= 1"),
+            (1 <= self.ensemble <= 8, "ensemble must be in 1..8"),
         ]
         for ok, msg in checks:
             if not ok:

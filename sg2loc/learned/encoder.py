@@ -102,6 +102,7 @@ class LearnedEncoder:
         self.scene = scene
         self.grid = tuple(grid)
         self.net = net.eval()
+        self.nets = [self.net]  #: the networks whose softmax is averaged (ensemble_of: several)
         self.config = cfg
         self.camera = camera
         self.input_size = (camera.width, camera.height)
@@ -134,9 +135,36 @@ class LearnedEncoder:
         """(P, O + 1) float32 softmax over the map's objects and "none" (last), row-major."""
         x = torch.from_numpy(self._input(frame, key))[None]
         with torch_threads(self.config.encode_threads), torch.no_grad():
-            logits = self.net(x)[0]
-        p = torch.softmax(logits, 0).reshape(logits.shape[0], -1).T
+            p = torch.softmax(self.nets[0](x)[0], 0)
+            if len(self.nets) > 1:
+                for net in self.nets[1:]:
+                    p = p + torch.softmax(net(x)[0], 0)
+                p = p / len(self.nets)
+        p = p.reshape(p.shape[0], -1).T
         return np.ascontiguousarray(p.numpy(), dtype=np.float32)
+
+    @classmethod
+    def ensemble_of(cls, members: list["LearnedEncoder"], config: LearnedEncoderConfig,
+                    seconds: float = 0.0) -> "LearnedEncoder":
+        """One encoder averaging the softmax outputs of ``members`` (``config.ensemble`` of
+        them, all for one map, grid and training camera). Its report: loaded if every member
+        was, the members' render and train seconds summed, their mean held-out accuracy, the
+        first member's file (``member_reports`` has each)."""
+        first = members[0]
+        for m in members[1:]:
+            if m.scene is not first.scene and map_content_hash(m.scene) != map_content_hash(first.scene):
+                raise ValueError("ensemble members were trained for different maps")
+            if m.grid != first.grid or m.input_size != first.input_size:
+                raise ValueError("ensemble members have different patch grids or input sizes")
+        enc = cls(first.scene, first.grid, first.net, config, first.camera)
+        enc.nets = [m.net for m in members]
+        reps = [m.report for m in members]
+        enc.member_reports = reps
+        if all(r is not None for r in reps):
+            enc.report = TrainReport(all(r.loaded for r in reps), seconds or sum(r.seconds for r in reps),
+                                     sum(r.render_seconds for r in reps), sum(r.train_seconds for r in reps),
+                                     float(np.mean([r.held_out_accuracy for r in reps])), reps[0].path)
+        return enc
 
     def encode(self, frame, key: str) -> PatchEmbeddings:
         prob = self.probabilities(frame, key)
@@ -166,6 +194,8 @@ class LearnedEncoder:
 
     # ---- storage -------------------------------------------------------------------------
     def save(self, path: Path, key: str) -> None:
+        if len(self.nets) > 1:
+            raise ValueError("an ensemble is stored as its members' files (one per seed), not as one file")
         sd = self.net.state_dict()
         arrays = {f"w/{k}": (v.numpy().astype(np.float16) if v.is_floating_point() else v.numpy())
                   for k, v in sd.items()}
@@ -237,6 +267,10 @@ def train_encoder(scene: SceneGraph, grid: tuple[int, int], cfg: LearnedEncoderC
                   camera: Intrinsics | None = None, progress: Progress | None = None) -> LearnedEncoder:
     """Render training views of ``scene`` and train an encoder (no cache)."""
     cfg = (cfg or LearnedEncoderConfig()).validate()
+    if cfg.ensemble > 1:
+        t0 = time.perf_counter()
+        members = [train_encoder(scene, grid, m, camera, progress) for m in cfg.members()]
+        return LearnedEncoder.ensemble_of(members, cfg, time.perf_counter() - t0)
     grid = _check_grid(grid)
     if not scene.objects:
         raise ValueError(f"scene {scene.name!r} has no objects to learn")
@@ -266,6 +300,9 @@ def load_or_train(scene: SceneGraph, grid: tuple[int, int], config: LearnedEncod
     """
     t0 = time.perf_counter()
     cfg = (config or LearnedEncoderConfig()).validate()
+    if cfg.ensemble > 1:  # each member trained and cached as a single network
+        members = [load_or_train(scene, grid, m, cache_dir, progress, camera) for m in cfg.members()]
+        return LearnedEncoder.ensemble_of(members, cfg, time.perf_counter() - t0)
     grid = _check_grid(grid)
     intr = training_camera(grid, cfg, camera)
     key = cache_key(scene, grid, cfg, intr)
