@@ -293,3 +293,9 @@ def test_an_ensemble_through_the_lookup_names_every_member(trained, scene, camer
     assert len(enc.nets) == 2 and src.key == key and len(key.split("+")) == 2
     assert src.source in ("cache", "trained") and src.path.count(" + ") == 1
     assert locate_learned(scene, None, GRID, camera, cfg, cache)[2] == "cache"
+
+
+def test_the_ensemble_preset_is_two_default_networks():
+    cfg = preset("ensemble")
+    assert cfg.ensemble == 2 and replace(cfg, ensemble=1) == preset("default")
+    assert [m.seed for m in cfg.members()] == [0, 1] and all(m.ensemble == 1 for m in cfg.members())

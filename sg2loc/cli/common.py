@@ -116,4 +116,5 @@ def add_run_options(sp) -> None:
 def add_learned_options(sp) -> None:
     """--encoder-preset."""
     sp.add_argument("--encoder-preset", default="default", metavar="NAME",
-                    help="learned encoder config preset: default, or tiny (seconds; tests)")
+                    help="learned encoder config preset: default, ensemble (two networks averaged: twice the time), "
+                         "or tiny (seconds; tests)")

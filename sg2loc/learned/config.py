@@ -170,9 +170,13 @@ class LearnedEncoderConfig:
         return self
 
 
-#: Named presets: "default" (the measured configuration), "tiny" (a few seconds, for tests).
+#: Named presets: "default" (the measured configuration), "ensemble" (two default networks,
+#: softmax averaged: twice the training and encoding time; on ScanNet's every-window
+#: evaluation 0.87 -> 1.00 same-scan and 0.57 / 0.61 -> 0.70 rescan, docs/learned-encoder.md,
+#: "Instances"), "tiny" (a few seconds, for tests).
 PRESETS = {
     "default": LearnedEncoderConfig(),
+    "ensemble": LearnedEncoderConfig(ensemble=2),
     "tiny": LearnedEncoderConfig(n_views=100, n_holdout=30, steps=100, batch_size=8, width=16,
                                  emb_dim=16, lr=1e-2, photometric=0.3, depth_noise=0.5),
 }
