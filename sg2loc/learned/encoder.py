@@ -103,6 +103,7 @@ class LearnedEncoder:
         self.grid = tuple(grid)
         self.net = net.eval()
         self.nets = [self.net]  #: the networks whose softmax is averaged (ensemble_of: several)
+        self.member_reports: list[TrainReport] = []  #: an ensemble's members' reports (ensemble_of)
         self.config = cfg
         self.camera = camera
         self.input_size = (camera.width, camera.height)
