@@ -137,10 +137,9 @@ class LearnedEncoder:
         x = torch.from_numpy(self._input(frame, key))[None]
         with torch_threads(self.config.encode_threads), torch.no_grad():
             p = torch.softmax(self.nets[0](x)[0], 0)
-            if len(self.nets) > 1:
-                for net in self.nets[1:]:
-                    p = p + torch.softmax(net(x)[0], 0)
-                p = p / len(self.nets)
+            for net in self.nets[1:]:
+                p = p + torch.softmax(net(x)[0], 0)
+            p = p / len(self.nets)  # exact for one network (x / 1)
         p = p.reshape(p.shape[0], -1).T
         return np.ascontiguousarray(p.numpy(), dtype=np.float32)
 
