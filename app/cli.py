@@ -19,7 +19,8 @@ def add_parser(subparsers) -> None:
                    help="filter steps running at once over all sessions (default min(4, CPUs))")
     s.add_argument("--encoder-preset", default="default", metavar="NAME",
                    help="config preset of the learned encoder the encoder picker trains when a map has none "
-                        "shipped or cached: default, ensemble (two networks averaged), or tiny (seconds)")
+                        "shipped or cached: default (two networks averaged), single (one: half the time), "
+                        "or tiny (seconds)")
     s.set_defaults(fn=cmd_serve)
 
 

@@ -244,12 +244,13 @@ def test_shipped_encoders_are_what_save_writes_now(root, tmp_path):
     from pathlib import Path
 
     files = sorted(Path(default_root()).glob("*/map/encoders/*.npz"))
-    assert len(files) == 4
+    assert len(files) == 8  # two networks (seeds 0 and 1) for each of the four maps
     for f in files:
         with np.load(f) as z:
             meta = json.loads(bytes(z["meta"]))
-        assert "render_supersample" not in meta["config"]
+        assert "render_supersample" not in meta["config"] and "ensemble" not in meta["config"]
         enc = LearnedEncoder.load(f, root.scene_graph(meta["map"]))
+        assert enc.config.ensemble == 1 and len(enc.nets) == 1
         enc.save(tmp_path / f.name, meta["key"])
         assert (tmp_path / f.name).read_bytes() == f.read_bytes(), f.name
 
@@ -261,8 +262,10 @@ def test_an_ensemble_averages_its_members_which_are_the_single_network_files(tra
     cfg = replace(preset("tiny"), ensemble=2)
     intr = training_camera(GRID, cfg, camera)
     assert cache_key(scene, GRID, replace(cfg, ensemble=1), intr) == cache_key(scene, GRID, preset("tiny"), intr)
-    ens = load_or_train(scene, GRID, cfg, cache, camera=camera)
+    calls = []
+    ens = load_or_train(scene, GRID, cfg, cache, camera=camera, progress=lambda *a: calls.append(a))
     assert len(ens.nets) == 2 and not ens.report.loaded  # member 1 was trained now
+    assert {c[0] for c in calls} == {"render 2/2", "train 2/2"}  # member 0 was loaded
     assert ens.member_reports[0].loaded and ens.member_reports[0].path == enc.report.path
     one = load_or_train(scene, GRID, replace(preset("tiny"), seed=1), cache, camera=camera)
     assert one.report.loaded and one.report.path == ens.member_reports[1].path
@@ -295,7 +298,39 @@ def test_an_ensemble_through_the_lookup_names_every_member(trained, scene, camer
     assert locate_learned(scene, None, GRID, camera, cfg, cache)[2] == "cache"
 
 
-def test_the_ensemble_preset_is_two_default_networks():
-    cfg = preset("ensemble")
-    assert cfg.ensemble == 2 and replace(cfg, ensemble=1) == preset("default")
+def test_the_default_is_two_networks_keyed_as_single_ones():
+    """The default averages two networks (seeds 0 and 1); each member's key and stored record
+    are those of the single-network format (``ensemble`` left out at 1), so the preset
+    ``single`` is member 0 and files written before the default changed are still found."""
+    cfg = preset("default")
+    assert cfg.ensemble == 2 and preset("single") == replace(cfg, ensemble=1)
     assert [m.seed for m in cfg.members()] == [0, 1] and all(m.ensemble == 1 for m in cfg.members())
+    assert cfg.members()[0] == preset("single") and preset("tiny").ensemble == 1
+    for m in cfg.members():
+        assert "ensemble" not in m.weights_dict() and "ensemble" not in m.stable_dict()
+    assert cfg.weights_dict() == cfg.members()[0].weights_dict()  # ensemble never changes a network
+    # a stored record without the field is one network, whatever the default is now
+    assert LearnedEncoderConfig.from_record(preset("single").stable_dict()) == preset("single")
+    assert LearnedEncoderConfig.from_dict(preset("single").stable_dict()).ensemble == 2
+
+
+def test_every_sample_map_ships_both_networks_of_the_default(root):
+    """The default lookup finds every member of every sample map shipped next to the map, so
+    the explorer and `--encoder learned` on the sample scenes never train."""
+    from sg2loc.core.config import LocalizerConfig
+    from sg2loc.experiments.windows import pairings
+    from sg2loc.learned.choice import learned_encoder, locate_learned
+
+    grid, seen = tuple(LocalizerConfig().patch_grid), set()
+    for pr in pairings(root, None):
+        if pr.map_scene in seen:
+            continue
+        seen.add(pr.map_scene)
+        sg = root.scene_graph(pr.map_scene)
+        cam = root.sequence(pr.query_scene, root.scenes[pr.query_scene].sequences[0]).intrinsics
+        folder = root.root / pr.map_scene / "map"
+        for m in preset("default").members():
+            assert locate_learned(sg, folder, grid, cam, m, "/nonexistent")[2] == "shipped", (pr.map_scene, m.seed)
+        enc, src = learned_encoder(sg, folder, grid, cam, preset("default"), "/nonexistent")
+        assert src.source == "shipped" and len(enc.nets) == 2 and enc.config.ensemble == 2
+    assert len(seen) == 4

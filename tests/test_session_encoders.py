@@ -115,3 +115,20 @@ def test_a_trainer_that_ends_at_once_does_not_break_the_start_event(session, mon
     s.configure(encoder={"kind": "learned"}).result()
     assert rec.events[0] == ("encoder", {"training": {"map": "tiny", "stage": "render", "done": 0, "total": 0}})
     wait_for(lambda: s.encoder_wanted == "simulated")
+
+
+def test_training_text_names_an_ensembles_member():
+    """The explorer's progress line: one network as before, an ensemble's member (stage
+    "train 2/2", sg2loc.learned.encoder.member_progress) by number."""
+    from app.viewer.controls import training_text
+    from sg2loc.learned.encoder import member_progress
+
+    assert training_text({"map": "m", "stage": "train", "done": 3, "total": 4}) == \
+        "learned encoder for map **m**: training 3/4 steps (75%)"
+    got = []
+    member_progress(lambda *a: got.append(a), 1, 2)("render", 5, 10)
+    assert got == [("render 2/2", 5, 10)]
+    assert training_text({"map": "m", "stage": got[0][0], "done": 5, "total": 10}) == \
+        "learned encoder for map **m**: network 2/2: rendering training views 5/10 views (50%)"
+    f = lambda *a: None  # noqa: E731
+    assert member_progress(f, 0, 1) is f and member_progress(None, 0, 2) is None

@@ -89,12 +89,15 @@ def encoder_text(session) -> str:
 
 
 def training_text(tr: dict) -> str:
-    """"learned encoder for map M: training 340/1500 steps (23 %)"."""
-    stage = "rendering training views" if tr.get("stage") == "render" else "training"
-    unit = "views" if tr.get("stage") == "render" else "steps"
+    """"learned encoder for map M: training 340/1500 steps (23 %)", with "network 2/2" for
+    an ensemble's second member (stage "train 2/2")."""
+    kind, _, member = str(tr.get("stage", "")).partition(" ")
+    stage = "rendering training views" if kind == "render" else "training"
+    unit = "views" if kind == "render" else "steps"
+    net = f" network {member}:" if member else ""
     done, total = int(tr.get("done", 0)), int(tr.get("total", 0))
     frac = f" ({done / total:.0%})" if total else ""
-    return f"learned encoder for map **{tr.get('map', '?')}**: {stage} {done}/{total or '?'} {unit}{frac}"
+    return f"learned encoder for map **{tr.get('map', '?')}**:{net} {stage} {done}/{total or '?'} {unit}{frac}"
 
 
 def ray_spacings(cfg, intr) -> list[int]:

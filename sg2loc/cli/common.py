@@ -87,8 +87,10 @@ def train_progress(quiet: bool):
             for b in bars.values():
                 b.close()
             bars.clear()
-            what = ("rendering training views", "view") if stage == "render" else ("training", "step")
-            bars[key] = tqdm(total=total, desc=f"learned encoder {map_name}: {what[0]}", unit=what[1],
+            kind, _, member = stage.partition(" ")  # "train 2/2": an ensemble's second network
+            what = ("rendering training views", "view") if kind == "render" else ("training", "step")
+            net = f" (network {member})" if member else ""
+            bars[key] = tqdm(total=total, desc=f"learned encoder {map_name}{net}: {what[0]}", unit=what[1],
                              file=sys.stderr, leave=True)
         b = bars[key]
         b.update(max(0, done - b.n))
@@ -116,5 +118,5 @@ def add_run_options(sp) -> None:
 def add_learned_options(sp) -> None:
     """--encoder-preset."""
     sp.add_argument("--encoder-preset", default="default", metavar="NAME",
-                    help="learned encoder config preset: default, ensemble (two networks averaged: twice the time), "
-                         "or tiny (seconds; tests)")
+                    help="learned encoder config preset: default (two networks, softmax averaged), single (one "
+                         "of them: half the time), or tiny (seconds; tests)")

@@ -178,12 +178,14 @@ def learned_encoder(scene, map_folder: str | Path | None, grid, camera, config=N
     docstring). ``force``: train anew and overwrite the cache file. -> (LearnedEncoder,
     LearnedSource)."""
     from . import LearnedEncoderConfig, train_encoder
-    from .encoder import LearnedEncoder, TrainReport
+    from .encoder import LearnedEncoder, TrainReport, member_progress
 
     cfg = (config or LearnedEncoderConfig()).validate()
     t0 = time.perf_counter()
     if cfg.ensemble > 1:
-        got = [learned_encoder(scene, map_folder, grid, camera, m, cache_dir, progress, force) for m in cfg.members()]
+        got = [learned_encoder(scene, map_folder, grid, camera, m, cache_dir,
+                               member_progress(progress, i, cfg.ensemble), force)
+               for i, m in enumerate(cfg.members())]
         accs = [src.held_out_accuracy for _, src in got]
         enc = LearnedEncoder.ensemble_of([e for e, _ in got], cfg, time.perf_counter() - t0)
         acc = None if any(a is None for a in accs) else float(np.mean(accs))

@@ -11,9 +11,10 @@ from dataclasses import asdict, dataclass, fields, replace
 
 #: Fields read only when encoding: not part of the weights' cache key (encoder.cache_key).
 OUTPUT_FIELDS = ("min_confidence", "embedding_mode", "encode_threads")
-#: Training fields added after the key format: left out of the key at their default (which
-#: trains exactly as before they existed), so earlier cache and shipped files stay valid.
-LATER_FIELDS = ("occluders", "render_supersample", "encode_threads", "ensemble")
+#: Fields added after the key format, with the value that behaves exactly as before they
+#: existed: left out of the key and the stored record at that value (even where the default
+#: is another one now, as for ``ensemble``), so earlier cache and shipped files stay valid.
+LATER_FIELDS = {"occluders": 0.0, "render_supersample": 1, "encode_threads": 1, "ensemble": 1}
 
 
 @dataclass(frozen=True)
@@ -92,12 +93,13 @@ class LearnedEncoderConfig:
     frame many times slower (docs/learned-encoder.md, "Time")."""
     seed: int = 0
     """Seed of pose sampling, augmentation and weight initialisation."""
-    ensemble: int = 1
+    ensemble: int = 2
     """Networks whose softmax outputs are averaged: members trained exactly as a single
     network with seeds ``seed``, ``seed + 1``, ... (each its own cache file, the first the
     single network's), so K networks take K times the training and encoding time. Averaging
     members reduces the spread between training runs of one recipe, which decides rotations
-    at the 2° threshold (docs/learned-encoder.md, "Instances")."""
+    at the 2° threshold (docs/learned-encoder.md, "Instances"). Two by default; 1 (the preset
+    ``single``) halves the time."""
     threads: int = 2
     """Torch threads while training (restored afterwards). Two on an idle
     2-core machine: 0.17 s per ScanNet step against 0.20 s with one (augmentation shares the
@@ -108,22 +110,22 @@ class LearnedEncoderConfig:
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items()}
 
     def stable_dict(self) -> dict:
-        """``to_dict`` without the ``LATER_FIELDS`` that are at their defaults: the record a
-        weights file stores, so a file trained the same way is byte-identical to one written
-        before those fields existed (the shipped encoders)."""
+        """``to_dict`` without the ``LATER_FIELDS`` that are at their earlier behaviour: the
+        record a weights file stores, so a file trained the same way is byte-identical to one
+        written before those fields existed (the shipped encoders)."""
         d = self.to_dict()
-        defaults = LearnedEncoderConfig()
-        for f in LATER_FIELDS:
-            if d[f] == getattr(defaults, f):
+        for f, earlier in LATER_FIELDS.items():
+            if d[f] == earlier:
                 del d[f]
         return d
 
     def weights_dict(self) -> dict:
-        """What the trained weights depend on (the cache key): ``stable_dict`` of this config
-        with the output fields at their defaults (so the older ones are keyed at their
-        defaults and ``encode_threads``, a later field, is left out)."""
+        """What one network's trained weights depend on (the cache key): ``stable_dict`` of
+        this config with the output fields at their defaults (so the older ones are keyed at
+        their defaults and ``encode_threads``, a later field, is left out) and ``ensemble`` 1
+        (an ensemble is its members, each keyed by its own ``members()`` config)."""
         defaults = LearnedEncoderConfig()
-        return replace(self, **{f: getattr(defaults, f) for f in OUTPUT_FIELDS}).stable_dict()
+        return replace(self, ensemble=1, **{f: getattr(defaults, f) for f in OUTPUT_FIELDS}).stable_dict()
 
     def members(self) -> list["LearnedEncoderConfig"]:
         """The single-network configs of an ensemble (seeds ``seed``, ``seed + 1``, ...);
@@ -138,11 +140,18 @@ class LearnedEncoderConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "LearnedEncoderConfig":
+        """A config from ``to_dict`` output; missing fields take their defaults."""
         names = {f.name for f in fields(cls)}
         unknown = sorted(set(d) - names)
         if unknown:
             raise ValueError(f"learned encoder config: unknown field {unknown[0]!r}")
         return cls(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items()})
+
+    @classmethod
+    def from_record(cls, d: dict) -> "LearnedEncoderConfig":
+        """The config a weights file's record (``stable_dict``) stores: a later field that is
+        missing was at its earlier value (a stored file is one network, ``ensemble`` 1)."""
+        return cls.from_dict({**LATER_FIELDS, **d})
 
     def validate(self) -> "LearnedEncoderConfig":
         checks = [
@@ -170,15 +179,15 @@ class LearnedEncoderConfig:
         return self
 
 
-#: Named presets: "default" (the measured configuration), "ensemble" (two default networks,
-#: softmax averaged: twice the training and encoding time; on ScanNet's every-window
-#: evaluation 0.87 -> 1.00 same-scan and 0.57 / 0.61 -> 0.70 rescan, docs/learned-encoder.md,
-#: "Instances"), "tiny" (a few seconds, for tests).
+#: Named presets: "default" (the measured configuration: two networks, softmax averaged; on
+#: ScanNet's every-window evaluation one network gives 0.87 same-scan and 0.57 / 0.61 rescan,
+#: two 1.00 and 0.70, docs/learned-encoder.md, "Instances"), "single" (one of them: half the
+#: training and encoding time), "tiny" (one small network in a few seconds, for tests).
 PRESETS = {
     "default": LearnedEncoderConfig(),
-    "ensemble": LearnedEncoderConfig(ensemble=2),
+    "single": LearnedEncoderConfig(ensemble=1),
     "tiny": LearnedEncoderConfig(n_views=100, n_holdout=30, steps=100, batch_size=8, width=16,
-                                 emb_dim=16, lr=1e-2, photometric=0.3, depth_noise=0.5),
+                                 emb_dim=16, lr=1e-2, photometric=0.3, depth_noise=0.5, ensemble=1),
 }
 
 

@@ -38,8 +38,16 @@ from .views import make_views, resize_depth, resize_rgb, training_camera
 #: Bump when the network, preprocessing or file layout changes: old cache files are ignored.
 FORMAT_VERSION = 1
 
-#: progress(stage, done, total): stage "render" (views rendered) or "train" (steps done).
+#: progress(stage, done, total): stage "render" (views rendered) or "train" (steps done); an
+#: ensemble's member i of K reports "render i/K" and "train i/K" (member_progress).
 Progress = Callable[[str, int, int], None]
+
+
+def member_progress(progress: Progress | None, i: int, k: int) -> Progress | None:
+    """``progress`` for member ``i`` (0-based) of an ensemble of ``k``: stages get " i+1/k"."""
+    if progress is None or k == 1:
+        return progress
+    return lambda stage, done, total: progress(f"{stage} {i + 1}/{k}", done, total)
 
 
 def default_cache_dir() -> Path:
@@ -221,7 +229,7 @@ class LearnedEncoder:
             raise ValueError(f"{path}: not a learned encoder file of version {FORMAT_VERSION}")
         if meta.get("map_hash") != map_content_hash(scene):
             raise ValueError(f"{path}: trained for another map (or the map {scene.name!r} changed)")
-        cfg = LearnedEncoderConfig.from_dict(meta["config"])
+        cfg = LearnedEncoderConfig.from_record(meta["config"])
         if config is not None:
             cfg = cfg.with_output_of(config)
         camera = Intrinsics.from_dict(meta["camera"])
@@ -269,7 +277,8 @@ def train_encoder(scene: SceneGraph, grid: tuple[int, int], cfg: LearnedEncoderC
     cfg = (cfg or LearnedEncoderConfig()).validate()
     if cfg.ensemble > 1:
         t0 = time.perf_counter()
-        members = [train_encoder(scene, grid, m, camera, progress) for m in cfg.members()]
+        members = [train_encoder(scene, grid, m, camera, member_progress(progress, i, cfg.ensemble))
+                   for i, m in enumerate(cfg.members())]
         return LearnedEncoder.ensemble_of(members, cfg, time.perf_counter() - t0)
     grid = _check_grid(grid)
     if not scene.objects:
@@ -301,7 +310,8 @@ def load_or_train(scene: SceneGraph, grid: tuple[int, int], config: LearnedEncod
     t0 = time.perf_counter()
     cfg = (config or LearnedEncoderConfig()).validate()
     if cfg.ensemble > 1:  # each member trained and cached as a single network
-        members = [load_or_train(scene, grid, m, cache_dir, progress, camera) for m in cfg.members()]
+        members = [load_or_train(scene, grid, m, cache_dir, member_progress(progress, i, cfg.ensemble), camera)
+                   for i, m in enumerate(cfg.members())]
         return LearnedEncoder.ensemble_of(members, cfg, time.perf_counter() - t0)
     grid = _check_grid(grid)
     intr = training_camera(grid, cfg, camera)

@@ -187,7 +187,8 @@ def ship_learned_encoders(out_dir: str | Path, scenes: tuple[str, ...] | None = 
                           log: Callable[[str], None] | None = None, progress=None) -> list[dict]:
     """Train (or keep) the learned encoder of every map the queries of ``scenes`` (default:
     all) are localised against, for their camera and the localizer's default patch grid, and
-    store it in ``<map scene>/map/encoders/``; other weights files there are removed.
+    store it in ``<map scene>/map/encoders/`` (an ensemble: every member's file); other
+    weights files there are removed.
 
     An up-to-date shipped file is kept; one already in the cache (same key) is copied.
     ``config``: a LearnedEncoderConfig (default: sg2loc.learned's). ``progress(map, stage,
@@ -198,7 +199,7 @@ def ship_learned_encoders(out_dir: str | Path, scenes: tuple[str, ...] | None = 
     from sg2loc.learned.choice import learned_encoder, locate_learned, shipped_dir
     from sg2loc.experiments.windows import pairings
     from ..learned import LearnedEncoderConfig
-    from ..learned.encoder import cache_path
+    from ..learned.encoder import cache_path, member_progress
 
     log = log or (lambda s: None)
     cfg = (config or LearnedEncoderConfig()).validate()
@@ -214,19 +215,23 @@ def ship_learned_encoders(out_dir: str | Path, scenes: tuple[str, ...] | None = 
             done.add((pr.map_scene, cam))
             sg = root.scene_graph(pr.map_scene)
             folder = shipped_dir(root.root / pr.map_scene / "map")
-            key, path, source = locate_learned(sg, folder.parent, grid, cam, cfg)
-            target = cache_path(folder, sg, key)
-            if source == "cache":
-                target.parent.mkdir(parents=True, exist_ok=True)
-                shutil.copyfile(path, target)
-            elif source == "trained":
-                cb = None if progress is None else (lambda st, d, t, m=pr.map_scene: progress(m, st, d, t))
-                enc, _ = learned_encoder(sg, None, grid, cam, cfg, cache_dir=folder, progress=cb)
-                acc = enc.report.held_out_accuracy
-                log(f"  learned encoder for map {pr.map_scene}: held-out render accuracy {acc:.1%}, "
-                    f"{enc.report.seconds:.0f} s")
-            keep.setdefault(folder, set()).add(target.name)
-            out.append({"map": pr.map_scene, "key": key, "path": str(target), "was": source})
+            for i, member in enumerate(cfg.members()):  # an ensemble ships each member's file
+                key, path, source = locate_learned(sg, folder.parent, grid, cam, member)
+                target = cache_path(folder, sg, key)
+                if source == "cache":
+                    target.parent.mkdir(parents=True, exist_ok=True)
+                    shutil.copyfile(path, target)
+                elif source == "trained":
+                    cb = None if progress is None else (
+                        lambda st, d, t, m=pr.map_scene: progress(m, st, d, t))
+                    enc, _ = learned_encoder(sg, None, grid, cam, member, cache_dir=folder,
+                                             progress=member_progress(cb, i, cfg.ensemble))
+                    acc = enc.report.held_out_accuracy
+                    log(f"  learned encoder for map {pr.map_scene} (seed {member.seed}): held-out render "
+                        f"accuracy {acc:.1%}, {enc.report.seconds:.0f} s")
+                keep.setdefault(folder, set()).add(target.name)
+                out.append({"map": pr.map_scene, "key": key, "seed": member.seed, "path": str(target),
+                            "was": source})
     for folder, names in keep.items():
         for stale in folder.glob("*.npz"):
             if stale.name not in names:
