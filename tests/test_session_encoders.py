@@ -132,3 +132,16 @@ def test_training_text_names_an_ensembles_member():
         "learned encoder for map **m**: network 2/2: rendering training views 5/10 views (50%)"
     f = lambda *a: None  # noqa: E731
     assert member_progress(f, 0, 1) is f and member_progress(None, 0, 2) is None
+
+
+def test_encoder_text_says_how_many_networks_are_averaged():
+    from types import SimpleNamespace as NS
+
+    from app.viewer.controls import encoder_text
+
+    src = {"map": "m", "source": "shipped", "key": "aaa+bbb", "held_out_accuracy": 0.5}
+    s = NS(encoder_kind="learned", encoder_wanted="learned", encoder_training=None, encoder_source=src,
+           pairing=NS(map_scene="m"))
+    assert "(shipped with the map; 2 networks averaged; held-out render accuracy 50%)" in encoder_text(s)
+    s.encoder_source = {**src, "key": "aaa"}
+    assert "(shipped with the map; held-out render accuracy 50%)" in encoder_text(s)
