@@ -333,4 +333,5 @@ def test_every_sample_map_ships_both_networks_of_the_default(root):
             assert locate_learned(sg, folder, grid, cam, m, "/nonexistent")[2] == "shipped", (pr.map_scene, m.seed)
         enc, src = learned_encoder(sg, folder, grid, cam, preset("default"), "/nonexistent")
         assert src.source == "shipped" and len(enc.nets) == 2 and enc.config.ensemble == 2
+        assert src.networks == 2 and src.as_dict()["networks"] == 2 and enc.net is enc.nets[0]
     assert len(seen) == 4

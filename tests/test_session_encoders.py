@@ -139,9 +139,9 @@ def test_encoder_text_says_how_many_networks_are_averaged():
 
     from app.viewer.controls import encoder_text
 
-    src = {"map": "m", "source": "shipped", "key": "aaa+bbb", "held_out_accuracy": 0.5}
+    src = {"map": "m", "source": "shipped", "key": "aaa+bbb", "held_out_accuracy": 0.5, "networks": 2}
     s = NS(encoder_kind="learned", encoder_wanted="learned", encoder_training=None, encoder_source=src,
            pairing=NS(map_scene="m"))
     assert "(shipped with the map; 2 networks averaged; held-out render accuracy 50%)" in encoder_text(s)
-    s.encoder_source = {**src, "key": "aaa"}
+    s.encoder_source = {**src, "key": "aaa", "networks": 1}
     assert "(shipped with the map; held-out render accuracy 50%)" in encoder_text(s)

@@ -80,7 +80,7 @@ def encoder_text(session) -> str:
         acc = src.get("held_out_accuracy")
         how = {"shipped": "shipped with the map", "cache": "from the cache", "trained": "trained now"}.get(
             src.get("source"), "")
-        n = len(str(src.get("key", "")).split("+"))  # an ensemble's key joins its members' keys
+        n = int(src.get("networks", 1))
         return (f"<small>learned encoder of map **{src.get('map', session.pairing.map_scene)}** ({how}"
                 + (f"; {n} networks averaged" if n > 1 else "")
                 + (f"; held-out render accuracy {acc:.0%}" if acc is not None else "")

@@ -113,6 +113,7 @@ class LearnedSource:
     path: str  #: the weights file
     seconds: float  #: to load (or train and save)
     held_out_accuracy: float | None  #: top-1 on held-out renders, as recorded at training
+    networks: int = 1  #: networks averaged (an ensemble: key and path join its members' with "+")
 
     def as_dict(self) -> dict:
         d = dict(self.__dict__)
@@ -178,20 +179,20 @@ def learned_encoder(scene, map_folder: str | Path | None, grid, camera, config=N
     docstring). ``force``: train anew and overwrite the cache file. -> (LearnedEncoder,
     LearnedSource)."""
     from . import LearnedEncoderConfig, train_encoder
-    from .encoder import LearnedEncoder, TrainReport, member_progress
+    from .encoder import LearnedEncoder, TrainReport, members_with_progress
 
     cfg = (config or LearnedEncoderConfig()).validate()
     t0 = time.perf_counter()
     if cfg.ensemble > 1:
-        got = [learned_encoder(scene, map_folder, grid, camera, m, cache_dir,
-                               member_progress(progress, i, cfg.ensemble), force)
-               for i, m in enumerate(cfg.members())]
+        got = [learned_encoder(scene, map_folder, grid, camera, m, cache_dir, mp, force)
+               for m, mp in members_with_progress(cfg, progress)]
         accs = [src.held_out_accuracy for _, src in got]
         enc = LearnedEncoder.ensemble_of([e for e, _ in got], cfg, time.perf_counter() - t0)
         acc = None if any(a is None for a in accs) else float(np.mean(accs))
         return enc, LearnedSource(scene.name, "+".join(src.key for _, src in got),
                                   _combined_source([src.source for _, src in got]),
-                                  " + ".join(src.path for _, src in got), time.perf_counter() - t0, acc)
+                                  " + ".join(src.path for _, src in got), time.perf_counter() - t0, acc,
+                                  len(got))
     key, path, source = locate_learned(scene, map_folder, grid, camera, cfg, cache_dir)
     if force and source != "trained":
         key, path, source = locate_learned(scene, None, grid, camera, cfg, cache_dir)

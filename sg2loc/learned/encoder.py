@@ -50,6 +50,12 @@ def member_progress(progress: Progress | None, i: int, k: int) -> Progress | Non
     return lambda stage, done, total: progress(f"{stage} {i + 1}/{k}", done, total)
 
 
+def members_with_progress(cfg: LearnedEncoderConfig, progress: Progress | None) -> list[tuple]:
+    """[(member config, its progress)] for each network of ``cfg``'s ensemble: what every
+    lookup (train, cache, shipped) builds one by one before ``LearnedEncoder.ensemble_of``."""
+    return [(m, member_progress(progress, i, cfg.ensemble)) for i, m in enumerate(cfg.members())]
+
+
 def default_cache_dir() -> Path:
     """$SG2LOC_CACHE_DIR/learned_encoders, else ~/.cache/sg2loc/learned_encoders."""
     root = os.environ.get("SG2LOC_CACHE_DIR")
@@ -109,8 +115,7 @@ class LearnedEncoder:
                  camera: Intrinsics, report: TrainReport | None = None):
         self.scene = scene
         self.grid = tuple(grid)
-        self.net = net.eval()
-        self.nets = [self.net]  #: the networks whose softmax is averaged (ensemble_of: several)
+        self.nets = [net.eval()]  #: the networks whose softmax is averaged (ensemble_of: several)
         self.member_reports: list[TrainReport] = []  #: an ensemble's members' reports (ensemble_of)
         self.config = cfg
         self.camera = camera
@@ -120,6 +125,11 @@ class LearnedEncoder:
         E = scene.embeddings
         self._emb = (E / np.maximum(np.linalg.norm(E, axis=1, keepdims=True), 1e-12)).astype(np.float32)
         self._gram = self._emb @ self._emb.T  #: (O, O) cosines between map objects
+
+    @property
+    def net(self) -> PatchNet:
+        """The first (for one network: the only) network."""
+        return self.nets[0]
 
     # ---- encoding ------------------------------------------------------------------------
     def _input(self, frame, key: str) -> np.ndarray:
@@ -277,8 +287,7 @@ def train_encoder(scene: SceneGraph, grid: tuple[int, int], cfg: LearnedEncoderC
     cfg = (cfg or LearnedEncoderConfig()).validate()
     if cfg.ensemble > 1:
         t0 = time.perf_counter()
-        members = [train_encoder(scene, grid, m, camera, member_progress(progress, i, cfg.ensemble))
-                   for i, m in enumerate(cfg.members())]
+        members = [train_encoder(scene, grid, m, camera, mp) for m, mp in members_with_progress(cfg, progress)]
         return LearnedEncoder.ensemble_of(members, cfg, time.perf_counter() - t0)
     grid = _check_grid(grid)
     if not scene.objects:
@@ -310,8 +319,8 @@ def load_or_train(scene: SceneGraph, grid: tuple[int, int], config: LearnedEncod
     t0 = time.perf_counter()
     cfg = (config or LearnedEncoderConfig()).validate()
     if cfg.ensemble > 1:  # each member trained and cached as a single network
-        members = [load_or_train(scene, grid, m, cache_dir, member_progress(progress, i, cfg.ensemble), camera)
-                   for i, m in enumerate(cfg.members())]
+        members = [load_or_train(scene, grid, m, cache_dir, mp, camera)
+                   for m, mp in members_with_progress(cfg, progress)]
         return LearnedEncoder.ensemble_of(members, cfg, time.perf_counter() - t0)
     grid = _check_grid(grid)
     intr = training_camera(grid, cfg, camera)

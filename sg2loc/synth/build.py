@@ -199,7 +199,7 @@ def ship_learned_encoders(out_dir: str | Path, scenes: tuple[str, ...] | None = 
     from sg2loc.learned.choice import learned_encoder, locate_learned, shipped_dir
     from sg2loc.experiments.windows import pairings
     from ..learned import LearnedEncoderConfig
-    from ..learned.encoder import cache_path, member_progress
+    from ..learned.encoder import cache_path, members_with_progress
 
     log = log or (lambda s: None)
     cfg = (config or LearnedEncoderConfig()).validate()
@@ -215,17 +215,15 @@ def ship_learned_encoders(out_dir: str | Path, scenes: tuple[str, ...] | None = 
             done.add((pr.map_scene, cam))
             sg = root.scene_graph(pr.map_scene)
             folder = shipped_dir(root.root / pr.map_scene / "map")
-            for i, member in enumerate(cfg.members()):  # an ensemble ships each member's file
+            cb = None if progress is None else (lambda st, d, t, m=pr.map_scene: progress(m, st, d, t))
+            for member, member_cb in members_with_progress(cfg, cb):  # an ensemble ships each member
                 key, path, source = locate_learned(sg, folder.parent, grid, cam, member)
                 target = cache_path(folder, sg, key)
                 if source == "cache":
                     target.parent.mkdir(parents=True, exist_ok=True)
                     shutil.copyfile(path, target)
                 elif source == "trained":
-                    cb = None if progress is None else (
-                        lambda st, d, t, m=pr.map_scene: progress(m, st, d, t))
-                    enc, _ = learned_encoder(sg, None, grid, cam, member, cache_dir=folder,
-                                             progress=member_progress(cb, i, cfg.ensemble))
+                    enc, _ = learned_encoder(sg, None, grid, cam, member, cache_dir=folder, progress=member_cb)
                     acc = enc.report.held_out_accuracy
                     log(f"  learned encoder for map {pr.map_scene} (seed {member.seed}): held-out render "
                         f"accuracy {acc:.1%}, {enc.report.seconds:.0f} s")
