@@ -3,7 +3,7 @@ query sequences the benchmark never uses (seq3, seq4: planned after seq0-2, so t
 from them). Choices of the learned encoder and of its settings are made on these, never on
 the reported seq0-seq2 (docs/learned-encoder.md).
 
-    python benchmarks/sample_tune_set.py OUT_DIR [SCENE ...]     # ~2-3 min per scene, 2 cores
+    python benchmarks/sample_tune_set.py OUT_DIR [SCENE ...] [--sequences 3,4]   # ~2-3 min per scene, 2 cores
 """
 from __future__ import annotations
 
@@ -26,17 +26,26 @@ def main(argv=None) -> int:
     ap.add_argument("out", type=Path)
     ap.add_argument("scenes", nargs="*", help=f"default: all ({', '.join(LY.SCENE_NAMES)})")
     ap.add_argument("--seed", type=int, default=0, help="the shipped scenes' seed (0): the same maps")
+    ap.add_argument("--sequences", default=",".join(map(str, TUNE_SEQUENCES)),
+                    help="query sequence indices to render (default 3,4; must be > 2: 0-2 are the benchmark's)")
     args = ap.parse_args(argv)
     names = args.scenes or list(LY.SCENE_NAMES)
     bad = [n for n in names if n not in LY.SCENE_NAMES]
     if bad:
         print(f"error: unknown scene {bad[0]!r} (have {', '.join(LY.SCENE_NAMES)})", file=sys.stderr)
         return 2
+    try:
+        seqs = tuple(sorted({int(x) for x in args.sequences.split(",") if x.strip()}))
+    except ValueError:
+        seqs = ()
+    if not seqs or min(seqs) < 3:
+        print(f"error: --sequences {args.sequences!r}: indices > 2 (0-2 are the benchmark's)", file=sys.stderr)
+        return 2
     args.out.mkdir(parents=True, exist_ok=True)
     index_path = args.out / "index.json"
     entries = {e["name"]: e for e in json.loads(index_path.read_text())["scenes"]} if index_path.is_file() else {}
     for name in names:
-        st = B.build_scene(name, args.out, args.seed, n_sequences=max(TUNE_SEQUENCES) + 1, only=TUNE_SEQUENCES,
+        st = B.build_scene(name, args.out, args.seed, n_sequences=max(seqs) + 1, only=seqs,
                            log=print)
         entries[name] = {"name": name, "rescan_of": st["rescan_of"], "sequences": st["sequences"]}
     index = {"scenes": [entries[n] for n in LY.SCENE_NAMES if n in entries],

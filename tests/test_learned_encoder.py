@@ -208,6 +208,27 @@ def test_pasted_occluders_label_what_they_cover_none_and_leave_the_rest():
     assert "occluders" in replace(LearnedEncoderConfig(), occluders=0.3).weights_dict()
 
 
+def test_relative_depth_is_scale_free_local_and_zero_where_invalid():
+    """train.relative_depth (``depth_input="relative"``): a box in front of a wall reads
+    negative and the wall about zero; multiplying every depth by a constant changes nothing;
+    invalid pixels are 0; the field is keyed only away from its earlier value ("metric")."""
+    from sg2loc.learned.train import prepare_input, relative_depth
+
+    d = np.full((48, 64), 3.0, np.float32)
+    d[16:32, 24:40] = 2.0  # a box 1 m in front of the wall
+    d[44:, :] = 0.0        # a hole
+    r = relative_depth(d, d > 0)
+    assert r[24, 32] < -0.4 and abs(r[4, 4]) < 0.25 and np.all(r[44:] == 0) and np.abs(r).max() <= 1.0
+    np.testing.assert_allclose(relative_depth(2.5 * d, d > 0), r, atol=1e-5)
+    rgb = np.full((48, 64, 3), 128, np.uint8)
+    x = prepare_input(rgb, d, replace(LearnedEncoderConfig(), use_depth=True, depth_input="relative"))
+    assert x.shape == (5, 48, 64) and np.array_equal(x[3], r) and np.array_equal(x[4], (d > 0).astype(np.float32))
+    assert "depth_input" not in LearnedEncoderConfig().weights_dict()
+    assert replace(LearnedEncoderConfig(), depth_input="relative").weights_dict()["depth_input"] == "relative"
+    with pytest.raises(ValueError, match="depth_input must be"):
+        replace(LearnedEncoderConfig(), depth_input="log").validate()
+
+
 def test_supersampled_renders_are_downsampled_like_photos(scene, camera):
     """views.render_views(supersample=2) equals the 2x render resampled by the photos' own
     functions (area-mean RGB, hole-aware depth), labels from the fine object ids; the
@@ -248,7 +269,7 @@ def test_shipped_encoders_are_what_save_writes_now(root, tmp_path):
     for f in files:
         with np.load(f) as z:
             meta = json.loads(bytes(z["meta"]))
-        assert "render_supersample" not in meta["config"] and "ensemble" not in meta["config"]
+        assert not {"render_supersample", "ensemble", "depth_members"} & set(meta["config"])
         enc = LearnedEncoder.load(f, root.scene_graph(meta["map"]))
         assert enc.config.ensemble == 1 and len(enc.nets) == 1
         enc.save(tmp_path / f.name, meta["key"])
@@ -286,6 +307,32 @@ def test_an_ensemble_averages_its_members_which_are_the_single_network_files(tra
     assert "\n" not in str(e.value)
 
 
+def test_a_depth_member_sees_relative_depth_and_the_rgb_member_ignores_depth(trained, scene, camera, root):
+    """``depth_members=1``: member 0 is the plain RGB network (the fixture's file), member 1 a
+    relative-depth network cached under its own single-network key; the ensemble feeds each
+    its own input, so it averages what each gives alone; without depth it still runs."""
+    enc, cache, _ = trained
+    cfg = replace(preset("tiny"), ensemble=2, depth_members=1)
+    m0, m1 = cfg.members()
+    assert m0 == preset("tiny") and (m1.use_depth, m1.depth_input, m1.seed, m1.depth_members) == (True, "relative", 1, 0)
+    assert cfg.weights_dict() == preset("tiny").weights_dict() and not cfg.single and preset("tiny").single
+    ens = load_or_train(scene, GRID, cfg, cache, camera=camera)
+    assert ens.member_reports[0].path == enc.report.path and [c.use_depth for c in ens.net_configs] == [False, True]
+    alone = load_or_train(scene, GRID, m1, cache, camera=camera)
+    assert alone.report.loaded and alone.report.path == ens.member_reports[1].path
+    f = _frame(root, 10)
+    want = (enc.probabilities(f, "k") + alone.probabilities(f, "k")) / 2
+    assert np.allclose(ens.probabilities(f, "k"), want, atol=1e-6)
+    flat = replace(f, depth=np.full_like(f.depth, 2.0))  # depth changes only the depth member
+    assert np.array_equal(enc.probabilities(flat, "k"), enc.probabilities(f, "k"))
+    assert not np.allclose(alone.probabilities(flat, "k"), alone.probabilities(f, "k"), atol=1e-4)
+    assert np.allclose(ens.probabilities(replace(f, depth=None), "k").sum(1), 1.0, atol=1e-5)
+    # the first member is never a depth member: one network is the plain one, keyed as such
+    assert replace(preset("tiny"), depth_members=1).members() == [preset("tiny")]
+    with pytest.raises(ValueError, match="depth_members must be in 0..7"):
+        replace(preset("tiny"), depth_members=9).validate()
+
+
 def test_an_ensemble_through_the_lookup_names_every_member(trained, scene, camera):
     from sg2loc.learned.choice import learned_encoder, locate_learned
 
@@ -299,15 +346,17 @@ def test_an_ensemble_through_the_lookup_names_every_member(trained, scene, camer
 
 
 def test_the_default_is_two_networks_keyed_as_single_ones():
-    """The default averages two networks (seeds 0 and 1); each member's key and stored record
-    are those of the single-network format (``ensemble`` left out at 1), so the preset
-    ``single`` is member 0 and files written before the default changed are still found."""
+    """The default averages two RGB networks (seeds 0 and 1); each member's key and stored
+    record are those of the single-network format (``ensemble`` and ``depth_members`` left
+    out), so the preset ``single`` is member 0 and files written before the default changed
+    are still found."""
     cfg = preset("default")
-    assert cfg.ensemble == 2 and preset("single") == replace(cfg, ensemble=1)
+    assert cfg.ensemble == 2 and cfg.depth_members == 0 and preset("single") == replace(cfg, ensemble=1)
     assert [m.seed for m in cfg.members()] == [0, 1] and all(m.ensemble == 1 for m in cfg.members())
+    assert not any(m.use_depth for m in cfg.members())
     assert cfg.members()[0] == preset("single") and preset("tiny").ensemble == 1
     for m in cfg.members():
-        assert "ensemble" not in m.weights_dict() and "ensemble" not in m.stable_dict()
+        assert not {"ensemble", "depth_members"} & (set(m.weights_dict()) | set(m.stable_dict()))
     assert cfg.weights_dict() == cfg.members()[0].weights_dict()  # ensemble never changes a network
     # a stored record without the field is one network, whatever the default is now
     assert LearnedEncoderConfig.from_record(preset("single").stable_dict()) == preset("single")
@@ -334,4 +383,5 @@ def test_every_sample_map_ships_both_networks_of_the_default(root):
         enc, src = learned_encoder(sg, folder, grid, cam, preset("default"), "/nonexistent")
         assert src.source == "shipped" and len(enc.nets) == 2 and enc.config.ensemble == 2
         assert src.networks == 2 and src.as_dict()["networks"] == 2 and enc.net is enc.nets[0]
+        assert src.depth_networks == 0 and [c.use_depth for c in enc.net_configs] == [False, False]
     assert len(seen) == 4

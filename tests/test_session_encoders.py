@@ -143,5 +143,7 @@ def test_encoder_text_says_how_many_networks_are_averaged():
     s = NS(encoder_kind="learned", encoder_wanted="learned", encoder_training=None, encoder_source=src,
            pairing=NS(map_scene="m"))
     assert "(shipped with the map; 2 networks averaged; held-out render accuracy 50%)" in encoder_text(s)
+    s.encoder_source = {**src, "depth_networks": 1}
+    assert "(shipped with the map; 2 networks averaged, 1 with depth; held-out render accuracy 50%)" in encoder_text(s)
     s.encoder_source = {**src, "key": "aaa", "networks": 1}
     assert "(shipped with the map; held-out render accuracy 50%)" in encoder_text(s)

@@ -80,9 +80,10 @@ def encoder_text(session) -> str:
         acc = src.get("held_out_accuracy")
         how = {"shipped": "shipped with the map", "cache": "from the cache", "trained": "trained now"}.get(
             src.get("source"), "")
-        n = int(src.get("networks", 1))
+        n, nd = int(src.get("networks", 1)), int(src.get("depth_networks", 0))
         return (f"<small>learned encoder of map **{src.get('map', session.pairing.map_scene)}** ({how}"
                 + (f"; {n} networks averaged" if n > 1 else "")
+                + (f", {nd} with depth" if n > 1 and nd else "; reads depth" if nd else "")
                 + (f"; held-out render accuracy {acc:.0%}" if acc is not None else "")
                 + "): reads only the query's RGB and depth; the panel shows its predictions and confidence</small>")
     if kind == "precomputed":

@@ -114,6 +114,7 @@ class LearnedSource:
     seconds: float  #: to load (or train and save)
     held_out_accuracy: float | None  #: top-1 on held-out renders, as recorded at training
     networks: int = 1  #: networks averaged (an ensemble: key and path join its members' with "+")
+    depth_networks: int = 0  #: of those, the ones that also read the query's depth
 
     def as_dict(self) -> dict:
         d = dict(self.__dict__)
@@ -158,7 +159,7 @@ def locate_learned(scene, map_folder: str | Path | None, grid, camera, config,
     from . import default_cache_dir
     from .encoder import cache_path
 
-    if config.ensemble > 1:  # each member is an ordinary single-network file
+    if not config.single:  # each member is an ordinary single-network file
         found = [locate_learned(scene, map_folder, grid, camera, m, cache_dir) for m in config.members()]
         missing = [f for f in found if f[2] == "trained"]
         return ("+".join(f[0] for f in found), (missing or found)[0][1],
@@ -183,7 +184,7 @@ def learned_encoder(scene, map_folder: str | Path | None, grid, camera, config=N
 
     cfg = (config or LearnedEncoderConfig()).validate()
     t0 = time.perf_counter()
-    if cfg.ensemble > 1:
+    if not cfg.single:
         got = [learned_encoder(scene, map_folder, grid, camera, m, cache_dir, mp, force)
                for m, mp in members_with_progress(cfg, progress)]
         accs = [src.held_out_accuracy for _, src in got]
@@ -192,7 +193,7 @@ def learned_encoder(scene, map_folder: str | Path | None, grid, camera, config=N
         return enc, LearnedSource(scene.name, "+".join(src.key for _, src in got),
                                   _combined_source([src.source for _, src in got]),
                                   " + ".join(src.path for _, src in got), time.perf_counter() - t0, acc,
-                                  len(got))
+                                  len(got), sum(src.depth_networks for _, src in got))
     key, path, source = locate_learned(scene, map_folder, grid, camera, cfg, cache_dir)
     if force and source != "trained":
         key, path, source = locate_learned(scene, None, grid, camera, cfg, cache_dir)
@@ -207,7 +208,8 @@ def learned_encoder(scene, map_folder: str | Path | None, grid, camera, config=N
         acc = _recorded_accuracy(path)
         enc.report = TrainReport(True, time.perf_counter() - t0, 0.0, 0.0,
                                  float("nan") if acc is None else acc, path)
-    return enc, LearnedSource(scene.name, key, source, str(path), time.perf_counter() - t0, acc)
+    return enc, LearnedSource(scene.name, key, source, str(path), time.perf_counter() - t0, acc,
+                              depth_networks=int(cfg.use_depth))
 
 
 # ------------------------------------------------------------------------------------------

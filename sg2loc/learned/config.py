@@ -14,7 +14,8 @@ OUTPUT_FIELDS = ("min_confidence", "embedding_mode", "encode_threads")
 #: Fields added after the key format, with the value that behaves exactly as before they
 #: existed: left out of the key and the stored record at that value (even where the default
 #: is another one now, as for ``ensemble``), so earlier cache and shipped files stay valid.
-LATER_FIELDS = {"occluders": 0.0, "render_supersample": 1, "encode_threads": 1, "ensemble": 1}
+LATER_FIELDS = {"occluders": 0.0, "render_supersample": 1, "encode_threads": 1, "ensemble": 1,
+                "depth_input": "metric", "depth_members": 0}
 
 
 @dataclass(frozen=True)
@@ -47,6 +48,10 @@ class LearnedEncoderConfig:
     # ---- network (model.py)
     use_depth: bool = False
     """Feed the query's depth (and its validity) to the network as well as RGB."""
+    depth_input: str = "metric"
+    """With ``use_depth``, what the depth channel holds: "metric" (Z x 0.25 per metre) or
+    "relative" (log depth minus its hole-aware local mean over a quarter of the image: which
+    surfaces stand in front of their surroundings, without the room's metric layout)."""
     width: int = 64
     """Channels of the network's context layers (at stride 8)."""
     emb_dim: int = 32
@@ -100,6 +105,13 @@ class LearnedEncoderConfig:
     members reduces the spread between training runs of one recipe, which decides rotations
     at the 2° threshold (docs/learned-encoder.md, "Instances"). Two by default; 1 (the preset
     ``single``) halves the time."""
+    depth_members: int = 0
+    """Of the ``ensemble`` members, the last this many (never the first: with ``ensemble`` 1
+    the one network is as configured) see the query's depth as relative depth
+    (``use_depth``, ``depth_input="relative"``); the others are as configured. Each is still
+    its own single-network file. 0 by default: one relative-depth member names more patches
+    right on hull-piece maps but localised no better (docs/learned-encoder.md, "A
+    relative-depth member")."""
     threads: int = 2
     """Torch threads while training (restored afterwards). Two on an idle
     2-core machine: 0.17 s per ScanNet step against 0.20 s with one (augmentation shares the
@@ -125,14 +137,22 @@ class LearnedEncoderConfig:
         their defaults and ``encode_threads``, a later field, is left out) and ``ensemble`` 1
         (an ensemble is its members, each keyed by its own ``members()`` config)."""
         defaults = LearnedEncoderConfig()
-        return replace(self, ensemble=1, **{f: getattr(defaults, f) for f in OUTPUT_FIELDS}).stable_dict()
+        return replace(self.members()[0], **{f: getattr(defaults, f) for f in OUTPUT_FIELDS}).stable_dict()
 
     def members(self) -> list["LearnedEncoderConfig"]:
-        """The single-network configs of an ensemble (seeds ``seed``, ``seed + 1``, ...);
-        ``[self]`` when ``ensemble`` is 1."""
-        if self.ensemble == 1:
+        """The single-network configs of an ensemble (seeds ``seed``, ``seed + 1``, ...; the
+        last ``depth_members`` with relative depth input); ``[self]`` for one plain network."""
+        if self.ensemble == 1 and self.depth_members == 0:
             return [self]
-        return [replace(self, ensemble=1, seed=self.seed + i) for i in range(self.ensemble)]
+        first_depth = max(1, self.ensemble - self.depth_members)
+        return [replace(self, ensemble=1, depth_members=0, seed=self.seed + i,
+                        **({"use_depth": True, "depth_input": "relative"} if i >= first_depth else {}))
+                for i in range(self.ensemble)]
+
+    @property
+    def single(self) -> bool:
+        """One network trained as configured (not an ensemble to fan out)."""
+        return self.members() == [self]
 
     def with_output_of(self, other: "LearnedEncoderConfig") -> "LearnedEncoderConfig":
         """This (training) config with ``other``'s output fields."""
@@ -169,9 +189,11 @@ class LearnedEncoderConfig:
             (0 <= self.label_smoothing < 1, "label_smoothing must be in [0, 1)"),
             (0 <= self.min_confidence <= 1, "min_confidence must be in [0, 1]"),
             (0 <= self.occluders <= 1, "occluders must be in [0, 1]"),
+            (self.depth_input in ("metric", "relative"), "depth_input must be 'metric' or 'relative'"),
             (self.embedding_mode in ("weighted", "top"), "embedding_mode must be 'weighted' or 'top'"),
             (self.threads >= 1 and self.encode_threads >= 1, "threads and encode_threads must be >= 1"),
             (1 <= self.ensemble <= 8, "ensemble must be in 1..8"),
+            (0 <= self.depth_members <= 7, "depth_members must be in 0..7"),
         ]
         for ok, msg in checks:
             if not ok:

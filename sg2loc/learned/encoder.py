@@ -53,7 +53,8 @@ def member_progress(progress: Progress | None, i: int, k: int) -> Progress | Non
 def members_with_progress(cfg: LearnedEncoderConfig, progress: Progress | None) -> list[tuple]:
     """[(member config, its progress)] for each network of ``cfg``'s ensemble: what every
     lookup (train, cache, shipped) builds one by one before ``LearnedEncoder.ensemble_of``."""
-    return [(m, member_progress(progress, i, cfg.ensemble)) for i, m in enumerate(cfg.members())]
+    ms = cfg.members()
+    return [(m, member_progress(progress, i, len(ms))) for i, m in enumerate(ms)]
 
 
 def default_cache_dir() -> Path:
@@ -116,6 +117,7 @@ class LearnedEncoder:
         self.scene = scene
         self.grid = tuple(grid)
         self.nets = [net.eval()]  #: the networks whose softmax is averaged (ensemble_of: several)
+        self.net_configs = [cfg]  #: each network's own (training) config: its input (depth or not)
         self.member_reports: list[TrainReport] = []  #: an ensemble's members' reports (ensemble_of)
         self.config = cfg
         self.camera = camera
@@ -132,7 +134,10 @@ class LearnedEncoder:
         return self.nets[0]
 
     # ---- encoding ------------------------------------------------------------------------
-    def _input(self, frame, key: str) -> np.ndarray:
+    def _input(self, frame, key: str, cfg: LearnedEncoderConfig | None = None) -> np.ndarray:
+        """The network input of ``frame`` for a network trained with ``cfg`` (default: this
+        encoder's config): (C, H, W) float32."""
+        cfg = cfg or self.config
         rgb = getattr(frame, "rgb", None)
         if not isinstance(rgb, np.ndarray) or rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
             desc = f"{rgb.dtype} {rgb.shape}" if isinstance(rgb, np.ndarray) else type(rgb).__name__
@@ -143,20 +148,24 @@ class LearnedEncoder:
             raise ValueError(f"{key}: image aspect {W}x{H} differs from the encoder's training camera "
                              f"({cw}x{ch}); retrain with this camera")
         depth = None
-        if self.config.use_depth and getattr(frame, "depth", None) is not None:
+        if cfg.use_depth and getattr(frame, "depth", None) is not None:
             d = np.asarray(frame.depth)
             if d.ndim != 2 or not np.issubdtype(d.dtype, np.floating):
                 raise ValueError(f"{key}: depth must be an (h, w) float array in metres, got {d.dtype} {d.shape}")
             depth = resize_depth(np.nan_to_num(d, nan=0.0, posinf=0.0, neginf=0.0), self.input_size)
-        return prepare_input(resize_rgb(rgb, self.input_size), depth, self.config)
+        return prepare_input(resize_rgb(rgb, self.input_size), depth, cfg)
 
     def probabilities(self, frame, key: str = "frame") -> np.ndarray:
         """(P, O + 1) float32 softmax over the map's objects and "none" (last), row-major."""
-        x = torch.from_numpy(self._input(frame, key))[None]
+        inputs: dict = {}  # one input per kind of network (RGB, metric or relative depth)
         with torch_threads(self.config.encode_threads), torch.no_grad():
-            p = torch.softmax(self.nets[0](x)[0], 0)
-            for net in self.nets[1:]:
-                p = p + torch.softmax(net(x)[0], 0)
+            p = None
+            for net, cfg in zip(self.nets, self.net_configs):
+                kind = (cfg.use_depth, cfg.depth_input if cfg.use_depth else None)
+                if kind not in inputs:
+                    inputs[kind] = torch.from_numpy(self._input(frame, key, cfg))[None]
+                q = torch.softmax(net(inputs[kind])[0], 0)
+                p = q if p is None else p + q
             p = p / len(self.nets)  # exact for one network (x / 1)
         p = p.reshape(p.shape[0], -1).T
         return np.ascontiguousarray(p.numpy(), dtype=np.float32)
@@ -176,6 +185,7 @@ class LearnedEncoder:
                 raise ValueError("ensemble members have different patch grids or input sizes")
         enc = cls(first.scene, first.grid, first.net, config, first.camera)
         enc.nets = [m.net for m in members]
+        enc.net_configs = [m.config for m in members]
         reps = [m.report for m in members]
         enc.member_reports = reps
         if all(r is not None for r in reps):
@@ -285,7 +295,7 @@ def train_encoder(scene: SceneGraph, grid: tuple[int, int], cfg: LearnedEncoderC
                   camera: Intrinsics | None = None, progress: Progress | None = None) -> LearnedEncoder:
     """Render training views of ``scene`` and train an encoder (no cache)."""
     cfg = (cfg or LearnedEncoderConfig()).validate()
-    if cfg.ensemble > 1:
+    if not cfg.single:
         t0 = time.perf_counter()
         members = [train_encoder(scene, grid, m, camera, mp) for m, mp in members_with_progress(cfg, progress)]
         return LearnedEncoder.ensemble_of(members, cfg, time.perf_counter() - t0)
@@ -318,7 +328,7 @@ def load_or_train(scene: SceneGraph, grid: tuple[int, int], config: LearnedEncod
     """
     t0 = time.perf_counter()
     cfg = (config or LearnedEncoderConfig()).validate()
-    if cfg.ensemble > 1:  # each member trained and cached as a single network
+    if not cfg.single:  # each member trained and cached as a single network
         members = [load_or_train(scene, grid, m, cache_dir, mp, camera)
                    for m, mp in members_with_progress(cfg, progress)]
         return LearnedEncoder.ensemble_of(members, cfg, time.perf_counter() - t0)

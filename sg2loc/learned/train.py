@@ -47,8 +47,22 @@ def prepare_input(rgb: np.ndarray, depth: np.ndarray | None, cfg: LearnedEncoder
     if cfg.use_depth:
         d = np.zeros(rgb.shape[:2], np.float32) if depth is None else np.asarray(depth, np.float32)
         valid = d > 1e-3
-        chans += [(np.where(valid, d, 0.0) * DEPTH_SCALE)[None], valid[None].astype(np.float32)]
+        dc = relative_depth(d, valid) if cfg.depth_input == "relative" else np.where(valid, d, 0.0) * DEPTH_SCALE
+        chans += [dc[None], valid[None].astype(np.float32)]
     return np.ascontiguousarray(np.concatenate(chans, 0), dtype=np.float32)
+
+
+def relative_depth(d: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """(H, W) Z-depth and its validity -> (H, W) float32: 2 (log d - log of the valid depths'
+    Gaussian mean around it, sigma a quarter of the width), clipped to +-1, 0 where invalid.
+    Scale-free and local: a cabinet in front of a wall reads the same from any distance."""
+    logd = np.where(valid, np.log(np.maximum(d, 1e-3)), 0.0).astype(np.float32)
+    w = valid.astype(np.float32)
+    sig = 0.25 * d.shape[1]
+    num = cv2.GaussianBlur(logd, (0, 0), sig, borderType=cv2.BORDER_REFLECT)
+    den = cv2.GaussianBlur(w, (0, 0), sig, borderType=cv2.BORDER_REFLECT)
+    rel = np.clip(2.0 * (logd - num / np.maximum(den, 1e-3)), -1.0, 1.0)
+    return np.where(valid & (den > 1e-3), rel, 0.0).astype(np.float32)
 
 
 # ------------------------------------------------------------------------------------------
