@@ -157,7 +157,9 @@ class LearnedEncoder:
 
     def probabilities(self, frame, key: str = "frame") -> np.ndarray:
         """(P, O + 1) float32 softmax over the map's objects and "none" (last), row-major."""
-        inputs: dict = {}  # one input per kind of network (RGB, metric or relative depth)
+        # One input per kind of network (RGB, metric or relative depth): members differ only in
+        # seed and depth input (config.members), so these two fields decide what a net is fed.
+        inputs: dict = {}
         with torch_threads(self.config.encode_threads), torch.no_grad():
             p = None
             for net, cfg in zip(self.nets, self.net_configs):
