@@ -224,7 +224,7 @@ def test_relative_depth_is_scale_free_local_and_zero_where_invalid():
     x = prepare_input(rgb, d, replace(LearnedEncoderConfig(), use_depth=True, depth_input="relative"))
     assert x.shape == (5, 48, 64) and np.array_equal(x[3], r) and np.array_equal(x[4], (d > 0).astype(np.float32))
     assert "depth_input" not in LearnedEncoderConfig().weights_dict()
-    assert replace(LearnedEncoderConfig(), depth_input="relative").weights_dict()["depth_input"] == "relative"
+    assert replace(LearnedEncoderConfig(), use_depth=True, depth_input="relative").weights_dict()["depth_input"] == "relative"
     with pytest.raises(ValueError, match="depth_input must be"):
         replace(LearnedEncoderConfig(), depth_input="log").validate()
 
@@ -315,7 +315,7 @@ def test_a_depth_member_sees_relative_depth_and_the_rgb_member_ignores_depth(tra
     cfg = replace(preset("tiny"), ensemble=2, depth_members=1)
     m0, m1 = cfg.members()
     assert m0 == preset("tiny") and (m1.use_depth, m1.depth_input, m1.seed, m1.depth_members) == (True, "relative", 1, 0)
-    assert cfg.weights_dict() == preset("tiny").weights_dict() and not cfg.single and preset("tiny").single
+    assert cfg.weights_dict() == preset("tiny").weights_dict()
     ens = load_or_train(scene, GRID, cfg, cache, camera=camera)
     assert ens.member_reports[0].path == enc.report.path and [c.use_depth for c in ens.net_configs] == [False, True]
     alone = load_or_train(scene, GRID, m1, cache, camera=camera)
@@ -327,10 +327,13 @@ def test_a_depth_member_sees_relative_depth_and_the_rgb_member_ignores_depth(tra
     assert np.array_equal(enc.probabilities(flat, "k"), enc.probabilities(f, "k"))
     assert not np.allclose(alone.probabilities(flat, "k"), alone.probabilities(f, "k"), atol=1e-4)
     assert np.allclose(ens.probabilities(replace(f, depth=None), "k").sum(1), 1.0, atol=1e-5)
-    # the first member is never a depth member: one network is the plain one, keyed as such
-    assert replace(preset("tiny"), depth_members=1).members() == [preset("tiny")]
-    with pytest.raises(ValueError, match="depth_members must be in 0..7"):
-        replace(preset("tiny"), depth_members=9).validate()
+    # member 0 always reads RGB only, and relative depth needs the depth input: one-line errors
+    for bad, msg in (({"depth_members": 1}, "depth_members must be 0 or below ensemble"),
+                     ({"ensemble": 2, "depth_members": 2}, "depth_members must be 0 or below ensemble"),
+                     ({"depth_input": "relative"}, "depth_input='relative' needs use_depth")):
+        with pytest.raises(ValueError, match=msg) as e:
+            replace(preset("tiny"), **bad).validate()
+        assert "\n" not in str(e.value)
 
 
 def test_an_ensemble_through_the_lookup_names_every_member(trained, scene, camera):

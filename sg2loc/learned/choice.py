@@ -159,7 +159,7 @@ def locate_learned(scene, map_folder: str | Path | None, grid, camera, config,
     from . import default_cache_dir
     from .encoder import cache_path
 
-    if not config.single:  # each member is an ordinary single-network file
+    if config.ensemble > 1:  # each member is an ordinary single-network file
         found = [locate_learned(scene, map_folder, grid, camera, m, cache_dir) for m in config.members()]
         missing = [f for f in found if f[2] == "trained"]
         return ("+".join(f[0] for f in found), (missing or found)[0][1],
@@ -184,7 +184,7 @@ def learned_encoder(scene, map_folder: str | Path | None, grid, camera, config=N
 
     cfg = (config or LearnedEncoderConfig()).validate()
     t0 = time.perf_counter()
-    if not cfg.single:
+    if cfg.ensemble > 1:
         got = [learned_encoder(scene, map_folder, grid, camera, m, cache_dir, mp, force)
                for m, mp in members_with_progress(cfg, progress)]
         accs = [src.held_out_accuracy for _, src in got]

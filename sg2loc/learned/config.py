@@ -106,10 +106,10 @@ class LearnedEncoderConfig:
     at the 2° threshold (docs/learned-encoder.md, "Instances"). Two by default; 1 (the preset
     ``single``) halves the time."""
     depth_members: int = 0
-    """Of the ``ensemble`` members, the last this many (never the first: with ``ensemble`` 1
-    the one network is as configured) see the query's depth as relative depth
-    (``use_depth``, ``depth_input="relative"``); the others are as configured. Each is still
-    its own single-network file. 0 by default: one relative-depth member names more patches
+    """Of the ``ensemble`` members, the last this many (fewer than ``ensemble``: member 0 is
+    always as configured) see the query's depth as relative depth (``use_depth``,
+    ``depth_input="relative"``); the others are as configured. Each is still its own
+    single-network file. 0 by default: one relative-depth member names more patches
     right on hull-piece maps but localised no better (docs/learned-encoder.md, "A
     relative-depth member")."""
     threads: int = 2
@@ -141,18 +141,13 @@ class LearnedEncoderConfig:
 
     def members(self) -> list["LearnedEncoderConfig"]:
         """The single-network configs of an ensemble (seeds ``seed``, ``seed + 1``, ...; the
-        last ``depth_members`` with relative depth input); ``[self]`` for one plain network."""
-        if self.ensemble == 1 and self.depth_members == 0:
+        last ``depth_members`` with relative depth input); ``[self]`` when ``ensemble`` is 1."""
+        if self.ensemble == 1:
             return [self]
-        first_depth = max(1, self.ensemble - self.depth_members)
+        first_depth = self.ensemble - self.depth_members
         return [replace(self, ensemble=1, depth_members=0, seed=self.seed + i,
                         **({"use_depth": True, "depth_input": "relative"} if i >= first_depth else {}))
                 for i in range(self.ensemble)]
-
-    @property
-    def single(self) -> bool:
-        """One network trained as configured (not an ensemble to fan out)."""
-        return self.members() == [self]
 
     def with_output_of(self, other: "LearnedEncoderConfig") -> "LearnedEncoderConfig":
         """This (training) config with ``other``'s output fields."""
@@ -190,10 +185,12 @@ class LearnedEncoderConfig:
             (0 <= self.min_confidence <= 1, "min_confidence must be in [0, 1]"),
             (0 <= self.occluders <= 1, "occluders must be in [0, 1]"),
             (self.depth_input in ("metric", "relative"), "depth_input must be 'metric' or 'relative'"),
+            (self.use_depth or self.depth_input == "metric", "depth_input='relative' needs use_depth=true"),
             (self.embedding_mode in ("weighted", "top"), "embedding_mode must be 'weighted' or 'top'"),
             (self.threads >= 1 and self.encode_threads >= 1, "threads and encode_threads must be >= 1"),
             (1 <= self.ensemble <= 8, "ensemble must be in 1..8"),
-            (0 <= self.depth_members <= 7, "depth_members must be in 0..7"),
+            (0 <= self.depth_members < self.ensemble or self.depth_members == 0,
+             "depth_members must be 0 or below ensemble (member 0 reads RGB only)"),
         ]
         for ok, msg in checks:
             if not ok:

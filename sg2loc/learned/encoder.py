@@ -19,7 +19,7 @@ import json
 import os
 import re
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Callable
 
@@ -157,13 +157,11 @@ class LearnedEncoder:
 
     def probabilities(self, frame, key: str = "frame") -> np.ndarray:
         """(P, O + 1) float32 softmax over the map's objects and "none" (last), row-major."""
-        # One input per kind of network (RGB, metric or relative depth): members differ only in
-        # seed and depth input (config.members), so these two fields decide what a net is fed.
-        inputs: dict = {}
+        inputs: dict = {}  # members whose configs differ only in the seed share one input
         with torch_threads(self.config.encode_threads), torch.no_grad():
             p = None
             for net, cfg in zip(self.nets, self.net_configs):
-                kind = (cfg.use_depth, cfg.depth_input if cfg.use_depth else None)
+                kind = replace(cfg, seed=0)
                 if kind not in inputs:
                     inputs[kind] = torch.from_numpy(self._input(frame, key, cfg))[None]
                 q = torch.softmax(net(inputs[kind])[0], 0)
@@ -297,7 +295,7 @@ def train_encoder(scene: SceneGraph, grid: tuple[int, int], cfg: LearnedEncoderC
                   camera: Intrinsics | None = None, progress: Progress | None = None) -> LearnedEncoder:
     """Render training views of ``scene`` and train an encoder (no cache)."""
     cfg = (cfg or LearnedEncoderConfig()).validate()
-    if not cfg.single:
+    if cfg.ensemble > 1:
         t0 = time.perf_counter()
         members = [train_encoder(scene, grid, m, camera, mp) for m, mp in members_with_progress(cfg, progress)]
         return LearnedEncoder.ensemble_of(members, cfg, time.perf_counter() - t0)
@@ -330,7 +328,7 @@ def load_or_train(scene: SceneGraph, grid: tuple[int, int], config: LearnedEncod
     """
     t0 = time.perf_counter()
     cfg = (config or LearnedEncoderConfig()).validate()
-    if not cfg.single:  # each member trained and cached as a single network
+    if cfg.ensemble > 1:  # each member trained and cached as a single network
         members = [load_or_train(scene, grid, m, cache_dir, mp, camera)
                    for m, mp in members_with_progress(cfg, progress)]
         return LearnedEncoder.ensemble_of(members, cfg, time.perf_counter() - t0)
