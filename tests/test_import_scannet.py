@@ -454,6 +454,12 @@ def test_cli_errors_are_one_line(tmp_path, capsys):
     assert main(["import", "scannet", str(tmp_path / "empty"), "--out", str(tmp_path / "o")]) == 2
     assert "no ScanNet mesh" in capsys.readouterr().err
     assert main(["import", "scannet", str(tmp_path / "empty"), "--out", str(tmp_path / "o"), "--rgb-size", "x"]) == 2
+    capsys.readouterr()
+    for flag, value, msg in [("--hull-colour-k", "0", "hull colour k must be >= 1"),
+                             ("--hull-max-edge", "-0.1", "hull max edge must be > 0 m")]:
+        assert main(["import", "scannet", str(tmp_path / "empty"), "--out", str(tmp_path / "o"), flag, value]) == 2
+        err = capsys.readouterr().err
+        assert msg in err and err.strip().count("\n") == 0, err
 
 
 def test_cli_eval_with_the_learned_encoder(imported, tmp_path, monkeypatch, capsys):
@@ -476,3 +482,47 @@ def test_cli_eval_with_the_learned_encoder(imported, tmp_path, monkeypatch, caps
     assert rec["map"] == M and rec["grid"] == [32, 24] and rec["source"] == "trained"
     assert rec["key"] in rec["path"] and (tmp_path / "cache" / "learned_encoders").is_dir()
     assert json.loads((out / "run.json").read_text())["encoder"] == "learned"
+
+
+def _grey_wall_with_red_corners(seed=0):
+    """A 0.5 m x 0.5 m grey wall (one hull cell) of 2,500 points whose four corner points are
+    red: the samples a hull corner takes its colour from under importer 1.0's rule."""
+    g = np.linspace(0.0, 0.5, 50)
+    X, Z = np.meshgrid(g, g)
+    pts = np.column_stack([X.ravel(), np.zeros(X.size), Z.ravel()]) * 0.999 + 1e-4
+    col = np.full((len(pts), 3), 128, np.uint8)
+    corners = [0, 49, 50 * 49, 50 * 50 - 1]
+    col[corners] = (255, 0, 0)
+    return pts, col
+
+
+def test_hull_vertices_take_the_mean_colour_of_their_nearest_points():
+    pts, col = _grey_wall_with_red_corners()
+    _, _, c1 = I.hull_pieces(pts, col, cell=0.6, colour_k=1)
+    _, _, c32 = I.hull_pieces(pts, col, cell=0.6, colour_k=32)
+    # one sample: the hull's corners are red; the mean of 32 neighbours is within a few grey
+    # levels of the wall's grey (one red point of 32 moves red by 127 / 32 < 4)
+    assert (c1[:, 0] == 255).any()
+    assert np.abs(c32.astype(int) - 128).max() <= 4
+
+
+def test_subdivided_hull_pieces_keep_the_surface_and_bound_the_edges():
+    rng = np.random.default_rng(1)
+    pts = rng.uniform(0, 0.45, (4000, 3))  # one box-like piece
+    V0, F0, _ = I.hull_pieces(pts, cell=0.5)
+    V, F, C = I.hull_pieces(pts, cell=0.5, max_edge=0.1)
+    m0, m = trimesh.Trimesh(V0, F0, process=False), trimesh.Trimesh(V, F, process=False)
+    edges = np.linalg.norm(V[F[:, [1, 2, 0]]] - V[F], axis=2)
+    assert edges.max() <= 0.1 + 1e-6 and len(F) > 4 * len(F0)
+    # the same closed surface, outward winding: same volume (positive), area and bounds
+    assert m.volume > 0 and abs(m.volume - m0.volume) < 1e-6 * max(1.0, m0.volume) + 1e-9
+    assert abs(m.area - m0.area) < 1e-5 and np.allclose(m.bounds, m0.bounds, atol=1e-6)
+    assert C.shape == (len(V), 3) and C.dtype == np.uint8
+
+
+@pytest.mark.parametrize("kw, msg", [({"colour_k": 0}, "colour_k must be >= 1"),
+                                     ({"max_edge": -0.1}, "max_edge must be > 0")])
+def test_hull_piece_options_are_checked(kw, msg):
+    pts, col = _grey_wall_with_red_corners()
+    with pytest.raises(ValueError, match=msg):
+        I.hull_pieces(pts, col, **kw)

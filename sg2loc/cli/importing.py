@@ -73,6 +73,7 @@ def cmd_import_scannet(args) -> int:
             args.scan_dir, args.out, scan=args.scan, labels=args.labels, frames=args.frames,
             topology=args.topology, map_scan=args.map_scan, map_transform=args.map_transform,
             rgb_size=_size(args.rgb_size), simplify=args.simplify, hull_cell=args.hull_cell,
+            hull_colour_k=args.hull_colour_k, hull_max_edge=args.hull_max_edge or None,
             step=args.frame_step, max_frames=args.max_frames, max_gap_m=args.max_gap_m,
             max_gap_deg=args.max_gap_deg, min_frames=args.min_frames,
             depth_extrinsics=args.depth_extrinsics, seed=args.seed, threads=args.threads, log=_log(args))
@@ -123,6 +124,10 @@ def add_import_parser(subparsers) -> None:
     p.add_argument("--map-scan", help="also import this rescan as the map the query frames are localised against")
     p.add_argument("--map-transform", help="4x4 text file, map(rescan) -> query frame (default: found alignment)")
     p.add_argument("--hull-cell", type=float, default=0.5, help="grid cell (m) of the convex-hull pieces of point-only maps")
+    p.add_argument("--hull-colour-k", type=int, default=32,
+                   help="hull vertices take the mean colour of their k nearest scan points (1: the nearest one's, importer 1.0)")
+    p.add_argument("--hull-max-edge", type=float, default=0.15,
+                   help="subdivide hull faces to edges of at most this (m) before colouring (0: no, importer 1.0)")
     p.add_argument("--depth-extrinsics", choices=("auto", "meta", "none"), default="auto",
                    help="depth->colour registration: export extrinsic files (auto), <scan>.txt colorToDepthExtrinsics (meta), none")
     _common(p, "648x484")

@@ -324,9 +324,19 @@ def topology_edges(path: Path) -> list[tuple[int, int, str]]:
 # Map objects
 
 
+#: Hull-piece colouring of point-only maps (importer 1.1): faces subdivided to 0.15 m edges and
+#: every vertex the mean colour of its 32 nearest scan points. Importer 1.0 coloured each hull
+#: vertex with the one nearest point (a corner sample, interpolated across up to ~0.7 m): the
+#: map at the GT pose then differed from the photos by 39 grey levels against 30 (docs/datasets.md).
+HULL_COLOUR_K = 32
+HULL_MAX_EDGE: float | None = 0.15
+
+
 def object_parts(lab: Labelled, simplify: float = 1.0, hull_cell: float = 0.5,
-                 min_points: int = 30) -> list[ObjectPart]:
-    """Per-object coarse meshes: faces sharing an instance (mesh), or hull pieces (points)."""
+                 min_points: int = 30, hull_colour_k: int = HULL_COLOUR_K,
+                 hull_max_edge: float | None = HULL_MAX_EDGE) -> list[ObjectPart]:
+    """Per-object coarse meshes: faces sharing an instance (mesh), or hull pieces (points;
+    ``hull_colour_k`` / ``hull_max_edge``: ``hull_pieces``' ``colour_k`` / ``max_edge``)."""
     parts = []
     if lab.faces is not None:
         split = I.split_by_instance(lab.xyz, lab.faces, lab.instance, lab.colors)
@@ -344,7 +354,8 @@ def object_parts(lab: Labelled, simplify: float = 1.0, hull_cell: float = 0.5,
             m = lab.instance == iid
             if m.sum() < min_points:
                 continue
-            V, F, C = I.hull_pieces(lab.xyz[m], lab.colors[m], cell=hull_cell)
+            V, F, C = I.hull_pieces(lab.xyz[m], lab.colors[m], cell=hull_cell, colour_k=hull_colour_k,
+                                    max_edge=hull_max_edge)
             if len(F) == 0:
                 continue
             nid, name, raw = lab.classes[iid]
@@ -568,7 +579,9 @@ def import_scannet(src: str | Path, out: str | Path, *, scan: str | None = None,
                    frames: str | Path | None = None, topology: str | Path | None = None,
                    map_scan: str | None = None, map_transform: str | Path | None = None,
                    rgb_size: tuple[int, int] | None = DEFAULT_RGB_SIZE, simplify: float = 1.0,
-                   hull_cell: float = 0.5, step: int | None = None, max_frames: int | None = None,
+                   hull_cell: float = 0.5, hull_colour_k: int = HULL_COLOUR_K,
+                   hull_max_edge: float | None = HULL_MAX_EDGE,
+                   step: int | None = None, max_frames: int | None = None,
                    max_gap_m: float = 0.6, max_gap_deg: float = 45.0, min_frames: int = 5,
                    depth_extrinsics: str = "auto", seed: int = 0, threads: int = 2,
                    log: Callable[[str], None] | None = None) -> dict:
@@ -577,6 +590,10 @@ def import_scannet(src: str | Path, out: str | Path, *, scan: str | None = None,
     Returns a summary (scenes, sequences, frames, skipped frames, objects, storage).
     """
     src, out = Path(src), Path(out)
+    if int(hull_colour_k) < 1:
+        raise DatasetError(f"hull colour k must be >= 1 (nearest scan points averaged), got {hull_colour_k}")
+    if hull_max_edge is not None and not hull_max_edge > 0:
+        raise DatasetError(f"hull max edge must be > 0 m (or none: no subdivision), got {hull_max_edge}")
     fq = find_files(src, scan, frames)
     if topology is not None:
         fq.topology = Path(topology)
@@ -640,7 +657,8 @@ def import_scannet(src: str | Path, out: str | Path, *, scan: str | None = None,
         lab_m = load_labels(fm, labels, geom)
         T, tsrc = rescan_transform(fq, fm, geom, Path(map_transform) if map_transform else None)
         match = match_instances(lab_q, T, lab_m)
-        parts_m = object_parts(lab_m, simplify=simplify, hull_cell=hull_cell)
+        parts_m = object_parts(lab_m, simplify=simplify, hull_cell=hull_cell, hull_colour_k=hull_colour_k,
+                               hull_max_edge=hull_max_edge)
         new_id = max(list(lab_q.classes) + list(lab_m.classes) + [0]) + 1000
         emb_m, kept = {}, []
         for p in parts_m:
@@ -660,7 +678,11 @@ def import_scannet(src: str | Path, out: str | Path, *, scan: str | None = None,
                   "alignment": tsrc,
                   "coarse_mesh": ("faces of the mesh whose three vertices share an instance id" if geom == "mesh"
                                   else f"point sets only: convex hulls of {hull_cell} m grid cells per object "
-                                       "(cells grown 5 cm so pieces overlap; flat pieces thickened 1 cm)"),
+                                       "(cells grown 5 cm so pieces overlap; flat pieces thickened 1 cm)"
+                                       + (f"; faces subdivided to edges <= {hull_max_edge} m" if hull_max_edge else "")
+                                       + ("; each vertex the colour of the nearest scan point" if hull_colour_k == 1
+                                          else f"; each vertex the mean colour of its {hull_colour_k} nearest "
+                                               "scan points")),
                   "frame": "the scan's own frame" if geom == "mesh" else "the scan's axis-aligned frame (vert_all)",
                   "instance_matching": (f"rescan instances matched to {X}'s by class + overlap after alignment: "
                                         f"{len(match)} of {len(parts_m)} matched; unmatched get id {new_id} + own id"),

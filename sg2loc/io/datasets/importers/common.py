@@ -9,7 +9,7 @@ from typing import Callable
 from sg2loc.core.scene import SceneFormatError
 
 
-IMPORTER_VERSION = "1.0"
+IMPORTER_VERSION = "1.1"  # 1.1: hull pieces subdivided and coloured by 32-point means
 
 
 class DatasetError(SceneFormatError):

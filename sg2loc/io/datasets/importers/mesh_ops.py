@@ -75,7 +75,8 @@ def simplify_mesh(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray, r
 
 
 def hull_pieces(points: np.ndarray, colors: np.ndarray | None = None, cell: float = 0.5,
-                margin: float = 0.05, thickness: float = 0.01, min_points: int = 4
+                margin: float = 0.05, thickness: float = 0.01, min_points: int = 4,
+                colour_k: int = 1, max_edge: float | None = None
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """A coarse closed mesh from an object's point set (no faces known): the convex hulls of
     the points in each cell of a ``cell``-metre grid, every cell grown by ``margin`` so that
@@ -83,9 +84,16 @@ def hull_pieces(points: np.ndarray, colors: np.ndarray | None = None, cell: floa
 
     A single convex hull would fill the room for an L-shaped wall or a corner counter; pieces
     keep such shapes. Flat pieces are thickened by ``thickness`` along their normal (qhull
-    fails on coplanar sets). Hull vertices take the colour of the nearest input point.
+    fails on coplanar sets). Hull vertices take the mean colour of their ``colour_k`` nearest
+    input points (1: the nearest point's, a single sample at the piece's corner). ``max_edge``
+    (m): faces are first subdivided (trimesh) until no edge is longer, so the colour can vary
+    within a piece instead of being interpolated across it.
     -> (V (n, 3) float32, F (m, 3) int32, C (n, 3) uint8).
     """
+    if int(colour_k) < 1:
+        raise ValueError(f"colour_k must be >= 1, got {colour_k}")
+    if max_edge is not None and not max_edge > 0:
+        raise ValueError(f"max_edge must be > 0 m, got {max_edge}")
     from scipy.spatial import ConvexHull, QhullError, cKDTree
 
     P = np.asarray(points, np.float64)
@@ -124,10 +132,19 @@ def hull_pieces(points: np.ndarray, colors: np.ndarray | None = None, cell: floa
         nr = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
         flip = np.einsum("ij,ij->i", nr, tri.mean(1) - cen) < 0
         F[flip] = F[flip][:, ::-1]
-        _, nn = tree.query(hv)
+        if max_edge is not None:
+            from trimesh.remesh import subdivide_to_size
+
+            hv, F = subdivide_to_size(hv, F, max_edge=max_edge)
+        if colour_k == 1:
+            _, nn = tree.query(hv)
+            col = C[nn]
+        else:
+            _, nn = tree.query(hv, k=min(int(colour_k), len(P)))
+            col = np.rint(C[nn].astype(np.float64).mean(1)).astype(np.uint8)
         Vs.append(hv)
         Fs.append(F + off)
-        Cs.append(C[nn])
+        Cs.append(col)
         off += len(hv)
     if not Vs:
         return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int32), np.zeros((0, 3), np.uint8)
