@@ -109,7 +109,7 @@ def _grey_world(x: np.ndarray) -> np.ndarray:
 def test_rescan_hull_colours_look_like_the_photos(real_import):
     """Importer 1.1 colours hull pieces from 32-point means on 0.15 m faces: rendered at the
     GT pose (64 x 48, grey-world, as the learned encoder sees it) the map differs from the
-    photos by ~30 grey levels on seq00 (29 on the frames here); importer 1.0 gave 39
+    photos by ~30 grey levels on seq00 (29 on the frames here); importer 1.0 gave 38
     (docs/datasets.md, "Hull-piece colours")."""
     from sg2loc.learned.views import render_views, resize_rgb
 

@@ -327,7 +327,7 @@ def topology_edges(path: Path) -> list[tuple[int, int, str]]:
 #: Hull-piece colouring of point-only maps (importer 1.1): faces subdivided to 0.15 m edges and
 #: every vertex the mean colour of its 32 nearest scan points. Importer 1.0 coloured each hull
 #: vertex with the one nearest point (a corner sample, interpolated across up to ~0.7 m): the
-#: map at the GT pose then differed from the photos by 39 grey levels against 30 (docs/datasets.md).
+#: map at the GT pose then differed from the photos by 38 grey levels against 30 (docs/datasets.md).
 HULL_COLOUR_K = 32
 HULL_MAX_EDGE: float | None = 0.15
 
