@@ -51,9 +51,9 @@ def score(enc, frames, grid, idx):
         per_net = [0] * len(enc.nets); ens = 0; tot = 0
         for (k, f), gt in zip(frames, gts):
             lab = gt >= 0
-            inp = torch.from_numpy(enc._input(f, k, enc.net_configs[0]))[None]
-            with torch.no_grad():
-                qs = [torch.softmax(n(inp)[0], 0) for n in enc.nets]
+            with torch.no_grad():  # each network its own input (RGB, or RGB + depth)
+                qs = [torch.softmax(n(torch.from_numpy(enc._input(f, k, c))[None])[0], 0)
+                      for n, c in zip(enc.nets, enc.net_configs)]
             O = enc.n_objects
             for i, q in enumerate(qs):
                 top = q.reshape(q.shape[0], -1).T[:, :O].argmax(1).numpy()

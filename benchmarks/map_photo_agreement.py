@@ -1,9 +1,9 @@
 """How much a map's colours look like the query photos: the map rendered at each frame's
 ground-truth pose against the photo, at the learned encoder's input size and normalisation.
 
-Per frame: the photo area-resampled to ``--size`` (as ``train.prepare_input`` sees it) and the
-map cast at the GT pose with the same camera, both grey-world normalised (each channel scaled
-so the image's mean is grey); the mean absolute difference (0-255 grey levels) over the pixels
+Per frame ``sg2loc.learned.views.photo_difference``: the photo area-resampled to ``--size``
+(as ``train.prepare_input`` sees it) and the map cast at the GT pose with the same camera,
+both grey-world normalised; the mean absolute difference (0-255 grey levels) over the pixels
 the map covers. The GT pose is read here only to measure the map; no encoder uses it.
 
 Used to choose how hull pieces are coloured (importer 1.1; docs/datasets.md, "Hull-piece
@@ -27,14 +27,7 @@ import numpy as np  # noqa: E402
 
 from sg2loc.experiments.evaluate import pairings  # noqa: E402
 from sg2loc.io.datasets.native import SampleRoot  # noqa: E402
-from sg2loc.learned.views import render_views, resize_rgb  # noqa: E402
-
-
-def grey_world(x: np.ndarray) -> np.ndarray:
-    """(H, W, 3) -> float32 with every channel's mean equal to the image's mean grey."""
-    x = x.astype(np.float32)
-    m = x.reshape(-1, 3).mean(0)
-    return x / np.maximum(m, 1.0) * m.mean()
+from sg2loc.learned.views import photo_difference  # noqa: E402
 
 
 def agreement(dataset: str, sequences: list[str] | None, size: tuple[int, int]) -> dict:
@@ -51,14 +44,11 @@ def agreement(dataset: str, sequences: list[str] | None, size: tuple[int, int]) 
             if sequences and s not in sequences:
                 continue
             seq = root.sequence(q, s)
-            cam = seq.intrinsics.scaled(*size)
             for k in range(len(seq)):
                 f = seq.frame(k)
-                v, _ = render_views(sg, (T @ f.world_from_cam_gt).astype(np.float32)[None], cam, (1, 1))
-                ok = v.depth[0] > 0
-                if ok.any():
-                    d = np.abs(grey_world(resize_rgb(f.rgb, size)) - grey_world(v.rgb[0]))[ok]
-                    errs.append(float(d.mean()))
+                e = photo_difference(sg, f.rgb, T @ f.world_from_cam_gt, seq.intrinsics, size)
+                if np.isfinite(e):
+                    errs.append(e)
             names.append(s)
         out["maps"][f"{pr.map_scene} ({q})"] = {
             "sequences": names, "frames": len(errs), "faces": int(sum(len(o.faces) for o in sg.objects)),

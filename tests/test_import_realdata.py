@@ -100,18 +100,12 @@ def test_rescan_map_points_only(real_import):
     assert np.median(agree) > 0.7
 
 
-def _grey_world(x: np.ndarray) -> np.ndarray:
-    x = x.astype(np.float32)
-    m = x.reshape(-1, 3).mean(0)
-    return x / np.maximum(m, 1.0) * m.mean()
-
-
 def test_rescan_hull_colours_look_like_the_photos(real_import):
     """Importer 1.1 colours hull pieces from 32-point means on 0.15 m faces: rendered at the
     GT pose (64 x 48, grey-world, as the learned encoder sees it) the map differs from the
     photos by ~30 grey levels on seq00 (29 on the frames here); importer 1.0 gave 38
     (docs/datasets.md, "Hull-piece colours")."""
-    from sg2loc.learned.views import render_views, resize_rgb
+    from sg2loc.learned.views import photo_difference
 
     out, _ = real_import
     root = SampleRoot(out)
@@ -122,14 +116,9 @@ def test_rescan_hull_colours_look_like_the_photos(real_import):
         assert e.max() <= 0.15 + 1e-5, o.label
     pr = [p for p in pairings(root) if p.query_scene == "scene0000_00"][0]
     seq = root.sequence("scene0000_00", root.scenes["scene0000_00"].sequences[0])
-    cam = seq.intrinsics.scaled(64, 48)
-    errs = []
-    for k in range(0, len(seq), 2):
-        f = seq.frame(k)
-        v, _ = render_views(sg_m, (pr.map_from_query @ f.world_from_cam_gt).astype(np.float32)[None], cam, (32, 24))
-        ok = v.depth[0] > 0
-        errs.append(np.abs(_grey_world(resize_rgb(f.rgb, (64, 48))) - _grey_world(v.rgb[0]))[ok].mean())
-    assert np.mean(errs) < 33.0, np.mean(errs)
+    errs = [photo_difference(sg_m, f.rgb, pr.map_from_query @ f.world_from_cam_gt, seq.intrinsics)
+            for f in (seq.frame(k) for k in range(0, len(seq), 2))]
+    assert np.isfinite(errs).all() and np.mean(errs) < 33.0, errs
 
 
 def test_cli_on_the_shared_folder(real_import, tmp_path, capsys):

@@ -520,9 +520,9 @@ def test_subdivided_hull_pieces_keep_the_surface_and_bound_the_edges():
     assert C.shape == (len(V), 3) and C.dtype == np.uint8
 
 
-@pytest.mark.parametrize("kw, msg", [({"colour_k": 0}, "colour_k must be >= 1"),
-                                     ({"max_edge": -0.1}, "max_edge must be > 0")])
+@pytest.mark.parametrize("kw, msg", [({"colour_k": 0}, "hull colour k must be >= 1"),
+                                     ({"max_edge": -0.1}, "hull max edge must be > 0 m")])
 def test_hull_piece_options_are_checked(kw, msg):
     pts, col = _grey_wall_with_red_corners()
-    with pytest.raises(ValueError, match=msg):
+    with pytest.raises(I.DatasetError, match=msg):
         I.hull_pieces(pts, col, **kw)

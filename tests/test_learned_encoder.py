@@ -388,3 +388,22 @@ def test_every_sample_map_ships_both_networks_of_the_default(root):
         assert src.networks == 2 and src.as_dict()["networks"] == 2 and enc.net is enc.nets[0]
         assert src.depth_networks == 0 and [c.use_depth for c in enc.net_configs] == [False, False]
     assert len(seen) == 4
+
+
+def test_photo_difference_is_zero_for_the_map_itself_blind_to_colour_casts_and_nan_off_the_map(root, scene, camera):
+    from sg2loc.learned.views import photo_difference, render_views
+
+    f = _frame(root)
+    pose = f.world_from_cam_gt  # symmetric's queries are localised against its own map
+    own, _ = render_views(scene, np.asarray(pose, np.float32)[None], camera, (16, 9))
+    d_own = photo_difference(scene, own.rgb[0], pose, camera)
+    d_photo = photo_difference(scene, f.rgb, pose, camera)
+    cast = np.clip(f.rgb.astype(np.float32) * np.array([0.7, 1.0, 1.2]), 0, 255).astype(np.uint8)
+    d_cast = photo_difference(scene, cast, pose, camera)
+    # the map's own render (resampled like a photo) is nearly itself; the detailed query
+    # photo differs by far more; a white-balance cast is (nearly) removed by grey-world
+    assert d_own < 3.0 and d_photo > 3 * d_own + 5.0
+    assert abs(d_cast - d_photo) < 0.1 * d_photo
+    away = np.array(pose, np.float64)
+    away[:3, 3] += 1000.0
+    assert np.isnan(photo_difference(scene, f.rgb, away, camera))

@@ -590,10 +590,7 @@ def import_scannet(src: str | Path, out: str | Path, *, scan: str | None = None,
     Returns a summary (scenes, sequences, frames, skipped frames, objects, storage).
     """
     src, out = Path(src), Path(out)
-    if int(hull_colour_k) < 1:
-        raise DatasetError(f"hull colour k must be >= 1 (nearest scan points averaged), got {hull_colour_k}")
-    if hull_max_edge is not None and not hull_max_edge > 0:
-        raise DatasetError(f"hull max edge must be > 0 m (or none: no subdivision), got {hull_max_edge}")
+    I.check_hull_options(hull_colour_k, hull_max_edge)  # before anything is read
     fq = find_files(src, scan, frames)
     if topology is not None:
         fq.topology = Path(topology)

@@ -11,7 +11,8 @@ query sequences and the native writer, one module a concern:
 - mesh_ops.py: :func:`split_by_instance` (faces whose three vertices share an instance id,
   re-indexed: the per-object meshes of README step 4), :func:`simplify_mesh` (quadric
   decimation), :func:`hull_pieces` (a coarse mesh from an object's *point set*: convex hulls
-  of overlapping grid cells, so an L-shaped wall stays L-shaped).
+  of overlapping grid cells, so an L-shaped wall stays L-shaped; subdivided and coloured by
+  k-point means, :func:`check_hull_options`).
 - scene_assembly.py: :func:`build_scene_graph`, :func:`floor_and_bounds`, :func:`write_scene_map`,
   :func:`update_index` (scenes + sequences -> native folders and ``index.json``).
 - label_projection.py: :class:`LabelProjector` ray-casts the labelled mesh (majority label per
@@ -37,8 +38,8 @@ from sg2loc.sim.vocabulary import NYU40_CATCH_ALL, NYU40_NAMES, nyu40_name
 from .common import IMPORTER_VERSION, DatasetError, say
 from .depth_registration import register_depth
 from .label_projection import LabelProjector
-from .mesh_ops import (ObjectPart, face_majority, hull_pieces, simplify_mesh, split_by_instance,
-                       transform_points)
+from .mesh_ops import (ObjectPart, check_hull_options, face_majority, hull_pieces, simplify_mesh,
+                       split_by_instance, transform_points)
 from .mesh_readers import ObjMesh, PlyData, PlyElement, read_obj, read_ply, texture_vertex_colors
 from .scene_assembly import build_scene_graph, floor_and_bounds, update_index, write_scene_map
 from .sequences import (JPEG_QUALITY, ODOMETRY_NOTE, FrameRecord, SequenceSpec, native_frame_id,
@@ -47,8 +48,8 @@ from .text_readers import orthonormalize, pose_is_valid, read_label_tsv, read_ma
 
 __all__ = [
     "NYU40_CATCH_ALL", "NYU40_NAMES", "nyu40_name", "IMPORTER_VERSION", "DatasetError", "say",
-    "register_depth", "LabelProjector", "ObjectPart", "face_majority", "hull_pieces", "simplify_mesh",
-    "split_by_instance", "transform_points", "ObjMesh", "PlyData", "PlyElement", "read_obj", "read_ply",
+    "register_depth", "LabelProjector", "ObjectPart", "check_hull_options", "face_majority", "hull_pieces",
+    "simplify_mesh", "split_by_instance", "transform_points", "ObjMesh", "PlyData", "PlyElement", "read_obj", "read_ply",
     "texture_vertex_colors", "build_scene_graph", "floor_and_bounds", "update_index", "write_scene_map",
     "JPEG_QUALITY", "ODOMETRY_NOTE", "FrameRecord", "SequenceSpec", "native_frame_id",
     "simulated_odometry", "split_sequences", "write_sequence", "orthonormalize", "pose_is_valid",

@@ -10,6 +10,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .common import DatasetError
+
 
 @dataclass
 class ObjectPart:
@@ -74,6 +76,14 @@ def simplify_mesh(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray, r
     return v.astype(np.float32), inv.reshape(-1, 3).astype(np.int32), np.asarray(colors)[nn].astype(np.uint8)
 
 
+def check_hull_options(colour_k: int, max_edge: float | None) -> None:
+    """``hull_pieces``' colouring options, checked (one-line ``DatasetError``)."""
+    if int(colour_k) < 1:
+        raise DatasetError(f"hull colour k must be >= 1 (scan points averaged per vertex), got {colour_k}")
+    if max_edge is not None and not max_edge > 0:
+        raise DatasetError(f"hull max edge must be > 0 m (or none: no subdivision), got {max_edge}")
+
+
 def hull_pieces(points: np.ndarray, colors: np.ndarray | None = None, cell: float = 0.5,
                 margin: float = 0.05, thickness: float = 0.01, min_points: int = 4,
                 colour_k: int = 1, max_edge: float | None = None
@@ -90,10 +100,7 @@ def hull_pieces(points: np.ndarray, colors: np.ndarray | None = None, cell: floa
     within a piece instead of being interpolated across it.
     -> (V (n, 3) float32, F (m, 3) int32, C (n, 3) uint8).
     """
-    if int(colour_k) < 1:
-        raise ValueError(f"colour_k must be >= 1, got {colour_k}")
-    if max_edge is not None and not max_edge > 0:
-        raise ValueError(f"max_edge must be > 0 m, got {max_edge}")
+    check_hull_options(colour_k, max_edge)
     from scipy.spatial import ConvexHull, QhullError, cKDTree
 
     P = np.asarray(points, np.float64)
@@ -136,12 +143,8 @@ def hull_pieces(points: np.ndarray, colors: np.ndarray | None = None, cell: floa
             from trimesh.remesh import subdivide_to_size
 
             hv, F = subdivide_to_size(hv, F, max_edge=max_edge)
-        if colour_k == 1:
-            _, nn = tree.query(hv)
-            col = C[nn]
-        else:
-            _, nn = tree.query(hv, k=min(int(colour_k), len(P)))
-            col = np.rint(C[nn].astype(np.float64).mean(1)).astype(np.uint8)
+        _, nn = tree.query(hv, k=min(int(colour_k), len(P)))
+        col = np.rint(C[nn.reshape(len(hv), -1)].astype(np.float64).mean(1)).astype(np.uint8)  # k = 1: exact
         Vs.append(hv)
         Fs.append(F + off)
         Cs.append(col)
