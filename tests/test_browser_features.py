@@ -71,17 +71,22 @@ def project(cam, xyz, bb):
     return u, v, z
 
 
-def clickable_particle(page, cam, snap, bb):
+def clickable_particle(page, cam, snap, bb, why: dict | None = None):
     """(index, u, v) of a displayed particle drawn alone on screen (no other particle within
     14 px except ones at the same spot), over the three.js canvas and not under a panel (the
-    panels are docked beside the canvas now, so most of its width is open; elementFromPoint checks)."""
+    panels are docked beside the canvas now, so most of its width is open; elementFromPoint checks).
+    ``why``: filled with the counts behind a None (particles, in view, crowded, covered)."""
     u, v, z = project(cam, snap.xyz, bb)
     uv = np.stack([u, v], 1)
     inside = (z > 0.2) & (u > bb["x"] + 0.1 * bb["width"]) & (u < bb["x"] + 0.9 * bb["width"]) \
         & (v > bb["y"] + 0.15 * bb["height"]) & (v < bb["y"] + 0.85 * bb["height"])
+    if why is not None:
+        why.update(particles=len(uv), in_view=int(inside.sum()), crowded=0, covered=0)
     for i in np.flatnonzero(inside):
         d = np.linalg.norm(uv - uv[i], axis=1)
         if np.any((d > 0.5) & (d < 14)):
+            if why is not None:
+                why["crowded"] += 1
             continue
         group = np.flatnonzero(d <= 0.5)  # duplicates (same position, another heading)
         on_canvas = page.evaluate(
@@ -89,6 +94,8 @@ def clickable_particle(page, cam, snap, bb):
             "&& (e.dataset.engine || '').startsWith('three.js'); }", [float(u[i]), float(v[i])])
         if on_canvas:
             return int(group.min()), float(u[i]), float(v[i])
+        if why is not None:
+            why["covered"] += 1
     return None
 
 
@@ -103,10 +110,14 @@ def test_inspector_click_on_a_particle(opened):
          60, "an update")
     snap = v.displayed()
     canvas = page.locator("canvas[data-engine^='three.js']")
-    bb = canvas.bounding_box()
-    pick = clickable_particle(page, v.client.camera, snap, bb)
-    assert pick is not None, "no particle stands alone on screen"
-    i, u, w = pick
+    why: dict = {}
+    # The client's camera and the page's overlays settle a moment after the update is drawn
+    # (one CI run of many found no free particle at once): look again for a few seconds.
+    try:
+        i, u, w = poll(lambda: clickable_particle(page, v.client.camera, snap, canvas.bounding_box(), why),
+                       10, "a particle alone on screen")
+    except AssertionError:
+        raise AssertionError(f"no particle stands alone on screen: {why}") from None
     v.inspector.last = None
     page.mouse.click(u, w)
     poll(lambda: v.last_pick is not None, 20, "the click to reach the server and hit a particle")
