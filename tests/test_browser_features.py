@@ -130,6 +130,7 @@ def test_inspector_click_on_a_particle(opened):
     page.get_by_text("Inspector", exact=True).first.click()
     page.get_by_text(f"particle of weight rank {i + 1}").first.wait_for(timeout=30_000)
     # A click on empty space (no particle within 60 px) picks nothing.
+    bb = canvas.bounding_box()
     uv = np.stack(project(v.client.camera, snap.xyz, bb)[:2], 1)
     spots = [(bb["x"] + fx * bb["width"], bb["y"] + fy * bb["height"])
              for fy in (0.2, 0.35, 0.5, 0.65, 0.8) for fx in (0.35, 0.45, 0.55, 0.65)]
