@@ -3,6 +3,7 @@ with one query sequence rendered from it (``tiny_root``, for the explorer, API a
 Helpers that tests call with their own arguments are imported from here
 (``from conftest import build_tiny_root, make_tiny_scene, wait_for, quiet_viser_server``)."""
 import contextlib
+import functools
 import io
 import json
 import os
@@ -94,6 +95,31 @@ def tiny_root(tmp_path_factory) -> Path:
     return build_tiny_root(tmp_path_factory.mktemp("scenes"))
 
 
+LEARNED_FAST = {"n_views": "16", "n_holdout": "8", "steps": "10", "batch_size": "4"}
+"""A seconds-long learned-encoder config (plumbing, not accuracy)."""
+
+
+@functools.lru_cache(maxsize=None)
+def tiny_learned_options():
+    """LearnedOptions (LEARNED_FAST, a cache folder of this test process) whose cache already
+    holds the tiny room's learned encoder for the default patch grid, trained once here: the
+    explorer's default encoder is the learned one, and sessions on the tiny room get it at once."""
+    import atexit
+    import shutil
+    import tempfile
+
+    from app.session import LearnedOptions
+    from render_fixture import INTR
+    from sg2loc.core.config import LocalizerConfig
+    from sg2loc.learned.choice import learned_config, learned_encoder
+
+    cache = tempfile.mkdtemp(prefix="sg2loc-test-learned-")
+    atexit.register(shutil.rmtree, cache, True)
+    cfg = learned_config("tiny", LEARNED_FAST)
+    learned_encoder(make_tiny_scene(), None, tuple(LocalizerConfig().patch_grid), INTR, cfg, cache)
+    return LearnedOptions(cfg, cache)
+
+
 def wait_for(pred, timeout: float = 30.0, what: str = "condition", poll: float = 0.02) -> None:
     """Poll ``pred()`` until it is true; AssertionError naming ``what`` after ``timeout`` s."""
     t0 = time.time()
@@ -131,7 +157,7 @@ def tiny_session(tiny_root):
     from app.session import Session, SessionSpec
     from sg2loc.io.datasets.native import SampleRoot
 
-    s = Session(SampleRoot(tiny_root), SessionSpec(**TINY_SPEC))
+    s = Session(SampleRoot(tiny_root), SessionSpec(**TINY_SPEC), learned=tiny_learned_options())
     yield s
     s.close()
 
@@ -154,13 +180,13 @@ def tiny_sample_root(tiny_root):
 
 
 @contextlib.contextmanager
-def viewed(server, root, spec):
+def viewed(server, root, spec, learned=None):
     """A session on ``root`` with a Viewer on ``server`` -> (session, viewer); both closed and
-    the server's GUI and scene cleared afterwards."""
+    the server's GUI and scene cleared afterwards. ``learned``: default tiny_learned_options()."""
     from app.session import Session
     from app.viewer import Viewer
 
-    s = Session(root, spec)
+    s = Session(root, spec, learned=learned or tiny_learned_options())
     v = Viewer(server, s, client=None)
     try:
         yield s, v
@@ -176,7 +202,7 @@ def panel_session(tiny_sample_root):
     """A fresh Session with PANEL_SPEC, closed after the test."""
     from app.session import Session, SessionSpec
 
-    s = Session(tiny_sample_root, SessionSpec(**PANEL_SPEC))
+    s = Session(tiny_sample_root, SessionSpec(**PANEL_SPEC), learned=tiny_learned_options())
     yield s
     s.close()
 

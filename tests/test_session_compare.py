@@ -7,6 +7,7 @@ import pytest
 
 from app.session import Session, SessionError, SessionSpec
 from sg2loc.io.datasets.native import SampleRoot
+from conftest import tiny_learned_options
 
 SPEC = dict(scene="tiny", length=4, preset="ci", overrides={"refine.enabled": False})
 
@@ -24,7 +25,7 @@ class Recorder:
 
 @pytest.fixture
 def session(tiny_root):
-    s = Session(SampleRoot(tiny_root), SessionSpec(**SPEC))
+    s = Session(SampleRoot(tiny_root), SessionSpec(**SPEC), learned=tiny_learned_options())
     yield s
     s.close()
 
@@ -99,5 +100,6 @@ def test_check_new_refuses_a_learned_b_that_would_have_to_train_first(session, m
     with pytest.raises(SessionError, match="not trained yet") as e:
         s.comparison.check_new(s.config, "learned")
     assert e.value.status == 409
-    s.comparison.check_new(s.config, None)
+    with pytest.raises(SessionError, match="not trained yet"):  # no kind: the session's, learned by default
+        s.comparison.check_new(s.config, None)
     s.comparison.check_new(s.config, "simulated")

@@ -9,6 +9,7 @@ import pytest
 from app.session import SessionError, SessionManager, SessionSpec
 from app.session.manager import SessionLimitError
 from sg2loc.io.datasets.native import SampleRoot
+from conftest import tiny_learned_options
 
 SPEC = dict(scene="tiny", length=3, preset="ci", overrides={"refine.enabled": False})
 
@@ -20,7 +21,7 @@ def root(tiny_root):
 
 def test_idle_api_sessions_are_evicted_and_viewer_sessions_kept(root):
     gone = []
-    m = SessionManager(root, max_sessions=3, idle_timeout_s=1000, on_evict=gone.append)
+    m = SessionManager(root, max_sessions=3, idle_timeout_s=1000, on_evict=gone.append, learned=tiny_learned_options())
     try:
         a = m.create(SessionSpec(**SPEC))
         v = m.create(SessionSpec(**SPEC), kind="viewer")
@@ -35,7 +36,7 @@ def test_idle_api_sessions_are_evicted_and_viewer_sessions_kept(root):
 
 
 def test_a_full_manager_evicts_an_idle_session_before_refusing(root):
-    m = SessionManager(root, max_sessions=1, idle_timeout_s=1000)
+    m = SessionManager(root, max_sessions=1, idle_timeout_s=1000, learned=tiny_learned_options())
     try:
         a = m.create(SessionSpec(**SPEC))
         with pytest.raises(SessionLimitError, match="the explorer is full: 1 of 1") as e:
@@ -49,7 +50,7 @@ def test_a_full_manager_evicts_an_idle_session_before_refusing(root):
 
 
 def test_get_keeps_a_session_alive_and_sessions_share_the_step_slots(root):
-    m = SessionManager(root, max_sessions=2, idle_timeout_s=None, max_workers=1)
+    m = SessionManager(root, max_sessions=2, idle_timeout_s=None, max_workers=1, learned=tiny_learned_options())
     try:
         assert m._reaper is None and m.evict_idle() == []
         a = m.create(SessionSpec(**SPEC))
@@ -66,7 +67,7 @@ def test_get_keeps_a_session_alive_and_sessions_share_the_step_slots(root):
 
 
 def test_a_bad_spec_gives_its_reservation_back(root):
-    m = SessionManager(root, max_sessions=1, idle_timeout_s=None)
+    m = SessionManager(root, max_sessions=1, idle_timeout_s=None, learned=tiny_learned_options())
     try:
         with pytest.raises(SessionError, match="unknown scene 'nope'"):
             m.create(SessionSpec(scene="nope"))

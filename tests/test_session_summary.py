@@ -10,13 +10,14 @@ import pytest
 
 from app.session import Session, SessionSpec, predicted_confidence, snapshot_summary
 from sg2loc.io.datasets.native import SampleRoot
+from conftest import tiny_learned_options
 
 SPEC = dict(scene="tiny", length=3, preset="ci", overrides={"refine.enabled": False})
 
 
 @pytest.fixture(scope="module")
 def snaps(tiny_root):
-    s = Session(SampleRoot(tiny_root), SessionSpec(**SPEC))
+    s = Session(SampleRoot(tiny_root), SessionSpec(**SPEC), learned=tiny_learned_options())
     try:
         s.step("frame").result()
         yield s, s.snapshots()
@@ -35,10 +36,29 @@ def test_the_summary_is_plain_json_with_the_snapshot_scalars(snaps):
     assert snapshot_summary(init)["phase"] == "init"
 
 
-def test_the_simulated_encoder_reports_no_confidence(snaps):
+def test_the_default_learned_encoder_reports_confidence_and_is_named(snaps):
     s, (init, upd) = snaps
-    assert predicted_confidence(s, init) is None  # no frame yet
-    assert predicted_confidence(s, upd) is None  # the simulated encoder has no confidence
+    assert s.encoder_kind == "learned"  # every session's default
+    conf = predicted_confidence(s, upd)
+    assert conf is not None and conf.shape == upd.predicted_labels.shape
+    info = s.snapshot_encoder(upd)
+    assert info["kind"] == "learned" and info["title"] == "learned (from pixels)"
+    assert info["key"] == s.encoder_source["key"] and info["map"] == "tiny" and info["networks"] == 1
+    assert s.snapshot_encoder(init) == info  # the init snapshot too: it has predicted labels
+    out = snapshot_summary(upd, info)
+    assert out["encoder"] == info and json.loads(json.dumps(out)) == out
+
+
+def test_the_oracle_reports_no_confidence_and_is_named_as_one(tiny_root):
+    s = Session(SampleRoot(tiny_root), SessionSpec(**SPEC, encoder={"kind": "simulated"}),
+                learned=tiny_learned_options())
+    try:
+        upd = s.step("frame").result()
+        assert predicted_confidence(s, upd) is None  # the simulated encoder has no confidence
+        assert s.snapshot_encoder(upd) == {"kind": "simulated",
+                                           "title": "oracle (reads the frame's ground-truth labels)"}
+    finally:
+        s.close()
 
 
 def fake(labels, ids, conf):

@@ -12,17 +12,17 @@ names (SessionSpec, SessionError, config parsing). Every name callers import fro
 from .branches import Branch, Timeline
 from .compare import Comparison
 from .core import Session
-from .encoders import EncoderChoice
+from .encoders import EncoderChoice, encoder_info
 from .kidnap import Kidnap, teleported_window
 from .manager import SessionLimitError, SessionManager
 from .recordings import Recordings
 from .spec import (DEFAULT_LENGTH, DEFAULT_PRESET, ENCODER_FIELDS, MAX_HISTORY, UNITS, LearnedOptions, Listener,
                    SessionError, SessionSpec, _short, flatten_config)
-from .summary import predicted_confidence, snapshot_summary
+from .summary import encoder_label, encoders_label, predicted_confidence, snapshot_summary
 
 __all__ = [
-    "Branch", "Comparison", "DEFAULT_LENGTH", "DEFAULT_PRESET", "ENCODER_FIELDS", "EncoderChoice", "Kidnap",
+    "Branch", "Comparison", "DEFAULT_LENGTH", "DEFAULT_PRESET", "ENCODER_FIELDS", "EncoderChoice", "Kidnap", "encoder_info",
     "LearnedOptions", "Listener", "MAX_HISTORY", "Recordings", "Session", "SessionError", "SessionLimitError",
     "SessionManager", "SessionSpec", "Timeline", "UNITS", "flatten_config", "predicted_confidence",
-    "snapshot_summary", "teleported_window", "_short",
+    "snapshot_summary", "teleported_window", "encoder_label", "encoders_label", "_short",
 ]

@@ -185,7 +185,7 @@ class Timeline:
         s._log("fork", branch=b.name, at=idx, note=b.note)
         s._emit("branch", branch=b.id)
         if idx is None:
-            s._do_step_once()
+            s._start_run()
         return b.id
 
     def switch(self, bid: int) -> int:
@@ -198,6 +198,7 @@ class Timeline:
         if s.compare_id == bid:
             s.compare_id = self.current  # swap the roles of A and B
         self.swap_to(bid)
+        s.encoders.refresh()  # its learned encoder may be on disk by now (or start training)
         s._log("branch", branch=self.branch.name)
         s._emit("branch", branch=bid)
         return bid

@@ -34,7 +34,7 @@ class Comparison:
     def check_new(self, cfg: LocalizerConfig, kind: str | None) -> None:
         """(caller) Refuse a B run on a learned encoder that would have to train first."""
         s = self.session
-        if kind == "learned" and s.encoder_kind != "learned" and not s.encoders.learned_ready(cfg):
+        if (kind or s.encoder_wanted) == "learned" and not s.encoders.learned_ready(cfg):
             raise SessionError("the learned encoder of this map is not trained yet: choose it for this run "
                                "first (it trains in the background), then compare", 409)
 

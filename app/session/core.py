@@ -16,9 +16,10 @@ here only validate on the caller's thread and submit the collaborator's work:
 - ``kidnap`` (:mod:`.kidnap`): teleports, pose estimates, global re-initialisation;
 - ``recordings`` (:mod:`.recordings`): saving and loading every branch;
 - ``encoders`` (:mod:`.encoders`): the encoder kind and the learned encoder's background
-  training (simulated by default; learned from the map's shipped or cached weights, trained
-  in the background when there are none, with "encoder" events reporting progress;
-  precomputed: stored features).
+  training (learned by default, from the map's shipped or cached weights, else trained in
+  the background while the steps wait, with "encoder" events reporting progress; simulated:
+  the oracle that reads the frame's GT labels, only when asked for; precomputed: stored
+  features).
 
 Listeners (the viewer) are called on the worker thread after every step and every event;
 they must not call back into the session synchronously (they may enqueue).
@@ -34,6 +35,7 @@ import queue
 import secrets
 import threading
 import time
+import weakref
 from concurrent.futures import Future
 from dataclasses import replace
 from typing import Any, Callable
@@ -44,10 +46,11 @@ from sg2loc.core.localizer import Localizer, Snapshot, check_strides
 from sg2loc.core.scene import SceneFormatError
 from sg2loc.experiments.windows import Pairing, make_window, pairings, seen_graph
 from sg2loc.io.datasets.native import SampleRoot
+from sg2loc.learned.choice import DEFAULT_ENCODER, encoder_title
 
 from .branches import Branch, Timeline
 from .compare import Comparison
-from .encoders import EncoderChoice
+from .encoders import EncoderChoice, encoder_info, training_progress
 from .kidnap import Kidnap
 from .recordings import Recordings
 from .spec import (DEFAULT_LENGTH, ENCODER_FIELDS, MAX_HISTORY, UNITS, LearnedOptions, Listener, SessionError,
@@ -81,6 +84,8 @@ class Session:
         self._queue: queue.Queue = queue.Queue()
         self._goals: list[tuple[str, Future]] = []
         self._closed = threading.Event()
+        #: the encoder that produced each snapshot (encoder_info), shared by the branches holding it
+        self.snapshot_encoders: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
         self.encoders = EncoderChoice(self)
         self.comparison = Comparison(self)
         self.timeline = Timeline(self)
@@ -97,8 +102,8 @@ class Session:
         self._worker.start()
         self.encoders.ensure_learned()
         try:
-            if recording is None:
-                self.submit(self._do_step_once).result()  # the init phase: particles exist from the start
+            if recording is None:  # the init phase: particles exist from the start (or once the encoder is)
+                self.submit(self._start_run).result()
         except BaseException:
             self.close()
             raise
@@ -127,12 +132,13 @@ class Session:
         length = int(spec.length) if spec.length is not None else min(DEFAULT_LENGTH, n - start)
         if length < 1 or start + length > n:
             raise SessionError(f"{spec.scene}/{sequence} has {n} frames; cannot take {length} from frame {start}")
-        cfg = make_config(spec.preset, spec.overrides, spec.seed)
-        enc_cfg = make_encoder_config(spec.encoder, cfg.seed)
         enc_kind = self.encoders.check_kind((spec.encoder or {}).get("kind"), spec.scene, sequence)
         if enc_kind == "precomputed":
-            cfg = make_config(spec.preset, {**(spec.overrides or {}), "patch_grid": self.encoders.features_grid(
-                spec.scene, sequence)}, spec.seed)
+            ov = {**(spec.overrides or {}), "patch_grid": self.encoders.features_grid(spec.scene, sequence)}
+        else:
+            ov = self._with_grid_hint(spec.overrides, spec.scene)
+        cfg = make_config(spec.preset, ov, spec.seed)
+        enc_cfg = make_encoder_config(spec.encoder, cfg.seed)
         try:
             pairing: Pairing = pairings(root, [spec.scene])[0]
             window = make_window(root, pairing, sequence, start, length)
@@ -141,7 +147,7 @@ class Session:
         except (SceneFormatError, ValueError, IndexError, OSError) as e:
             raise SessionError(f"cannot open {spec.scene}/{sequence}: {e}", 400) from None
         self.spec = replace(spec, sequence=sequence, start=start, length=length,
-                            overrides=dict(spec.overrides or {}), encoder=dict(spec.encoder or {}))
+                            overrides=dict(ov), encoder=dict(spec.encoder or {}))
         self.pairing = pairing
         self.window = window
         self.graph = graph
@@ -152,9 +158,23 @@ class Session:
             check_strides(cfg, window.intrinsics)
         except ValueError as e:
             raise SessionError(str(e), 400) from None
-        self.encoder_wanted = enc_kind  #: the kind asked for (learned: maybe still training)
-        self.encoder, self.encoder_kind = self.encoders.encoder_or_fallback(enc_kind, cfg, enc_cfg)
+        self.encoder_wanted = enc_kind  #: the kind asked for
+        #: the kind that runs the steps; None while the learned one is not on disk (steps wait)
+        self.encoder, self.encoder_kind = self.encoders.build(enc_kind, cfg, enc_cfg)
         self.loc = Localizer(graph, window, self.encoder, cfg)
+
+    def _with_grid_hint(self, overrides: dict | None, scene: str) -> dict:
+        """``overrides`` plus the dataset's patch-grid hint (an imported ScanNet scene: 32x24)
+        unless they set ``patch_grid`` themselves, as `sg2loc eval` does."""
+        ov = dict(overrides or {})
+        if "patch_grid" not in ov:
+            try:
+                hint = self.root.patch_grid_hint([scene])
+            except SceneFormatError as e:
+                raise SessionError(str(e).split("\n")[0], 400) from None
+            if hint is not None:
+                ov["patch_grid"] = f"{hint[0]},{hint[1]}"
+        return ov
 
     # ---- read access ---------------------------------------------------------------------
     @property
@@ -195,8 +215,29 @@ class Session:
 
     @property
     def encoder_training(self) -> dict | None:
-        """{map, stage, done, total} while the learned encoder trains, else None."""
-        return self.encoders.training
+        """{map, stage, done, total, percent, elapsed_s, eta_s} while the learned encoder trains, else None."""
+        return training_progress(self.encoders.training)
+
+    @property
+    def waiting_for_encoder(self) -> bool:
+        """No encoder yet (the learned one trains, is missing or failed): steps wait."""
+        return self.encoder_kind is None
+
+    def encoder_status(self) -> str:
+        """ready | training | missing (a replay's learned encoder, trained on request) | failed."""
+        if not self.waiting_for_encoder:
+            return "ready"
+        if self.encoders.error is not None:
+            return "failed"
+        return "missing" if self.encoders.missing is not None else "training"
+
+    def current_encoder(self) -> dict | None:
+        """encoder_info of the encoder that runs the next step (None while waiting)."""
+        return encoder_info(self.encoder_kind, self.encoder_source)
+
+    def snapshot_encoder(self, snap: Snapshot) -> dict | None:
+        """encoder_info of the encoder that produced ``snap`` (None: not known)."""
+        return self.snapshot_encoders.get(snap)
 
     def latest(self) -> Snapshot | None:
         with self._lock:
@@ -239,11 +280,30 @@ class Session:
             "playing": self.playing, "busy": self.busy, "next_phase": st.next_phase,
             "done": bool(s is not None and s.done), "last_error": self.last_error,
             "encoder": self.encoder_kind, "encoder_wanted": self.encoder_wanted,
+            "encoder_title": encoder_title(self.encoder_wanted),
             "encoder_kinds": self.encoder_kinds(), "encoder_training": self.encoder_training,
-            "encoder_source": self.encoder_source,
+            "encoder_source": self.encoder_source, "encoder_status": self.encoder_status(),
+            "encoder_missing": self.encoders.missing, "encoder_error": self.encoders.error,
+            "status": self.status(), "message": self.encoders.waiting_message(),
         }
-        out.update(snapshot_summary(s) if s is not None else {})
+        if s is not None:
+            summ = snapshot_summary(s, self.snapshot_encoder(s))
+            out["snapshot_encoder"] = summ.pop("encoder")  # "encoder" is the kind in use
+            out.update(summ)
         return out
+
+    def status(self) -> str:
+        """waiting_for_encoder | error | busy | playing | done | idle (the REST state's ``status``)."""
+        if self.waiting_for_encoder:
+            return "waiting_for_encoder"
+        s = self.latest()
+        if self.busy or self._goals:
+            return "busy"
+        if self.playing:
+            return "playing"
+        if s is not None and s.done:
+            return "done"
+        return "error" if self.last_error else "idle"
 
     # ---- listeners -----------------------------------------------------------------------
     def add_listener(self, listener: Listener) -> None:
@@ -292,6 +352,8 @@ class Session:
         snapshot. Steps queue behind each other; pause() or reset() ends them early."""
         if unit not in UNITS:
             raise SessionError(f"unknown step unit {unit!r} (choose from {', '.join(UNITS)})")
+        if self.encoder_status() in ("failed", "missing"):  # nothing would ever run it: say so now
+            raise SessionError(self.encoders.waiting_message(), 409)
         fut: Future = Future()
         self.last_active = time.time()
 
@@ -348,7 +410,7 @@ class Session:
             self.replayed = None
             self._log("reset", seed=self.seed, dropped_branches=dropped)
             self._emit("reset", seed=self.seed, dropped_branches=dropped)
-            return self._do_step_once()
+            return self._start_run()
 
         return self.submit(do)
 
@@ -375,16 +437,19 @@ class Session:
             elif start is not None:
                 new.length = None  # default length from the new start
         new.overrides = self.overrides()
+        if self._with_grid_hint({}, self.spec.scene).get("patch_grid") == new.overrides.get("patch_grid"):
+            new.overrides.pop("patch_grid", None)  # the old scene's hint: the new scene's own applies
         new.encoder = {**{k: getattr(self.encoder_config, k) for k in ENCODER_FIELDS}, "kind": self.encoder_wanted}
         if new.encoder["kind"] == "precomputed" and not self.encoders.features_path(
                 new.scene, new.sequence or self.root.scenes[new.scene].sequences[0]).is_file():
-            new.encoder["kind"] = "simulated"  # the other window has no stored features
+            new.encoder["kind"] = DEFAULT_ENCODER  # the other window has no stored features
         new.seed = None
         # Validate (and load) on this thread; swap on the worker.
         probe = object.__new__(Session)
         probe.root = self.root
         probe.learned = self.learned
         probe.encoders = EncoderChoice(probe)
+        probe.id = self.id
         Session._build(probe, new)
 
         def do():
@@ -395,13 +460,14 @@ class Session:
             for k in ("spec", "pairing", "window", "graph", "query_graph", "config", "encoder_config", "encoder",
                       "encoder_kind", "encoder_wanted", "encoder_source", "loc"):
                 setattr(self, k, getattr(probe, k))
+            self.encoders.missing = self.encoders.error = None  # a new window: a fresh start
             self._restart()
             self.encoders.ensure_learned()
             self.replayed = None
             self._log("open", scene=self.spec.scene, sequence=self.spec.sequence, start=self.spec.start,
                       length=self.spec.length, dropped_branches=dropped)
             self._emit("opened", map_changed=old_map != self.pairing.map_scene, dropped_branches=dropped)
-            return self._do_step_once()
+            return self._start_run()
 
         return self.submit(do)
 
@@ -439,6 +505,14 @@ class Session:
     def learned_ready(self, cfg: LocalizerConfig | None = None) -> bool:
         """Whether this map's learned encoder (for ``cfg``'s grid) is on disk: shipped or cached."""
         return self.encoders.learned_ready(cfg)
+
+    def train_encoder(self) -> Future:
+        """Train the learned encoder this session waits for (a replay's missing one, a retry
+        after a failure); the future gives True when training started (progress: the state)."""
+        if self.encoder_wanted != "learned":
+            raise SessionError(f"this session uses the {encoder_title(self.encoder_wanted)} encoder, not the "
+                               "learned one: pick it first ({\"encoder\": {\"kind\": \"learned\"}})", 409)
+        return self.submit(self.encoders.train)
 
     def branch_list(self) -> list[dict]:
         """JSON-ready branches (the branch picker and GET /branches)."""
@@ -516,6 +590,8 @@ class Session:
                                 self.spec.sequence)
         if kind == "precomputed":  # the stored features fix the patch grid
             ov["patch_grid"] = self.encoders.features_grid(self.spec.scene, self.spec.sequence)
+        else:
+            ov = self._with_grid_hint(ov, self.spec.scene)
         cfg = make_config(base_preset, ov, self.seed)
         try:
             check_strides(cfg, self.window.intrinsics)
@@ -548,10 +624,12 @@ class Session:
         self.config = cfg
         self.encoder_config = enc_cfg
         self.encoder_wanted = wanted
+        if wanted != "learned":  # the wait (training, missing, failed) is over
+            self.encoders.missing = self.encoders.error = None
         if rebuild_encoder:
-            self.encoder, now = self.encoders.encoder_or_fallback(wanted, cfg, enc_cfg)
-            if now != self.encoder_kind:
-                enc_changes["kind"] = [self.encoder_kind, now]
+            self.encoder, now = self.encoders.build(wanted, cfg, enc_cfg)
+            if now != self.encoder_kind:  # "waiting": no encoder until the learned one is on disk
+                enc_changes["kind"] = [self.encoder_kind or "waiting", now or "waiting"]
             self.encoder_kind = now
             self.loc = Localizer(self.graph, self.window, self.encoder, cfg)
         else:
@@ -577,6 +655,21 @@ class Session:
         self._state = self.loc.initial_state(self.seed)
         self._init_branches()
 
+    def _start_run(self) -> Snapshot | None:
+        """(worker) The run's first step (init) now, or, while the encoder is not ready, queued
+        behind it (None)."""
+        if self.waiting_for_encoder:
+            self._goals.append(("phase", Future()))
+            return None
+        return self._do_step_once()
+
+    def _fail_goals(self, err: SessionError) -> None:
+        """(worker) Every pending step goal fails with ``err`` (nothing would run them)."""
+        goals, self._goals = self._goals, []
+        for _, fut in goals:
+            if not fut.done():
+                fut.set_exception(err)
+
     def _stop_goals(self) -> None:
         snap = self.latest()
         goals, self._goals = self._goals, []
@@ -588,6 +681,8 @@ class Session:
         st = self._state
         if self.history and self.history[-1].done:
             return self.history[-1]
+        if self.waiting_for_encoder:  # never with a stand-in: the caller waits or says so
+            raise SessionError(self.encoders.waiting_message() or "waiting for the learned encoder", 409)
         self.busy = True
         try:
             with self.step_slots:  # at most SessionManager.max_workers filter steps run at once
@@ -611,6 +706,7 @@ class Session:
 
     def _append(self, snap: Snapshot) -> None:
         with self._lock:
+            self.snapshot_encoders[snap] = self.current_encoder()
             self.history.append(snap)
             if len(self.history) > MAX_HISTORY:
                 drop = len(self.history) - MAX_HISTORY
@@ -631,9 +727,10 @@ class Session:
     def _run(self) -> None:
         next_tick = 0.0
         while True:
-            if self._goals:
+            ready = not self.waiting_for_encoder  # else goals and play wait for the encoder's command
+            if self._goals and ready:
                 timeout = 0.0
-            elif self.playing:
+            elif self.playing and ready:
                 timeout = max(0.0, next_tick - time.monotonic())
             else:
                 timeout = None
@@ -652,6 +749,8 @@ class Session:
                     fut.set_result(fn())
                 except BaseException as e:  # noqa: BLE001 - handed to the waiting caller
                     fut.set_exception(e)
+                continue
+            if not ready:
                 continue
             if self._goals:
                 unit, gfut = self._goals[0]

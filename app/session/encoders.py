@@ -1,6 +1,12 @@
 """The session's encoder choice: which kinds its window can use, building the encoder of a
-kind (the simulated one standing in while a learned one is not on disk), and training the
-learned encoder on a background thread, swapped in between two steps when it is ready."""
+kind, and training the learned encoder on a background thread, swapped in between two steps
+when it is ready.
+
+The learned encoder is every session's default. While it is not on disk the session has *no*
+encoder (:class:`PendingEncoder`, ``encoder_kind`` None): steps wait in the queue until it is
+trained; nothing runs with the simulated encoder, which reads the frame's ground-truth labels
+(an oracle), unless the user picks it.
+"""
 
 from __future__ import annotations
 
@@ -11,11 +17,47 @@ from typing import Any
 
 from sg2loc.core.config import LocalizerConfig
 from sg2loc.core.encoders import SimulatedEncoder, SimulatedEncoderConfig
-from sg2loc.learned.choice import ENCODER_KINDS
+from sg2loc.learned.choice import DEFAULT_ENCODER, ENCODER_KINDS, encoder_title
 
 from .spec import SessionError
 
 log = logging.getLogger("sg2loc.app")
+
+
+class PendingEncoder:
+    """The encoder slot while the learned encoder is not loaded: the session never steps with
+    it (its worker waits), so an encode here is a bug or a side path (the inspector); it says why."""
+
+    def encode(self, frame, key: str):
+        raise SessionError("waiting for the learned encoder: no frame is encoded until it is ready", 409)
+
+
+def encoder_info(kind: str | None, source: dict | None = None) -> dict | None:
+    """What produced a snapshot: {kind, title} and, for the learned encoder, its map, key,
+    networks, depth networks and where the weights came from. None: no encoder (waiting)."""
+    if kind is None:
+        return None
+    out = {"kind": kind, "title": encoder_title(kind)}
+    if kind == "learned" and source:
+        out.update({k: source.get(k) for k in ("map", "key", "networks", "depth_networks", "source")
+                    if source.get(k) is not None})
+    return out
+
+
+def training_progress(tr: dict | None, now: float | None = None) -> dict | None:
+    """The training record as the API and the panels show it: {map, stage, done, total} plus
+    ``percent`` of the current stage, ``elapsed_s`` in it and ``eta_s`` (its time left, from
+    the rate so far; None before the first unit is done)."""
+    if tr is None:
+        return None
+    now = time.monotonic() if now is None else now
+    done, total = int(tr.get("done", 0)), int(tr.get("total", 0))
+    elapsed = max(0.0, now - float(tr.get("stage_t0", now)))
+    eta = elapsed * (total - done) / done if done > 0 and total >= done else None
+    out = {k: tr[k] for k in ("map", "stage", "done", "total") if k in tr}
+    out.update(percent=round(100.0 * done / total, 1) if total else 0.0, elapsed_s=round(elapsed, 1),
+               eta_s=None if eta is None else round(eta, 1))
+    return out
 
 
 class EncoderChoice:
@@ -28,7 +70,9 @@ class EncoderChoice:
 
     def __init__(self, session: Any):
         self.session = session
-        self.training: dict | None = None  #: {map, stage, done, total} while the learned one trains
+        self.training: dict | None = None  #: {map, stage, done, total, stage_t0} while the learned one trains
+        self.error: str | None = None  #: why the last training failed (steps wait until a retry or another kind)
+        self.missing: dict | None = None  #: a replay's learned encoder not on disk: trained only on request
         self._trainer: threading.Thread | None = None
 
     # ---- kinds ---------------------------------------------------------------------------
@@ -42,12 +86,13 @@ class EncoderChoice:
         return [k for k in ENCODER_KINDS if k != "precomputed" or have]
 
     def check_kind(self, kind: str | None, scene: str, sequence: str) -> str:
-        kind = kind or "simulated"
+        kind = kind or DEFAULT_ENCODER
         if kind not in ENCODER_KINDS:
             raise SessionError(f"unknown encoder kind {kind!r} (choose from {', '.join(ENCODER_KINDS)})")
         if kind == "precomputed" and not self.features_path(scene, sequence).is_file():
             raise SessionError(f"{scene}/{sequence} has no stored patch features (features.npz, from "
-                               "`sg2loc import --features`): choose the simulated or learned encoder")
+                               "`sg2loc import --features`): choose the learned encoder (or the simulated "
+                               "oracle)")
         return kind
 
     def features_grid(self, scene: str, sequence: str) -> str:
@@ -65,6 +110,18 @@ class EncoderChoice:
         s = self.session
         return (s.graph, s.root.root / s.pairing.map_scene / "map", tuple(cfg.patch_grid), s.window.intrinsics)
 
+    def learned_key(self, cfg: LocalizerConfig | None = None) -> str:
+        """The cache key this map's learned encoder (for ``cfg``'s grid) has under this server's options."""
+        from sg2loc.learned.choice import locate_learned
+        from sg2loc.learned import LearnedEncoderConfig
+
+        graph, folder, grid, cam = self._learned_args(cfg or self.session.config)
+        try:
+            return locate_learned(graph, folder, grid, cam, self.session.learned.config or LearnedEncoderConfig(),
+                                  self.session.learned.cache_dir)[0]
+        except ValueError as e:
+            raise SessionError(f"learned encoder: {e}") from None
+
     def learned_ready(self, cfg: LocalizerConfig | None = None) -> bool:
         """Whether this map's learned encoder (for ``cfg``'s grid) is on disk: shipped or cached."""
         from sg2loc.learned.choice import locate_learned
@@ -79,9 +136,10 @@ class EncoderChoice:
             raise SessionError(f"learned encoder: {e}") from None
         return source != "trained"
 
-    def encoder_or_fallback(self, kind: str, cfg: LocalizerConfig, enc_cfg: SimulatedEncoderConfig):
-        """(encoder, the kind it is) for ``kind``: the learned one when it is on disk, else the
-        simulated one until training (ensure_learned) has made it. Sets ``session.encoder_source``."""
+    def build(self, kind: str, cfg: LocalizerConfig, enc_cfg: SimulatedEncoderConfig):
+        """(encoder, the kind it is) for ``kind``; a learned encoder not on disk gives
+        (PendingEncoder, None): the session waits for training (ensure_learned), never falling
+        back to the simulated oracle. Sets ``session.encoder_source``."""
         s = self.session
         s.encoder_source = None
         if kind == "precomputed":
@@ -91,7 +149,9 @@ class EncoderChoice:
                 return native_encoder(s.root.root, [s.pairing.query_scene]), kind
             except Exception as e:  # noqa: BLE001
                 raise SessionError(f"cannot read the stored features: {e}") from None
-        if kind == "learned" and self.learned_ready(cfg):
+        if kind == "learned":
+            if not self.learned_ready(cfg):
+                return PendingEncoder(), None
             from sg2loc.learned.choice import LearnedEncoderFactory
 
             graph, _, grid, cam = self._learned_args(cfg)
@@ -101,22 +161,58 @@ class EncoderChoice:
             except ValueError as e:  # a file for another map or version
                 raise SessionError(f"learned encoder: {e}") from None
             s.encoder_source = src.as_dict()
+            self.missing = None
             return enc, kind
         return SimulatedEncoder(s.graph, tuple(cfg.patch_grid), enc_cfg, seen=s.query_graph), "simulated"
 
+    # ---- what the session waits for ------------------------------------------------------
+    def waiting_message(self) -> str | None:
+        """One line on why no step runs (the REST state's ``message``, the viewer's notice), or
+        None when the session has an encoder."""
+        s = self.session
+        if s.encoder_kind is not None:
+            return None
+        sid = s.id
+        if self.error is not None:
+            return (f"the learned encoder failed to train ({self.error}): retry with POST "
+                    f"/api/sessions/{sid}/encoder/train, or pick another encoder")
+        if self.missing is not None:
+            return (f"this recording's learned encoder (map {self.missing['map']}) is not on disk here: "
+                    f"train it (POST /api/sessions/{sid}/encoder/train, or the viewer's button) to step on")
+        tr = training_progress(self.training)
+        if tr is None:
+            return "waiting for the learned encoder"
+        eta = "" if tr["eta_s"] is None else f", about {tr['eta_s']:.0f} s left in this stage"
+        return (f"waiting for the learned encoder of map {tr.get('map')}: {tr.get('stage')} "
+                f"{tr['percent']:.0f}%{eta}; steps are queued and run when it is ready")
+
     # ---- background training -------------------------------------------------------------
+    def train(self) -> bool:
+        """Train on request (a replay's missing encoder, a retry after a failure): True when
+        training runs now, False when the learned encoder is not what the session waits for."""
+        s = self.session
+        if s.encoder_wanted != "learned" or s.encoder_kind is not None:
+            return False
+        self.missing = None
+        self.error = None
+        self.ensure_learned()
+        return True
+
     def ensure_learned(self) -> None:
         """Train the learned encoder on a background thread when it is wanted but not on disk;
-        the filter keeps its encoder meanwhile and the new one is applied between two steps."""
+        the session's steps wait meanwhile and it is applied between two steps. A replay's
+        missing encoder (``missing``) and a failed training (``error``) wait for :meth:`train`."""
         s = self.session
-        if s.encoder_wanted != "learned" or s.encoder_kind == "learned" or s.closed:
+        if (s.encoder_wanted != "learned" or s.encoder_kind is not None or s.closed
+                or self.missing is not None or self.error is not None):
             return
         with s._lock:
             if self._trainer is not None and self._trainer.is_alive():
                 return  # when it ends, learned_done looks again at what is wanted then
             args = self._learned_args(s.config)
-            self.training = {"map": s.pairing.map_scene, "stage": "render", "done": 0, "total": 0}
-            started = dict(self.training)  # a quick trainer may have ended (training None) by the emit
+            self.training = {"map": s.pairing.map_scene, "stage": "render", "done": 0, "total": 0,
+                             "stage_t0": time.monotonic()}
+            started = training_progress(self.training)  # a quick trainer may have ended (training None) by the emit
             self._trainer = threading.Thread(target=self._train, args=args, daemon=True,
                                              name=f"train-encoder-{s.id}")
             self._trainer.start()
@@ -132,11 +228,14 @@ class EncoderChoice:
 
         def progress(stage: str, done: int, total: int) -> None:
             with s._lock:
-                self.training = {"map": name, "stage": stage, "done": int(done), "total": int(total)}
+                old = self.training or {}
+                t0 = old.get("stage_t0") if old.get("stage") == stage else time.monotonic()
+                self.training = {"map": name, "stage": stage, "done": int(done), "total": int(total),
+                                 "stage_t0": t0}
             now = time.monotonic()
             if now - last[0] >= 0.25 or done >= total:
                 last[0] = now
-                s._emit("encoder", training=dict(self.training))
+                s._emit("encoder", training=training_progress(self.training, now))
 
         err = None
         try:
@@ -152,16 +251,28 @@ class EncoderChoice:
             pass  # closed meanwhile; the weights are in the cache for the next session
 
     def learned_done(self, err: str | None) -> bool:
-        """(worker) Training ended: swap the learned encoder in if it is still wanted."""
+        """(worker) Training ended: swap the learned encoder in if it is still wanted. A failure
+        leaves the session without an encoder: the queued steps fail with the reason (one line)."""
         s = self.session
         if err is not None:
-            if s.encoder_wanted == "learned" and s.encoder_kind != "learned":
-                s.encoder_wanted = s.encoder_kind
-            s._log("error", message=f"learned encoder: {err}")
-            s._emit("error", message=f"learned encoder: {err}")
+            msg = f"learned encoder: {err}"
+            if s.encoder_wanted == "learned" and s.encoder_kind is None:
+                self.error = err
+                s._fail_goals(SessionError(self.waiting_message(), 409))
+            s._log("error", message=msg)
+            s._emit("error", message=msg)
             s._emit("encoder", training=None)
             return False
-        if s.encoder_wanted == "learned" and s.encoder_kind != "learned":
+        if s.encoder_wanted == "learned" and s.encoder_kind is None:
             s._apply_config(s.config, None, source="encoder", kind="learned")
-        s._emit("encoder", training=self.training)
+        s._emit("encoder", training=training_progress(self.training))
         return True
+
+    def refresh(self) -> None:
+        """(worker) After a branch swap: a branch waiting for a learned encoder that is on disk by
+        now (trained for another branch) gets it at once; one not on disk starts training."""
+        s = self.session
+        if s.encoder_wanted == "learned" and s.encoder_kind is None and self.learned_ready():
+            s._apply_config(s.config, None, source="encoder", kind="learned")
+        else:
+            self.ensure_learned()

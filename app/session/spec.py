@@ -11,14 +11,14 @@ from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
-from sg2loc.core.config import ConfigError, LocalizerConfig, preset as make_preset, with_overrides
+from sg2loc.core.config import DEFAULT_PRESET, ConfigError, LocalizerConfig, preset as make_preset, with_overrides
 from sg2loc.core.encoders import SimulatedEncoderConfig
 
 if TYPE_CHECKING:
     from sg2loc.core.localizer import Snapshot
 
 UNITS = ("phase", "frame", "round", "all")
-DEFAULT_PRESET = "teaching"
+# DEFAULT_PRESET (re-exported): the library's, so the explorer, the REST API and the CLI agree
 DEFAULT_LENGTH = 10
 MAX_HISTORY = 5000  #: snapshots kept per session (oldest dropped beyond)
 ENCODER_FIELDS = ("accuracy", "same_class_share", "noise")
@@ -50,7 +50,7 @@ class SessionSpec:
     preset: str = DEFAULT_PRESET
     overrides: dict = field(default_factory=dict)
     seed: int | None = None
-    encoder: dict = field(default_factory=dict)  #: kind (ENCODER_KINDS), accuracy, same_class_share, noise
+    encoder: dict = field(default_factory=dict)  #: kind (ENCODER_KINDS; default learned), accuracy, same_class_share, noise
 
 
 @dataclass(frozen=True)

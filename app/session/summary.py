@@ -17,9 +17,11 @@ def _pose(T) -> list | None:
     return None if T is None else np.asarray(T, float).round(6).tolist()
 
 
-def snapshot_summary(s: Snapshot) -> dict:
-    """The scalar part of a snapshot, JSON-ready."""
+def snapshot_summary(s: Snapshot, encoder: dict | None = None) -> dict:
+    """The scalar part of a snapshot, JSON-ready; ``encoder``: what produced it (encoder_info:
+    kind, title, the learned weights' map and key), None when not known."""
     return {
+        "encoder": encoder,
         "step": int(s.step), "round": int(s.round), "n_rounds": int(s.n_rounds), "frame": int(s.frame),
         "phase": s.phase, "stride": int(s.stride), "n_particles": int(s.n_particles),
         "ess": float(s.ess), "entropy": float(s.entropy),
@@ -28,6 +30,31 @@ def snapshot_summary(s: Snapshot) -> dict:
         "kld_bins": None if s.kld_bins is None else int(s.kld_bins),
         "timings": {k: float(v) for k, v in s.timings.items()},
     }
+
+
+def encoder_label(info: dict | None) -> str:
+    """A snapshot's encoder in words: its title and, for the learned one, its networks and the
+    start of its key ("learned (from pixels), 2 networks, key 1a2b3c4d+…"); "unknown" if None."""
+    if not info:
+        return "encoder unknown"
+    out = info.get("title") or info.get("kind", "?")
+    n = info.get("networks")
+    if n and int(n) > 1:
+        out += f", {int(n)} networks"
+    if info.get("key"):
+        k = str(info["key"])
+        out += f", key {k[:8]}" + ("+…" if "+" in k else "")
+    return out
+
+
+def encoders_label(session: Any, snaps: list) -> str:
+    """The encoders that produced ``snaps`` in order, each once ("A → B" after a swap)."""
+    seen: list[str] = []
+    for sn in snaps:
+        lab = encoder_label(session.snapshot_encoder(sn))
+        if not seen or seen[-1] != lab:
+            seen.append(lab)
+    return " → ".join(seen) if seen else encoder_label(session.current_encoder())
 
 
 def predicted_confidence(session: Any, snap: Snapshot) -> np.ndarray | None:

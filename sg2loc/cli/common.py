@@ -62,6 +62,20 @@ def run_config(args):
     return with_overrides(cfg, over)
 
 
+def grid_of_dataset(cfg, args, root, scenes):
+    """``cfg`` with the dataset's patch-grid hint (e.g. ScanNet's 32x24 DINOv2 tokens) unless
+    --set patch_grid was given -> (config, a note to print or None)."""
+    from sg2loc.core.config import with_overrides
+
+    if any(kv.split("=", 1)[0].strip() == "patch_grid" for kv in args.set or []):
+        return cfg, None
+    hint = root.patch_grid_hint(scenes)
+    if hint is None or tuple(hint) == tuple(cfg.patch_grid):
+        return cfg, None
+    return (with_overrides(cfg, {"patch_grid": f"{hint[0]},{hint[1]}"}),
+            f"patch grid {hint[0]}x{hint[1]} (the dataset's import hint; override with --set patch_grid=C,R)")
+
+
 def learned_config_of(args, bare_keys: bool = False):
     """The learned encoder config of --encoder-preset and --set learned.KEY=VALUE (bare
     KEY=VALUE too for train-encoder, whose --set only sets the encoder)."""
@@ -109,10 +123,48 @@ def describe_learned(src) -> str:
 
 def add_run_options(sp) -> None:
     """--preset, --set KEY=VALUE and --seed."""
-    sp.add_argument("--preset", default="paper")
+    from sg2loc.core.config import DEFAULT_PRESET, PRESETS
+
+    sp.add_argument("--preset", default=DEFAULT_PRESET,
+                    help=f"localizer preset ({', '.join(PRESETS)}; default {DEFAULT_PRESET}: the one measured "
+                         "best with the learned encoder, docs/results.md)")
     sp.add_argument("--set", action="append", metavar="KEY=VALUE",
                     help="override a config field (repeatable); learned.FIELD=V sets the learned encoder's")
     sp.add_argument("--seed", type=int)
+
+
+def add_encoder_option(sp, kinds: tuple[str, ...]) -> None:
+    """--encoder, defaulting to the learned encoder (localization from pixels); the simulated
+    one is named as the oracle it is."""
+    from sg2loc.learned.choice import DEFAULT_ENCODER, ORACLE
+
+    what = {"learned": "learned: each map's encoder trained from the map alone, reading only the query's "
+                       "RGB (shipped, cached, or trained first; the default)",
+            "simulated": f"simulated: an {ORACLE}, an upper bound for teaching and comparison",
+            "precomputed": "precomputed: the features.npz stored by `sg2loc import --features`"}
+    sp.add_argument("--encoder", choices=kinds, default=DEFAULT_ENCODER,
+                    help="patch embeddings. " + "; ".join(what[k] for k in kinds))
+
+
+def oracle_notice(kind: str, root, scenes) -> None:
+    """Say on stderr, once, that the oracle runs; a warning line when a scene is real data."""
+    from sg2loc.learned.choice import ORACLE, oracle_warning
+
+    if kind != "simulated":
+        return
+    warned = False
+    for s in scenes or list(root.scenes):
+        try:
+            meta = root.scene_graph(s).meta
+        except Exception:  # noqa: BLE001 - the command reports unreadable maps itself
+            continue
+        line = oracle_warning(kind, meta)
+        if line:
+            print(line, file=sys.stderr)
+            warned = True
+            break
+    if not warned:
+        print(f"encoder: simulated, an {ORACLE}: the results are an upper bound", file=sys.stderr)
 
 
 def add_learned_options(sp) -> None:

@@ -8,20 +8,21 @@ import sys
 import time
 from pathlib import Path
 
-from .common import UserError, add_learned_options, add_run_options, learned_config_of, root_of, run_config, train_progress
+from .common import UserError, add_encoder_option, add_learned_options, grid_of_dataset, oracle_notice, add_run_options, learned_config_of, root_of, run_config, train_progress
 
 
 def cmd_eval(args) -> int:
     from sg2loc.core.config import with_overrides
     from sg2loc.core.encoders import SimulatedEncoderConfig
     from sg2loc.experiments.evaluate import run_benchmark
+    from sg2loc.experiments.windows import SimulatedEncoderFactory
 
     cfg = run_config(args)
     root = root_of(args)
     for s in args.scenes or []:
         root._check(s)
     grid_given = any(kv.split("=", 1)[0].strip() == "patch_grid" for kv in args.set or [])
-    encoder = None
+    encoder = SimulatedEncoderFactory(SimulatedEncoderConfig(seed=cfg.seed)) if args.encoder == "simulated" else None
     if args.encoder == "precomputed":
         from sg2loc.io.datasets.sgloc import native_encoder
 
@@ -30,11 +31,11 @@ def cmd_eval(args) -> int:
             raise UserError(f"--set patch_grid={cfg.patch_grid[0]},{cfg.patch_grid[1]} does not match the stored "
                             f"features' grid {encoder.grid[0]}x{encoder.grid[1]}")
         cfg = with_overrides(cfg, {"patch_grid": f"{encoder.grid[0]},{encoder.grid[1]}"})
-    elif not grid_given and (hint := root.patch_grid_hint(args.scenes)) is not None:
-        # An imported dataset's native patch grid (e.g. ScanNet's 32x24 DINOv2 tokens).
-        cfg = with_overrides(cfg, {"patch_grid": f"{hint[0]},{hint[1]}"})
-        print(f"patch grid {hint[0]}x{hint[1]} (the dataset's import hint; override with --set patch_grid=C,R)",
-              file=sys.stderr)
+    else:
+        cfg, note = grid_of_dataset(cfg, args, root, args.scenes)
+        if note:
+            print(note, file=sys.stderr)
+        oracle_notice(args.encoder, root, args.scenes)
     if args.encoder == "learned":
         from sg2loc.learned.choice import LearnedEncoderFactory
         from sg2loc.experiments.windows import pairings
@@ -55,7 +56,7 @@ def cmd_eval(args) -> int:
     t0 = time.perf_counter()
     with make_engine(args.engine, args.workers, args.address) as engine:
         run_benchmark(root, cfg, args.lengths, Path(args.out), scenes=args.scenes, ablation=args.ablation,
-                      preset_name=args.preset, encoder_cfg=SimulatedEncoderConfig(seed=cfg.seed),
+                      preset_name=args.preset,
                       max_sequences=args.max_sequences, progress=None if args.quiet else progress,
                       ablation_lengths=args.ablation_lengths, ablation_windows=args.ablation_windows, windows_per_sequence=args.windows_per_sequence,
                       encoder=encoder, engine=engine, resume=args.resume)
@@ -157,9 +158,7 @@ def add_parsers(sub) -> None:
                    help="run the ablation rows on the first K windows of each length only (the full row uses all); "
                         "0: no extra filter run, the table compares the full run's own rows (+rgb, +PnP, "
                         "+depth refine, +both, full) over all windows")
-    s.add_argument("--encoder", choices=("simulated", "learned", "precomputed"), default="simulated",
-                   help="patch embeddings: simulated from GT labels, each map's learned encoder (shipped, cached, "
-                        "or trained first), or the features.npz stored by `sg2loc import --features`")
+    add_encoder_option(s, ("learned", "simulated", "precomputed"))
     add_learned_options(s)
     s.add_argument("--resume", action="store_true",
                    help="reuse the windows an interrupted run with the same settings left in OUT/progress.jsonl")

@@ -7,7 +7,7 @@ import sys
 import time
 from pathlib import Path
 
-from .common import UserError, add_learned_options, add_run_options, describe_learned, learned_config_of, root_of, run_config, scene_folder, train_progress, write_output
+from .common import UserError, add_encoder_option, grid_of_dataset, add_learned_options, add_run_options, oracle_notice, describe_learned, learned_config_of, root_of, run_config, scene_folder, train_progress, write_output
 
 
 def cmd_localize(args) -> int:
@@ -17,10 +17,15 @@ def cmd_localize(args) -> int:
     from sg2loc.core.encoders import SimulatedEncoder, SimulatedEncoderConfig
     from sg2loc.experiments.windows import make_window, pairings, seen_graph
     from sg2loc.core.localizer import Localizer
+    from sg2loc.learned.choice import encoder_title
 
-    cfg = run_config(args)
     scene_folder(args)
+    cfg = run_config(args)
     root = root_of(args)
+    root._check(args.scene)
+    cfg, grid_note = grid_of_dataset(cfg, args, root, [args.scene])
+    if grid_note:
+        print(grid_note, file=sys.stderr)
     pr = pairings(root, [args.scene])[0]
     if args.own_map:
         pr = type(pr)(args.scene, args.scene, np.eye(4))
@@ -42,10 +47,12 @@ def cmd_localize(args) -> int:
             progress=(lambda st, d, t: progress(pr.map_scene, st, d, t)))
         print(describe_learned(learned_src), file=sys.stderr)
     else:
+        oracle_notice(args.encoder, root, [pr.map_scene])
         enc = SimulatedEncoder(sg, tuple(cfg.patch_grid), SimulatedEncoderConfig(seed=cfg.seed), seen=seen_graph(root, pr))
     loc = Localizer(sg, win, enc, cfg)
     print(f"localizing {args.scene}/{sequence} frames {args.start}..{args.start + length - 1} "
-          f"against map {pr.map_scene} ({len(sg.objects)} objects), preset {args.preset}, {args.encoder} encoder")
+          f"against map {pr.map_scene} ({len(sg.objects)} objects), preset {args.preset}, patch grid "
+          f"{cfg.patch_grid[0]}x{cfg.patch_grid[1]}, encoder {encoder_title(args.encoder)}")
     snaps, stage = [], {}
     bar, cur = None, None
     t0 = time.perf_counter()
@@ -72,6 +79,8 @@ def cmd_localize(args) -> int:
     res = {
         "scene": args.scene, "map": pr.map_scene, "sequence": sequence, "start": args.start,
         "length": length, "preset": args.preset, "seed": cfg.seed, "encoder": args.encoder,
+        "encoder_title": encoder_title(args.encoder), "upper_bound": args.encoder == "simulated",
+        "patch_grid": [int(v) for v in cfg.patch_grid], "config": cfg.to_dict(),
         "encoder_source": None if learned_src is None else {**learned_src.as_dict(), "config": lcfg.to_dict()},
         "final_pose": np.asarray(done.mle_pose).tolist(),
         "position_error_m": done.pos_error, "rotation_error_deg": done.rot_error,
@@ -143,9 +152,7 @@ def add_parsers(sub) -> None:
                    help="localize against the scene's own map instead of the cross-temporal one")
     s.add_argument("--record", help="write the snapshots to this file")
     s.add_argument("--json", help="write the result as JSON")
-    s.add_argument("--encoder", choices=("simulated", "learned"), default="simulated",
-                   help="patch embeddings: simulated from GT labels, or the map's learned encoder "
-                        "(shipped, cached, or trained now: docs/learned-encoder.md)")
+    add_encoder_option(s, ("learned", "simulated"))
     add_learned_options(s)
     add_run_options(s)
     s.set_defaults(fn=cmd_localize)

@@ -380,6 +380,12 @@ PRESETS = {"paper": _paper, "refined": _refined, "multimode": _multimode, "refer
            "teaching": _teaching, "ci": _ci}
 
 
+DEFAULT_PRESET = "multimode"
+"""The preset every command, REST session and the explorer picks when none is named: the one
+measured best with the learned encoder (the default encoder) on the tuning sets, never on the
+reported windows (docs/results.md, "The default preset")."""
+
+
 class ConfigError(ValueError):
     """A preset name or an override is invalid."""
 

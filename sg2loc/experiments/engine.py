@@ -1,14 +1,15 @@
 """Where the evaluation's windows run: in this process, in a local process pool, or on Ray.
 
 ``run_benchmark(..., engine=E)`` hands each (variant, length) batch of
-:class:`~sg2loc.experiments.evaluate.WindowTask` to ``E.map_windows(root, cfg, tasks, encoder,
-encoder_cfg)``, which yields the per-window rows in task order. Every window is
+:class:`~sg2loc.experiments.evaluate.WindowTask` to ``E.map_windows(root, cfg, tasks,
+encoder)``, which yields the per-window rows in task order. Every window is
 :func:`~sg2loc.experiments.evaluate.run_window`, a pure function of the task, the config (its seed) and
 the data, so every engine writes the same results.json (timings aside: ``Seconds`` and
 ``sec_per_frame`` are measured).
 
-``encoder`` is a fixed PatchEncoder, None (a SimulatedEncoder per window) or an
-:class:`~sg2loc.learned.choice.EncoderFactory` (the learned encoder): the factory pickles as
+``encoder`` is a fixed PatchEncoder, None (each map's learned encoder) or an
+:class:`~sg2loc.learned.choice.EncoderFactory` (the learned encoder; the oracle,
+``SimulatedEncoderFactory``): the factory pickles as
 its config, ``run_benchmark`` trains any missing weights into the cache before the windows
 run, and each worker process loads a map's weights from disk once.
 
@@ -46,10 +47,9 @@ class SequentialEngine:
 
     workers = 1
 
-    def map_windows(self, root: SampleRoot, cfg, tasks: list[WindowTask], encoder=None,
-                    encoder_cfg=None) -> Iterator[dict]:
+    def map_windows(self, root: SampleRoot, cfg, tasks: list[WindowTask], encoder=None) -> Iterator[dict]:
         for t in tasks:
-            yield run_window(root, t, cfg, encoder, encoder_cfg)
+            yield run_window(root, t, cfg, encoder)
 
     def close(self) -> None:
         pass
@@ -73,8 +73,8 @@ def _init_worker(root_path: str, encoder) -> None:
 
 
 def _pool_window(args) -> dict:
-    task, cfg, encoder_cfg = args
-    return run_window(_WORKER["root"], task, cfg, _WORKER["encoder"], encoder_cfg)
+    task, cfg = args
+    return run_window(_WORKER["root"], task, cfg, _WORKER["encoder"])
 
 
 class LocalEngine(SequentialEngine):
@@ -87,9 +87,9 @@ class LocalEngine(SequentialEngine):
         self._pool: ProcessPoolExecutor | None = None
         self._key = None
 
-    def map_windows(self, root, cfg, tasks, encoder=None, encoder_cfg=None):
+    def map_windows(self, root, cfg, tasks, encoder=None):
         if self.workers == 1:
-            yield from super().map_windows(root, cfg, tasks, encoder, encoder_cfg)
+            yield from super().map_windows(root, cfg, tasks, encoder)
             return
         key = (str(root.root), id(encoder))
         if self._pool is None or self._key != key:
@@ -99,7 +99,7 @@ class LocalEngine(SequentialEngine):
             self._pool = ProcessPoolExecutor(self.workers, mp_context=mp.get_context("spawn"),
                                              initializer=_init_worker, initargs=(str(root.root), encoder))
             self._key = key
-        yield from self._pool.map(_pool_window, [(t, cfg, encoder_cfg) for t in tasks])
+        yield from self._pool.map(_pool_window, [(t, cfg) for t in tasks])
 
     def close(self) -> None:
         if self._pool is not None:
@@ -113,7 +113,7 @@ class LocalEngine(SequentialEngine):
 _RAY_CACHE: dict = {}
 
 
-def _ray_window(root_path: str, task: WindowTask, cfg, encoder, encoder_cfg, scenes_box: list) -> dict:
+def _ray_window(root_path: str, task: WindowTask, cfg, encoder, scenes_box: list) -> dict:
     """The body of a Ray task. ``scenes_box``: [ObjectRef of {name: SceneGraph}], boxed so Ray
     does not resolve it per call: each worker fetches and keeps it once."""
     import ray
@@ -124,7 +124,7 @@ def _ray_window(root_path: str, task: WindowTask, cfg, encoder, encoder_cfg, sce
         _RAY_CACHE.clear()  # one run's maps at a time
         _RAY_CACHE[key] = (SampleRoot(root_path), ray.get(ref))
     root, scenes = _RAY_CACHE[key]
-    return run_window(root, task, cfg, encoder, encoder_cfg, scene=scenes[task.pairing.map_scene])
+    return run_window(root, task, cfg, encoder, scene=scenes[task.pairing.map_scene])
 
 
 def ray_available() -> bool:
@@ -166,12 +166,12 @@ class RayEngine(SequentialEngine):
             self._scenes[key] = self._ray.put({n: clean_copy(root.scene_graph(n)) for n in sorted(names)})
         return self._scenes[key]
 
-    def map_windows(self, root, cfg, tasks, encoder=None, encoder_cfg=None):
+    def map_windows(self, root, cfg, tasks, encoder=None):
         if not tasks:
             return
         ref = self._scenes_ref(root, sorted({t.pairing.map_scene for t in tasks}))
         enc_ref = self._ray.put(encoder)
-        futures = [self._remote.remote(str(root.root), t, cfg, enc_ref, encoder_cfg, [ref]) for t in tasks]
+        futures = [self._remote.remote(str(root.root), t, cfg, enc_ref, [ref]) for t in tasks]
         for f in futures:
             yield self._ray.get(f)
 

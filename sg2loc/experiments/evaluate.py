@@ -13,21 +13,20 @@ from __future__ import annotations
 import csv
 import json
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
 
 from sg2loc.io.atomic import atomic_open, atomic_path, write_text
-from sg2loc.core.config import LocalizerConfig, with_overrides
+from sg2loc.core.config import DEFAULT_PRESET, LocalizerConfig, with_overrides
 from sg2loc.io.datasets.native import SampleRoot
-from sg2loc.core.encoders import SimulatedEncoder, SimulatedEncoderConfig
-from sg2loc.learned.choice import EncoderFactory
+from sg2loc.learned.choice import EncoderFactory, encoder_title
 from sg2loc.core.geometry import pose_errors
 from sg2loc.core.localizer import Localizer
 from .metrics import markdown_table, summarize
-from .windows import Pairing, make_window, pairings, seen_graph, window_starts
+from .windows import Pairing, make_window, pairings, window_encoder, window_starts
 
 _NO_REFINE = {"refine.enabled": False, "depth_refine.enabled": False}
 ABLATIONS = {
@@ -56,13 +55,14 @@ class WindowTask:
     refine_variants: tuple[str, ...] = ()  #: REFINE_VARIANTS names to add to the row
 
 
-def run_window(root: SampleRoot, task: WindowTask, cfg: LocalizerConfig, encoder=None,
-               encoder_cfg: SimulatedEncoderConfig | None = None, scene=None) -> dict:
+def run_window(root: SampleRoot, task: WindowTask, cfg: LocalizerConfig, encoder=None, scene=None) -> dict:
     """Localize one window -> its per-sequence CSV row (a pure function of its inputs and the
-    seed, so every engine gives the same numbers). ``scene``: the map, if already loaded."""
+    seed, so every engine gives the same numbers). ``encoder``: a PatchEncoder or an
+    EncoderFactory; None: each map's learned encoder (``window_encoder``). ``scene``: the map,
+    if already loaded."""
     pr, seq, start, L = task.pairing, task.seq, task.start, task.length
     scene = scene if scene is not None else root.scene_graph(pr.map_scene)
-    enc = encoder or SimulatedEncoder(scene, tuple(cfg.patch_grid), encoder_cfg, seen=seen_graph(root, pr))
+    enc = window_encoder(encoder)
     win = make_window(root, pr, seq, start, L)
     if isinstance(enc, EncoderFactory):  # per map (e.g. the learned encoder), loaded once per process
         enc = enc.for_window(root, pr, cfg, scene, win)
@@ -136,8 +136,8 @@ def _refine_variant(loc: Localizer, cfg: LocalizerConfig, filtered, st, name: st
 
 
 def run_benchmark(root: SampleRoot, cfg: LocalizerConfig, lengths: list[int], out_dir: Path,
-                  scenes: list[str] | None = None, ablation: bool = False, preset_name: str = "paper",
-                  encoder_cfg: SimulatedEncoderConfig | None = None, max_sequences: int | None = None,
+                  scenes: list[str] | None = None, ablation: bool = False, preset_name: str = DEFAULT_PRESET,
+                  max_sequences: int | None = None,
                   progress: Callable[[str], None] | None = None,
                   ablation_lengths: list[int] | None = None, ablation_windows: int | None = None,
                   windows_per_sequence: int | None = None, encoder=None, engine=None,
@@ -147,21 +147,21 @@ def run_benchmark(root: SampleRoot, cfg: LocalizerConfig, lengths: list[int], ou
     ``encoder``: a fixed PatchEncoder for every window (e.g. stored SceneGraphLoc features,
     :func:`sg2loc.io.datasets.sgloc.native_encoder`), or an
     :class:`~sg2loc.learned.choice.EncoderFactory` giving each window its map's encoder (the
-    learned one: ``LearnedEncoderFactory``, trained here before the windows run if need be);
-    default: a SimulatedEncoder per map with ``encoder_cfg``. ``engine``: where the windows run (sg2loc/experiments/engine.py: LocalEngine with a
+    learned one: ``LearnedEncoderFactory``, trained here before the windows run if need be;
+    the oracle: ``SimulatedEncoderFactory``); default: each map's learned encoder. ``engine``: where the windows run (sg2loc/experiments/engine.py: LocalEngine with a
     process pool, RayEngine); default: one after another in this process. ``resume``: reuse
     the windows an interrupted run with the same configuration already wrote to
     ``out_dir/progress.jsonl`` (checked against ``out_dir/run.json``) instead of recomputing them.
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    encoder_name = "simulated" if encoder is None else getattr(encoder, "name", type(encoder).__name__)
+    encoder = window_encoder(encoder)
+    encoder_name = getattr(encoder, "name", type(encoder).__name__)
     factory = encoder if isinstance(encoder, EncoderFactory) else None
     # a factory's encoders are made available here (trained once if need be), before any worker starts
     encoders_used = factory.prepare(root, pairings(root, scenes), cfg) if factory else None
     run_info = {"config": cfg.to_dict(), "preset": preset_name, "encoder": encoder_name,
-                "encoder_config": factory.describe().get("config") if factory else (
-                    None if encoder_cfg is None else asdict(encoder_cfg))}
+                "encoder_config": factory.describe().get("config") if factory else None}
     run_info = json.loads(json.dumps(run_info, default=list))  # as it reads back from disk
     reused = _previous_windows(out_dir, run_info) if resume else {}
     if not resume:
@@ -169,10 +169,12 @@ def run_benchmark(root: SampleRoot, cfg: LocalizerConfig, lengths: list[int], ou
     write_text(out_dir / "run.json", json.dumps(run_info, indent=2) + "\n")
     variants, lengths_for = _variants(ablation, lengths, ablation_lengths)
     results: dict = {"preset": preset_name, "lengths": {}, "ablation": {}, "ablation_windows": ablation_windows,
-                     "encoder": encoder_name, "patch_grid": list(cfg.patch_grid)}
-    if factory:  # the learned encoder's config and, per map, its cache key and file
+                     "encoder": encoder_name, "encoder_title": encoder_title(encoder_name),
+                     "upper_bound": encoder_name == "simulated", "patch_grid": list(cfg.patch_grid)}
+    if factory:  # the encoder's config and, for the learned one, every map's cache key and file
         results["encoder_config"] = run_info["encoder_config"]
-        results["encoders"] = encoders_used
+        if encoders_used:
+            results["encoders"] = encoders_used
     per_seq_rows: dict[str, list] = {}
     cdf: dict[str, tuple] = {}
     # Windows the ablation table compares on: the first K; K = 0 runs no extra filter, so the
@@ -188,7 +190,7 @@ def run_benchmark(root: SampleRoot, cfg: LocalizerConfig, lengths: list[int], ou
             tasks = window_tasks(root, scenes, L, windows_per_sequence, extra)[:max_sequences]
             if vname != "full" and ablation_windows is not None:
                 tasks = tasks[:ablation_windows]  # ablation rows on the first K windows only
-            rows = _run_rows(root, vcfg, vname, tasks, reused, out_dir, encoder, encoder_cfg, engine, progress)
+            rows = _run_rows(root, vcfg, vname, tasks, reused, out_dir, encoder, engine, progress)
             per_len[str(L)], per_len_coarse[str(L)] = _summaries(rows, L)
             if vname == "full" and ablation_windows is not None:
                 # the ablation table compares every row on the same windows
@@ -247,8 +249,8 @@ def window_tasks(root: SampleRoot, scenes: list[str] | None, length: int, window
     return tasks
 
 
-def _run_rows(root, vcfg, vname: str, tasks: list[WindowTask], reused: dict, out_dir: Path, encoder, encoder_cfg,
-              engine, progress) -> list[dict]:
+def _run_rows(root, vcfg, vname: str, tasks: list[WindowTask], reused: dict, out_dir: Path, encoder, engine,
+              progress) -> list[dict]:
     """The result rows of ``tasks`` in task order: reused from an interrupted run where it left
     a complete row, else computed by ``engine`` (sg2loc/experiments/engine.py: this process, a
     process pool or Ray) and appended to ``progress.jsonl`` as each arrives."""
@@ -259,8 +261,8 @@ def _run_rows(root, vcfg, vname: str, tasks: list[WindowTask], reused: dict, out
         return r if ok else None
 
     todo = [t for t in tasks if reuse(t) is None]
-    computed = iter(engine.map_windows(root, vcfg, todo, encoder, encoder_cfg) if engine else
-                    (run_window(root, t, vcfg, encoder, encoder_cfg) for t in todo))
+    computed = iter(engine.map_windows(root, vcfg, todo, encoder) if engine else
+                    (run_window(root, t, vcfg, encoder) for t in todo))
     rows = []
     for task in tasks:
         row = reuse(task)
@@ -289,7 +291,11 @@ def _write_outputs(out_dir: Path, results: dict, per_seq_rows: dict, cdf: dict, 
     table_rows = {f"SG2Loc ({preset_name})": results["lengths"]}
     if ablation:
         table_rows = {name: results["ablation"][name] for name in ABLATIONS if name in results["ablation"]}
-    write_text(out_dir / "table.md", markdown_table(table_rows, lengths))
+    kind = results["encoder"]
+    head = f"Encoder: {encoder_title(kind)}" + (
+        "; every number below is an upper bound, not localization from images.\n\n" if results["upper_bound"]
+        else ".\n\n")
+    write_text(out_dir / "table.md", head + markdown_table(table_rows, lengths))
     plot_cdfs(cdf, out_dir / "error_cdf.png")
 
 

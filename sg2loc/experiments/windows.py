@@ -10,11 +10,13 @@ CLI and the explorer, so none of them imports another for it.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from sg2loc.core.encoders import SimulatedEncoder, SimulatedEncoderConfig
 from sg2loc.io.datasets.native import SampleRoot
+from sg2loc.learned.choice import EncoderFactory
 from sg2loc.core.geometry import invert
 from sg2loc.core.localizer import QueryWindow
 
@@ -69,3 +71,30 @@ def seen_graph(root: SampleRoot, pairing: Pairing):
     if pairing.query_scene == pairing.map_scene:
         return None
     return root.scene_graph(pairing.query_scene)
+
+
+@dataclass(frozen=True)
+class SimulatedEncoderFactory(EncoderFactory):
+    """The oracle: each window's SimulatedEncoder, built from the frame's GT labels against its
+    map (the query scan's own graph as ``seen`` for a rescan pairing). Only on request: every
+    default path localizes with the learned encoder (sg2loc.learned.choice.DEFAULT_ENCODER)."""
+
+    config: SimulatedEncoderConfig = SimulatedEncoderConfig()
+
+    name = "simulated"
+
+    def for_window(self, root, pairing, cfg, scene, window):
+        return SimulatedEncoder(scene, tuple(cfg.patch_grid), self.config, seen=seen_graph(root, pairing))
+
+    def describe(self) -> dict:
+        return {"config": asdict(self.config)}
+
+
+def window_encoder(encoder):
+    """What a run uses when given ``encoder``: itself, or (None) the default, each map's learned
+    encoder (localization from pixels)."""
+    if encoder is not None:
+        return encoder
+    from sg2loc.learned.choice import LearnedEncoderFactory
+
+    return LearnedEncoderFactory()

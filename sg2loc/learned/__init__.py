@@ -4,6 +4,7 @@
 PatchEncoder that reads only the query's RGB and depth.
 """
 
+from . import recipe
 from .config import PRESETS, LearnedEncoderConfig, preset
 from .encoder import (EncoderByScene, LearnedEncoder, TrainReport, default_cache_dir, load_or_train,
                       map_content_hash, train_encoder)

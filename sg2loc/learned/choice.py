@@ -29,7 +29,30 @@ from typing import Callable
 
 import numpy as np
 
-ENCODER_KINDS = ("simulated", "learned", "precomputed")
+ENCODER_KINDS = ("learned", "simulated", "precomputed")  #: the first is every path's default
+DEFAULT_ENCODER = "learned"  #: localization from pixels: CLI, REST sessions, explorer, library
+ORACLE = "oracle (reads the frame's ground-truth labels)"
+"""What the simulated encoder is: it reads each query frame's GT labels, so every number it
+gives is an upper bound, never localization from images (docs/results.md)."""
+ENCODER_TITLES = {
+    "learned": "learned (from pixels)",
+    "simulated": ORACLE,
+    "precomputed": "precomputed (stored patch features)",
+}
+"""The name of each encoder kind wherever a user reads it: panels, CLI, tables, API schema."""
+
+
+def encoder_title(kind: str) -> str:
+    """The user-facing name of an encoder kind (the oracle named as one)."""
+    return ENCODER_TITLES.get(kind, kind)
+
+
+def oracle_warning(kind: str, scene_meta: dict | None) -> str | None:
+    """A one-line warning when the oracle runs on a real dataset (``meta["real_data"]``), else None."""
+    if kind != "simulated" or not (scene_meta or {}).get("real_data"):
+        return None
+    return ("warning: the simulated encoder is an " + ORACLE + "; on real data its results are an "
+            "upper bound, not localization from images (use --encoder learned)")
 SHIPPED_FOLDER = "encoders"  #: under a scene's map/ folder
 LEARNED_PREFIX = "learned."  #: `--set learned.<field>=<value>` in localize / eval
 

@@ -9,7 +9,7 @@ invalid.
 
 Cache: ``<cache_dir>/<map name>-<key>.npz`` with float16 weights and a JSON record; the key
 hashes the map's content (meshes, colours, ids, embeddings, bounds), the patch grid, the
-training camera and the config, so any change retrains.
+training camera, the config and the recipe's code version (recipe.py), so any change retrains.
 """
 
 from __future__ import annotations
@@ -32,6 +32,7 @@ from sg2loc.core.geometry import Intrinsics
 from sg2loc.core.scene import SceneGraph, _savez_deterministic
 from .config import LearnedEncoderConfig
 from .model import PatchNet
+from .recipe import recipe_id
 from .train import build_net, patch_accuracy, prepare_input, torch_threads, train_net
 from .views import make_views, resize_depth, resize_rgb, training_camera
 
@@ -78,6 +79,9 @@ def map_content_hash(scene: SceneGraph) -> str:
 def cache_key(scene: SceneGraph, grid: tuple[int, int], cfg: LearnedEncoderConfig, camera: Intrinsics) -> str:
     rec = {"v": FORMAT_VERSION, "map": map_content_hash(scene), "grid": list(grid), "config": cfg.weights_dict(),
            "camera": camera.to_dict()}
+    recipe = recipe_id()
+    if recipe != "1":  # version 1's keys are as before the recipe was part of them (shipped files)
+        rec["recipe"] = recipe
     return hashlib.sha256(json.dumps(rec, sort_keys=True).encode()).hexdigest()[:20]
 
 
@@ -227,7 +231,7 @@ class LearnedEncoder:
         sd = self.net.state_dict()
         arrays = {f"w/{k}": (v.numpy().astype(np.float16) if v.is_floating_point() else v.numpy())
                   for k, v in sd.items()}
-        meta = {"format": "sg2loc-learned-encoder", "version": FORMAT_VERSION, "key": key,
+        meta = {"format": "sg2loc-learned-encoder", "version": FORMAT_VERSION, "key": key, "recipe": recipe_id(),
                 "map": self.scene.name, "map_hash": map_content_hash(self.scene), "grid": list(self.grid),
                 "n_objects": self.n_objects, "config": self.config.stable_dict(), "camera": self.camera.to_dict(),
                 "held_out_accuracy": None if self.report is None else self.report.held_out_accuracy}
