@@ -15,10 +15,11 @@ from typing import Annotated, Any, Literal, Union
 import cv2
 import numpy as np
 from fastapi import APIRouter, Path, Query, Request
-from fastapi.responses import Response
+from fastapi.responses import JSONResponse, Response
 from pydantic import BaseModel, ConfigDict, Field, StringConstraints
 
-from sg2loc.core.config import MAX_PARTICLES, field_docs
+from sg2loc.core.config import DEFAULT_PRESET, MAX_PARTICLES, PRESETS, field_docs
+from sg2loc.learned.choice import DEFAULT_ENCODER, ENCODER_KINDS, ORACLE, encoder_title
 from sg2loc.io.visualize import depth_image, label_image
 
 from sg2loc.core.scene import SceneFormatError
@@ -73,15 +74,22 @@ class SceneDetail(SceneSummary):
     object_list: list[ObjectInfo]
 
 
+ENCODER_KIND_DOC = (f"learned (the default: {encoder_title('learned')}; the map's encoder trained from the map "
+                    "alone, shipped or cached, else trained in the background first while the session's steps "
+                    "wait: see status and encoder_training in the state), simulated (an " + ORACLE + ": its "
+                    "numbers are an upper bound, never localization from images; accuracy, same_class_share "
+                    "and noise are its knobs), or precomputed (stored patch features, where the scene has them)")
+ORACLE_KNOB = "the simulated encoder (the oracle) only: "
+EncoderKind = Literal[ENCODER_KINDS]  # type: ignore[valid-type]
+
+
 class EncoderSettings(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    kind: Literal["simulated", "learned", "precomputed"] | None = Field(
-        None, description="simulated (from GT labels), learned (the map's trained encoder; trained in the "
-                          "background first when not shipped or cached: see encoder_training in the state), "
-                          "or precomputed (stored features, where the scene has them)")
-    accuracy: float | None = Field(None, ge=0, le=1, description="P(a patch points to its true object)")
-    same_class_share: float | None = Field(None, ge=0, le=1, description="share of wrong patches on the same class")
-    noise: float | None = Field(None, ge=0, le=5, description="embedding noise std. dev.")
+    kind: EncoderKind | None = Field(None, description=ENCODER_KIND_DOC + f"; default {DEFAULT_ENCODER}")
+    accuracy: float | None = Field(None, ge=0, le=1, description=ORACLE_KNOB + "P(a patch points to its true object)")
+    same_class_share: float | None = Field(None, ge=0, le=1,
+                                           description=ORACLE_KNOB + "share of wrong patches on the same class")
+    noise: float | None = Field(None, ge=0, le=5, description=ORACLE_KNOB + "embedding noise std. dev.")
 
     def given(self) -> dict:
         return {k: v for k, v in self.model_dump().items() if v is not None}
@@ -95,15 +103,19 @@ class CreateSession(BaseModel):
     sequence: str | None = Field(None, min_length=1, max_length=200)
     start: int | None = Field(None, ge=0, le=1_000_000)
     length: int | None = Field(None, ge=1, le=100_000)
-    preset: str | None = Field(None, max_length=40, description="paper | reference | teaching (default) | ci")
+    preset: str | None = Field(None, max_length=40,
+                               description=f"{' | '.join(PRESETS)} (default: {DEFAULT_PRESET})")
     overrides: Overrides | None = Field(
         None, description='dotted config keys, e.g. {"observation.sigma": 0.3, "rounds.strides": "20,8"}')
     seed: int | None = Field(None, ge=0, lt=2 ** 32)
-    encoder: EncoderSettings | None = None
+    encoder: EncoderSettings | None = Field(None, description=f"default: the {DEFAULT_ENCODER} encoder")
 
 
 class SessionCreated(BaseModel):
     id: str
+    status: str = Field("idle", description="waiting_for_encoder while the learned encoder trains (the init "
+                                            "step runs once it is ready), else idle")
+    message: str | None = Field(None, description="why the session waits, in one line")
 
 
 class StepRequest(BaseModel):
@@ -160,13 +172,28 @@ class SessionState(BaseModel):
     rot_error: float | None = Field(None, description="degrees")
     kld_bins: int | None = None
     timings: dict[str, float] = Field(default_factory=dict, description="seconds per stage")
-    encoder: str = Field("simulated", description="the encoder kind in use")
-    encoder_wanted: str = Field("simulated", description="the kind asked for (learned: maybe still training)")
+    status: str = Field("idle", description="waiting_for_encoder (no step runs: the learned encoder trains, is "
+                                            "missing or failed; steps are queued) | busy | playing | done | "
+                                            "error | idle")
+    message: str | None = Field(None, description="why the session waits, in one line (null when it does not)")
+    encoder: str | None = Field(None, description="the encoder kind that runs the steps; null while waiting for the "
+                                                  "learned encoder (nothing runs with the oracle meanwhile)")
+    encoder_wanted: str = Field(DEFAULT_ENCODER, description="the kind asked for: " + ENCODER_KIND_DOC)
+    encoder_title: str = Field(encoder_title(DEFAULT_ENCODER), description="the wanted kind's name as the "
+                                                                          "explorer shows it (the oracle named as one)")
     encoder_kinds: list[str] = Field(default_factory=list, description="the kinds this window can use")
-    encoder_training: dict | None = Field(None, description="{map, stage (render | train), done, total} while the "
-                                                            "learned encoder trains")
+    encoder_status: str = Field("ready", description="ready | training | missing (a replay's learned encoder not "
+                                                     "on disk: POST .../encoder/train) | failed")
+    encoder_training: dict | None = Field(None, description="{map, stage (render | train, with 'k/n' for an "
+                                                            "ensemble's member), done, total, percent, elapsed_s, "
+                                                            "eta_s (the stage's time left)} while it trains")
+    encoder_missing: dict | None = Field(None, description="a replay's learned encoder not on disk: {map, key, "
+                                                           "recorded_key}")
+    encoder_error: str | None = Field(None, description="why training the learned encoder failed")
     encoder_source: dict | None = Field(None, description="the learned encoder's file: map, key, source "
                                                           "(shipped | cache | trained), path, held_out_accuracy")
+    snapshot_encoder: dict | None = Field(None, description="the encoder that produced the latest snapshot: kind, "
+                                                            "title and, for the learned one, map, key, networks")
 
 
 class Particles(BaseModel):
@@ -179,6 +206,9 @@ class Particles(BaseModel):
 
 class SnapshotOut(BaseModel):
     index: int = Field(description="position in the session's history (0 = the init snapshot)")
+    encoder: dict | None = Field(None, description="the encoder that produced this snapshot's predicted labels: "
+                                                   "kind, title (the simulated one: the oracle) and, for the "
+                                                   "learned one, map, key, networks, depth_networks, source")
     step: int
     round: int
     n_rounds: int
@@ -210,9 +240,9 @@ class ConfigOut(BaseModel):
     preset: str
     overrides: dict[str, Any]
     config: dict[str, Any]
-    encoder: dict[str, float] = Field(description="the simulated encoder's settings")
-    encoder_kind: str = Field("simulated", description="the encoder in use")
-    encoder_wanted: str = Field("simulated", description="the encoder asked for (learned: maybe still training)")
+    encoder: dict[str, float] = Field(description="the simulated encoder's (the oracle's) settings")
+    encoder_kind: str | None = Field(None, description="the encoder in use (null while waiting for the learned one)")
+    encoder_wanted: str = Field(DEFAULT_ENCODER, description="the encoder asked for")
     encoder_kinds: list[str] = Field(default_factory=list)
     encoder_training: dict | None = None
     log: list[dict]
@@ -276,13 +306,16 @@ def build_router(explorer) -> APIRouter:
                            preset=body.preset or explorer.default_preset, overrides=dict(body.overrides or {}),
                            seed=body.seed, encoder=body.encoder.given() if body.encoder else {})
         s = explorer.sessions.create(spec, kind="api")
-        return {"id": s.id}
+        return {"id": s.id, "status": s.status(), "message": s.encoders.waiting_message()}
 
     @r.post("/sessions/{sid}/step", response_model=SessionState,
             summary="Advance: one phase, to the next frame, to the end of the round, or to the end")
     async def step(sid: SessionId, body: StepRequest | None = None):
         s = explorer.sessions.get(sid)
-        await _wait(s.step((body or StepRequest()).unit), STEP_TIMEOUT_S, "step")
+        fut = s.step((body or StepRequest()).unit)
+        if s.waiting_for_encoder:  # queued behind the training: answer now, never hold the thread for minutes
+            return JSONResponse(s.describe(), status_code=202)
+        await _wait(fut, STEP_TIMEOUT_S, "step")
         return s.describe()
 
     @r.post("/sessions/{sid}/reset", response_model=SessionState,
@@ -296,6 +329,13 @@ def build_router(explorer) -> APIRouter:
     async def play(sid: SessionId, body: PlayRequest):
         s = explorer.sessions.get(sid)
         await _wait(s.play(body.speed) if body.playing else s.pause(), 60, "play")
+        return s.describe()
+
+    @r.post("/sessions/{sid}/encoder/train", response_model=SessionState, status_code=202,
+            summary="Train the learned encoder the session waits for (a replay's missing one, a retry)")
+    async def train_encoder(sid: SessionId):
+        s = explorer.sessions.get(sid)
+        await _wait(s.train_encoder(), 60, "train")
         return s.describe()
 
     @r.get("/sessions/{sid}/state", response_model=SessionState, summary="Where the filter stands")
@@ -320,7 +360,7 @@ def build_router(explorer) -> APIRouter:
         s = explorer.sessions.get(sid)
         snap = s.snapshot(k)
         index = k if k >= 0 else s.n_snapshots + k
-        out = snapshot_out(snap, index, particles)
+        out = snapshot_out(snap, index, particles, s.snapshot_encoder(snap))
         conf = predicted_confidence(s, snap)
         out["predicted_confidence"] = None if conf is None else np.round(conf, 4).tolist()
         return out
@@ -381,8 +421,8 @@ def summary_json(d) -> dict | None:
     return {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in d.as_dict().items()}
 
 
-def snapshot_out(snap, index: int, n_particles: int) -> dict:
-    d = snapshot_summary(snap)
+def snapshot_out(snap, index: int, n_particles: int, encoder: dict | None = None) -> dict:
+    d = snapshot_summary(snap, encoder)
     m = min(n_particles, len(snap.xyz))
     d.update(index=index, box=None if snap.box is None else {
         "centre": [float(x) for x in snap.box[0]], "edge": float(snap.box[1]),

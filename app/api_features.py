@@ -18,7 +18,7 @@ from fastapi.responses import Response
 from pydantic import BaseModel, ConfigDict, Field
 
 from .api import STEP_TIMEOUT_S, ConfigureRequest, summary_json
-from .session import SessionError
+from .session import SessionError, encoder_label, encoders_label
 
 from .replay import RECORDING_MAX_BYTES as MAX_RECORDING_BYTES
 
@@ -188,8 +188,10 @@ def build_feature_router(explorer) -> APIRouter:
         title = f"{s.spec.scene}/{s.spec.sequence} · branch {s.branch.name}"
         if fmt == "png":
             snap = s.snapshot(k)
+            title += f" · encoder: {encoder_label(s.snapshot_encoder(snap))}"
             return Response(png_bytes(render_topdown(s.graph, snap, title=title)), media_type="image/png")
         snaps = s.snapshots()
+        title += f" · encoder: {encoders_label(s, snaps)}"
         others = s.compare_snapshots() or None
         with tempfile.TemporaryDirectory() as d:
             try:

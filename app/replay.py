@@ -34,7 +34,8 @@ def spec_from_meta(meta: dict) -> SessionSpec:
         return SessionSpec(scene=meta["scene"], sequence=meta.get("sequence"), start=int(meta.get("start", 0)),
                            length=meta.get("length"), preset=b0.get("preset", DEFAULT_PRESET),
                            overrides=dict(b0.get("overrides") or {}), seed=meta.get("seed"),
-                           encoder=dict(b0.get("encoder") or {}))
+                           # the branch's encoder kind (older files: simulated, then the only kind)
+                           encoder={**dict(b0.get("encoder") or {}), "kind": b0.get("encoder_kind") or "simulated"})
     res = meta.get("result") or {}
     if "scene" not in res:
         raise SessionError("the recording names no scene (neither an explorer nor a `sg2loc localize` recording)")
@@ -54,7 +55,8 @@ def spec_from_meta(meta: dict) -> SessionSpec:
         walk(meta["config"], "")
         ov = {k: v for k, v in cur.items() if k in base and base.get(k) != v and k != "seed"}
     return SessionSpec(scene=res["scene"], sequence=res.get("sequence"), start=int(res.get("start", 0)),
-                       length=res.get("length"), preset=preset_name, overrides=ov, seed=res.get("seed"))
+                       length=res.get("length"), preset=preset_name, overrides=ov, seed=res.get("seed"),
+                       encoder={"kind": res.get("encoder") or "simulated"})  # older files: simulated
 
 
 def summary(snaps: list, meta: dict) -> dict:

@@ -18,6 +18,7 @@ from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
 
 from app.server import BackgroundServer
+from conftest import tiny_learned_options
 
 
 EXAMPLES = 12  #: per operation; about 25 operations -> ~300 requests, well under a minute
@@ -25,7 +26,7 @@ EXAMPLES = 12  #: per operation; about 25 operations -> ~300 requests, well unde
 
 @pytest.fixture(scope="module")
 def srv(tiny_root):  # noqa: F811
-    with BackgroundServer(root=tiny_root, max_sessions=3, idle_timeout_s=None) as s:
+    with BackgroundServer(root=tiny_root, max_sessions=3, idle_timeout_s=None, learned=tiny_learned_options()) as s:
         yield s
 
 

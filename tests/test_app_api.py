@@ -9,12 +9,12 @@ import numpy as np
 import pytest
 
 from app.server import BackgroundServer, decode_open, encode_open, serve
-
+from conftest import tiny_learned_options
 
 
 @pytest.fixture(scope="module")
 def srv(tiny_root):  # noqa: F811
-    with BackgroundServer(root=tiny_root, max_sessions=3) as s:
+    with BackgroundServer(root=tiny_root, max_sessions=3, learned=tiny_learned_options()) as s:
         yield s
 
 
@@ -31,6 +31,19 @@ def sid(http):
     i = r.json()["id"]
     yield i
     http.delete(f"/api/sessions/{i}")
+
+
+def test_a_new_session_defaults_to_the_learned_encoder_and_the_default_preset(http):
+    from sg2loc.core.config import DEFAULT_PRESET
+
+    r = http.post("/api/sessions", json={"scene": "tiny"})
+    assert r.status_code == 201 and r.json()["status"] == "idle", r.text  # the encoder is in the cache
+    st = http.get(f"/api/sessions/{r.json()['id']}/state").json()
+    assert st["preset"] == DEFAULT_PRESET and st["encoder"] == st["encoder_wanted"] == "learned"
+    assert st["snapshots"] == 1 and st["snapshot_encoder"]["title"] == "learned (from pixels)"
+    snap = http.get(f"/api/sessions/{r.json()['id']}/snapshots/0").json()
+    assert snap["phase"] == "init" and snap["encoder"]["kind"] == "learned"
+    http.delete(f"/api/sessions/{r.json()['id']}")
 
 
 def test_scenes(http):
