@@ -21,7 +21,7 @@ from app.viewer.depth_refine import (INLIER_RAMP, OUTLIER_RAMP, UNMATCHED, Unava
 from sg2loc.io.datasets.native import SampleRoot
 from sg2loc.core.depth_refine import point_residuals
 
-from conftest import build_tiny_root, viewed, wait_for
+from conftest import build_tiny_root, viewed, wait_for, tiny_learned_options
 
 # The refined preset at the ci preset's sizes (a seconds-long run on the tiny room), PnP off.
 FAST = {"init.cell_size": 0.3, "init.heights": "1.6", "init.samples_per_cell": 2, "observation.ssim_gray": True,
@@ -43,7 +43,7 @@ def server(viser_server):
 @pytest.fixture(scope="module")
 def refined(root, server):
     """A refined session run to the end, with a viewer on the in-process viser server."""
-    s = Session(root, SessionSpec(scene="tiny", length=5, preset="refined", overrides=dict(FAST)))
+    s = Session(root, SessionSpec(scene="tiny", length=5, preset="refined", overrides=dict(FAST)), learned=tiny_learned_options())
     v = Viewer(server, s, client=None)
     s.step("all").result(timeout=300)
     wait_for(lambda: v._shown is not None and v._shown[1] is s.latest(), what="the last draw")
@@ -177,7 +177,7 @@ def test_no_depth_in_the_sequence_is_a_one_line_message(nodepth_root, server):
 
 
 def test_rest_snapshot_and_depth_refine_route(tiny_root):  # noqa: F811
-    with BackgroundServer(root=tiny_root) as srv, httpx.Client(base_url=srv.url, timeout=300) as c:
+    with BackgroundServer(root=tiny_root, learned=tiny_learned_options()) as srv, httpx.Client(base_url=srv.url, timeout=300) as c:
         sid = c.post("/api/sessions", json={"scene": "tiny", "length": 5, "preset": "refined",
                                             "overrides": FAST}).json()["id"]
         assert c.post(f"/api/sessions/{sid}/step", json={"unit": "all"}).json()["done"]

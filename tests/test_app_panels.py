@@ -14,7 +14,7 @@ from app.viewer import Viewer, history_text, status_text
 from app.viewer.common import colorbar, pose_to_viser, weight_values
 from app.viewer.plots import series_from_history
 
-from conftest import wait_for
+from conftest import wait_for, tiny_learned_options
 
 
 
@@ -86,10 +86,11 @@ def test_bad_config_is_refused_and_changes_nothing(session):
 
 
 def test_encoder_change_rebuilds_the_encoder(session):
-    session.configure(encoder={"accuracy": 0.2, "same_class_share": 0.9}).result(timeout=10)
+    # the oracle's knobs: asked for explicitly (the learned encoder is the default)
+    session.configure(encoder={"kind": "simulated", "accuracy": 0.2, "same_class_share": 0.9}).result(timeout=10)
     assert session.encoder.config.accuracy == 0.2 and session.encoder.config.same_class_share == 0.9
     e = session.log[-1]
-    assert e["encoder"]["accuracy"] == [0.6, 0.2]
+    assert e["encoder"]["accuracy"] == [0.6, 0.2] and e["encoder"]["kind"] == ["learned", "simulated"]
 
 
 def test_reset_with_seed_and_reopen(session):
@@ -130,7 +131,7 @@ def test_a_failing_step_is_reported_and_the_session_survives(session, monkeypatc
 
 
 def test_manager_caps_sessions(root):
-    m = SessionManager(root, max_sessions=2)
+    m = SessionManager(root, max_sessions=2, learned=tiny_learned_options())
     a = m.create(SessionSpec(scene="tiny", preset="ci"))
     m.create(SessionSpec(scene="tiny", preset="ci"))
     with pytest.raises(SessionError, match="the explorer is full: 2 of 2") as ei:
@@ -209,7 +210,7 @@ def test_multimode_draws_a_cube_per_seeded_mode(server, root):
     from app.api import snapshot_out
 
     s = Session(root, SessionSpec(scene="tiny", preset="ci", overrides={
-        "rounds.reinit_modes": 8, "rounds.mode_pool": "round", "refine.enabled": False}))
+        "rounds.reinit_modes": 8, "rounds.mode_pool": "round", "refine.enabled": False}), learned=tiny_learned_options())
     v = Viewer(server, s)
     try:
         s.step("round").result(timeout=30)
@@ -235,7 +236,7 @@ def test_multimode_draws_a_cube_per_seeded_mode(server, root):
 
 
 def test_display_cap_is_honest(server, root):
-    s = Session(root, SessionSpec(scene="tiny", preset="ci", overrides={"display_cap": 40, "refine.enabled": False}))
+    s = Session(root, SessionSpec(scene="tiny", preset="ci", overrides={"display_cap": 40, "refine.enabled": False}), learned=tiny_learned_options())
     v = Viewer(server, s)
     try:
         assert len(v.particles.cloud.points) == 40

@@ -13,6 +13,7 @@ from sg2loc.core.config import ConfigError, preset, with_overrides
 from sg2loc.io.datasets.native import SampleRoot
 from sg2loc.core.geometry import relative_motion
 from sg2loc.experiments.inspect import inspect_pose, likelihood_rank
+from conftest import tiny_learned_options
 
 
 
@@ -23,7 +24,7 @@ def root(tiny_root):  # noqa: F811
 
 @pytest.fixture
 def session(root):
-    s = Session(root, SessionSpec(scene="tiny", length=4, preset="ci", overrides={"refine.enabled": False}))
+    s = Session(root, SessionSpec(scene="tiny", length=4, preset="ci", overrides={"refine.enabled": False}), learned=tiny_learned_options())
     yield s
     s.close()
 
@@ -158,9 +159,9 @@ def test_teaching_explains_with_live_numbers(session):
 def test_augmented_mcl_config_and_injection(root):
     with pytest.raises(ConfigError, match="alpha_fast must be > alpha_slow"):
         with_overrides(preset("ci"), {"resample.alpha_slow": 0.2, "resample.alpha_fast": 0.1})
-    off = Session(root, SessionSpec(scene="tiny", length=4, preset="ci", overrides={"refine.enabled": False}))
+    off = Session(root, SessionSpec(scene="tiny", length=4, preset="ci", overrides={"refine.enabled": False}), learned=tiny_learned_options())
     on = Session(root, SessionSpec(scene="tiny", length=4, preset="ci", overrides={
-        "refine.enabled": False, "resample.alpha_slow": 0.001, "resample.alpha_fast": 0.9}))
+        "refine.enabled": False, "resample.alpha_slow": 0.001, "resample.alpha_fast": 0.9}), learned=tiny_learned_options())
     try:
         off.step("all").result()
         # A kidnap drops the likelihood: the fast average falls below the slow one -> injection.
@@ -190,7 +191,7 @@ def viewer(root):
 
     with contextlib.redirect_stdout(io.StringIO()):
         srv = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
-    s = Session(root, SessionSpec(scene="tiny", length=4, preset="ci", overrides={"refine.enabled": False}))
+    s = Session(root, SessionSpec(scene="tiny", length=4, preset="ci", overrides={"refine.enabled": False}), learned=tiny_learned_options())
     v = Viewer(srv, s, client=None)
     yield v
     v.close()

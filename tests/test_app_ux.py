@@ -13,7 +13,7 @@ from app.session import Session, SessionSpec
 from app.viewer import STATUS_LINES, Viewer
 from app.viewer.common import pose_to_viser
 
-from conftest import wait_for
+from conftest import wait_for, tiny_learned_options
 
 
 @pytest.fixture(scope="module")
@@ -70,7 +70,7 @@ def test_status_block_keeps_its_line_count(viewer, session):
 
 
 def test_particle_count_keeps_two_lines_across_the_display_cap(viser_server, root):
-    s = Session(root, SessionSpec(scene="tiny", preset="ci", overrides={"display_cap": 40, "refine.enabled": False}))
+    s = Session(root, SessionSpec(scene="tiny", preset="ci", overrides={"display_cap": 40, "refine.enabled": False}), learned=tiny_learned_options())
     v = Viewer(viser_server, s)
     try:
         md = v.particles.count_md

@@ -24,7 +24,7 @@ from sg2loc.cli import main
 from sg2loc.io.recording import read_recording
 
 from broken_corpus import CASES, DATA, RECORDINGS, build_corpus
-from conftest import build_tiny_root
+from conftest import build_tiny_root, tiny_learned_options
 
 BY_NAME = {c.name: c for c in CASES}
 PROGRESS = re.compile(r"^\s*round \d+/\d+ stride")  # tqdm bars on stderr
@@ -126,7 +126,7 @@ def test_render_to_bad_suffix_is_one_line(corpus, tmp_path, capsys):
 # ---- the API and the viewer ------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def srv(corpus):
-    with BackgroundServer(root=corpus, scene="tiny", max_sessions=2, idle_timeout_s=None) as s:
+    with BackgroundServer(root=corpus, scene="tiny", max_sessions=2, idle_timeout_s=None, learned=tiny_learned_options()) as s:
         yield s
 
 

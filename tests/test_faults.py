@@ -20,13 +20,14 @@ from app.server import BackgroundServer, encode_open, host_warning
 from sg2loc.io.recording import read_recording
 
 from viser_client import ViewerClient, wait_for
+from conftest import tiny_learned_options
 
 BODY = {"scene": "tiny", "preset": "ci", "length": 4, "overrides": {"refine.enabled": False}}
 
 
 @pytest.fixture(scope="module")
 def srv(tiny_root):  # noqa: F811
-    with BackgroundServer(root=tiny_root, max_sessions=4, max_workers=1, idle_timeout_s=None) as s:
+    with BackgroundServer(root=tiny_root, max_sessions=4, max_workers=1, idle_timeout_s=None, learned=tiny_learned_options()) as s:
         yield s
 
 
@@ -115,7 +116,7 @@ def test_exception_inside_a_step(srv, http):
 
 def test_worker_limit_is_shared(tiny_root):  # noqa: F811
     """With max_workers=1, two sessions never run filter steps at the same time."""
-    with BackgroundServer(root=tiny_root, max_sessions=3, max_workers=1, idle_timeout_s=None) as srv:
+    with BackgroundServer(root=tiny_root, max_sessions=3, max_workers=1, idle_timeout_s=None, learned=tiny_learned_options()) as srv:
         ex = srv.explorer
         with httpx.Client(base_url=srv.url, timeout=120) as c:
             ids = [c.post("/api/sessions", json={**BODY, "seed": k}).json()["id"] for k in range(2)]
@@ -145,7 +146,7 @@ def test_worker_limit_is_shared(tiny_root):  # noqa: F811
 
 
 def test_idle_sessions_are_evicted(tiny_root):  # noqa: F811
-    with BackgroundServer(root=tiny_root, max_sessions=2, idle_timeout_s=0.6) as srv:
+    with BackgroundServer(root=tiny_root, max_sessions=2, idle_timeout_s=0.6, learned=tiny_learned_options()) as srv:
         with httpx.Client(base_url=srv.url, timeout=120) as c:
             a = c.post("/api/sessions", json=BODY).json()["id"]
             b = c.post("/api/sessions", json=BODY).json()["id"]
@@ -158,7 +159,7 @@ def test_idle_sessions_are_evicted(tiny_root):  # noqa: F811
 
 
 def test_cap_evicts_idle_before_refusing(tiny_root):  # noqa: F811
-    with BackgroundServer(root=tiny_root, max_sessions=1, idle_timeout_s=3600) as srv:
+    with BackgroundServer(root=tiny_root, max_sessions=1, idle_timeout_s=3600, learned=tiny_learned_options()) as srv:
         mgr = srv.explorer.sessions
         with httpx.Client(base_url=srv.url, timeout=120) as c:
             a = c.post("/api/sessions", json=BODY).json()["id"]
@@ -170,7 +171,7 @@ def test_cap_evicts_idle_before_refusing(tiny_root):  # noqa: F811
 
 def test_token(tiny_root):  # noqa: F811
     tok = "s3cret-token-123"
-    with BackgroundServer(root=tiny_root, token=tok) as srv:
+    with BackgroundServer(root=tiny_root, token=tok, learned=tiny_learned_options()) as srv:
         with httpx.Client(base_url=srv.url, timeout=60) as c:
             assert c.get("/api/health").status_code == 200  # liveness stays open
             for path in ("/", "/api/scenes", "/viewer/", "/docs", "/openapi.json"):
@@ -214,7 +215,7 @@ def test_killed_while_recording_leaves_a_readable_file(tiny_root, tmp_path):  # 
     the recording is the previous complete one, never a truncated zip."""
     rec = tmp_path / "run.sg2rec"
     args = [sys.executable, "-m", "sg2loc.cli", "--root", str(tiny_root), "localize", "--scene", "tiny",
-            "--preset", "ci", "--length", "6", "--record", str(rec)]
+            "--preset", "ci", "--length", "6", "--record", str(rec), "--encoder", "simulated"]
     p = subprocess.run(args + ["--set", "refine.enabled=false"], capture_output=True, text=True, timeout=300)
     assert p.returncode == 0, p.stderr
     snaps, meta = read_recording(rec)

@@ -27,6 +27,7 @@ import pytest
 from app.server import BackgroundServer, encode_open
 
 from viser_client import ViewerClient, wait_for
+from conftest import tiny_learned_options
 
 pytestmark = pytest.mark.load
 
@@ -70,7 +71,7 @@ def test_load_viewers_and_rest(tiny_root, tmp_path, caplog):  # noqa: F811
     # there: config.field_docs now parses once, under a lock); its failure message carries the
     # server's logged exceptions for that reason.
     with BackgroundServer(root=tiny_root, max_sessions=VIEWERS + 2 * REST_CLIENTS + 4, max_workers=2,
-                          idle_timeout_s=120) as srv:
+                          idle_timeout_s=120, learned=tiny_learned_options()) as srv:
         ex = srv.explorer
         http = httpx.Client(base_url=srv.url, timeout=120)
         reference_pose = _probe_run(http)  # also warms caches (scene, caster, encoder) before the baseline

@@ -17,6 +17,7 @@ from app.session import Session, SessionError, SessionSpec
 from sg2loc.io.datasets.native import SampleRoot
 from sg2loc.io.export import ExportError, export_timeline, render_topdown, write_animation
 from sg2loc.io.recording import read_recording
+from conftest import tiny_learned_options
 
 
 SPEC = dict(scene="tiny", length=4, preset="ci", overrides={"refine.enabled": False})
@@ -46,7 +47,7 @@ def mp4_frames(data: bytes, tmp_path) -> tuple[int, float, np.ndarray]:
 
 def test_mp4_and_gif_export_one_frame_per_snapshot(tiny_root, tmp_path, monkeypatch):  # noqa: F811
     root = SampleRoot(tiny_root)
-    s = Session(root, SessionSpec(**SPEC))
+    s = Session(root, SessionSpec(**SPEC), learned=tiny_learned_options())
     try:
         s.step("frame").result()
         s.step("frame").result()
@@ -80,7 +81,7 @@ def test_mp4_and_gif_export_one_frame_per_snapshot(tiny_root, tmp_path, monkeypa
     monkeypatch.setattr(cv2, "VideoWriter", NoEncoder)
     with pytest.raises(ExportError, match=r"^cannot write MP4 here: .*export a GIF instead\)$"):
         write_animation(tmp_path / "x.mp4", frames)
-    with BackgroundServer(root=tiny_root) as srv, httpx.Client(base_url=srv.url, timeout=120) as c:
+    with BackgroundServer(root=tiny_root, learned=tiny_learned_options()) as srv, httpx.Client(base_url=srv.url, timeout=120) as c:
         sid = c.post("/api/sessions", json={**SPEC}).json()["id"]
         r = c.get(f"/api/sessions/{sid}/export.mp4")
         assert r.status_code == 501 and r.json()["detail"].startswith("cannot write MP4 here")
@@ -90,7 +91,7 @@ def test_mp4_and_gif_export_one_frame_per_snapshot(tiny_root, tmp_path, monkeypa
 
 def test_round_trip_with_branches_and_resume(tiny_root, tmp_path):  # noqa: F811
     root = SampleRoot(tiny_root)
-    s = Session(root, SessionSpec(**SPEC))
+    s = Session(root, SessionSpec(**SPEC), learned=tiny_learned_options())
     try:
         s.step("all").result()
         s.fork(5, overrides={"observation.sigma": 0.4}).result()
@@ -102,7 +103,7 @@ def test_round_trip_with_branches_and_resume(tiny_root, tmp_path):  # noqa: F811
         store = RecordingStore()
         rid = store.add_path(path)
         rec, spec = store.open(rid)
-        r = Session(root, spec, recording=rec)
+        r = Session(root, spec, recording=rec, learned=tiny_learned_options())
         try:
             assert r.replayed == {"snapshots": len(snaps), "branches": 2}
             assert [b["label"] for b in r.branch_list()] == [b["label"] for b in s.branch_list()]
@@ -127,7 +128,7 @@ def test_round_trip_with_branches_and_resume(tiny_root, tmp_path):  # noqa: F811
 
 def test_export_and_api_upload(tiny_root, tmp_path):  # noqa: F811
     root = SampleRoot(tiny_root)
-    s = Session(root, SessionSpec(**SPEC))
+    s = Session(root, SessionSpec(**SPEC), learned=tiny_learned_options())
     try:
         snaps = s.step("frame").result() and s.snapshots()
         img = render_topdown(s.graph, snaps[-1], snaps[0])
@@ -138,7 +139,7 @@ def test_export_and_api_upload(tiny_root, tmp_path):  # noqa: F811
             write_animation(tmp_path / "t.avi", [img])
     finally:
         s.close()
-    with BackgroundServer(root=tiny_root) as srv, httpx.Client(base_url=srv.url, timeout=120) as c:
+    with BackgroundServer(root=tiny_root, learned=tiny_learned_options()) as srv, httpx.Client(base_url=srv.url, timeout=120) as c:
         sid = c.post("/api/sessions", json={**SPEC}).json()["id"]
         c.post(f"/api/sessions/{sid}/step", json={"unit": "frame"})
         assert c.post(f"/api/sessions/{sid}/fork", json={"index": 1, "overrides": {"observation.sigma": 0.5}}).status_code == 200

@@ -15,6 +15,8 @@ import time
 import numpy as np
 import viser
 
+from sg2loc.learned.choice import encoder_title
+
 from ..session import Session, _short
 from .controls import rays_short, training_text
 from .cameras import CamerasView
@@ -112,8 +114,17 @@ def status_text(session: Session, snap, draw_ms: float | None = None, live: bool
         where,
         f"N **{snap.n_particles}** · ESS {snap.ess:.1f} · entropy {snap.entropy:.2f}{err}",
         "" if dr is None else decision_text(dr),
-        f"<small>step {snap.step}: filter {t}{draw}</small>",
+        f"<small>step {snap.step}: filter {t}{draw} · encoder: {_encoder_word(session, snap)}</small>",
         f"<small>{PHASE_TEXT.get(snap.phase, '')}</small>"])
+
+
+def _encoder_word(session, snap) -> str:
+    """The status line's name of the encoder that produced ``snap`` (the oracle named as one)."""
+    info = session.snapshot_encoder(snap) if hasattr(session, "snapshot_encoder") else None
+    if info is None:
+        kind = getattr(session, "encoder_kind", None)
+        return "unknown" if kind is None else encoder_title(kind)
+    return ("**" + info["title"] + "**") if info.get("kind") == "simulated" else info["title"]
 
 
 def history_text(entries: list[dict], n: int = 8) -> str:
@@ -179,6 +190,7 @@ class Viewer:
         self.home_fov: float | None = None  #: the first view's fov, which "Overview" restores
         self.cursor: int | None = None  #: the timeline's snapshot index; None = live (the newest)
         self._shown = None  #: (index, snapshot) drawn last
+        self._training_shown = False  #: the predicted panel shows the encoder's training, not labels
         self.last_pick: int | None = None  #: particle index of the last 3D click (None: missed)
         self._from_timeline = False  #: render() called by the timeline (scrub / Live), not a new step
         self._render_lock = threading.RLock()  #: render() runs on the worker and on GUI callback threads
@@ -199,7 +211,11 @@ class Viewer:
         self._teleport_frame: int | None = None  #: the frame after which the query was teleported
         self.status_head = ""  #: a one-off first status line (a teleport's notice) until the next step
         self.status = g.add_markdown(fixed_lines(["starting…"]))
-        self.encoder_line = g.add_markdown("")  #: the learned encoder's training progress, while it trains
+        self.encoder_line = g.add_markdown("")  #: why no step runs: the learned encoder trains, is missing or failed
+        self.btn_train = g.add_button("Train the learned encoder", icon=viser.Icon.SCHOOL, visible=False,
+                                      hint="This session's learned encoder is not on disk (or its training failed): "
+                                           "train it now (minutes with the default config); steps wait for it")
+        self.btn_train.on_click(lambda ev: self.controls._call(self.session.train_encoder))
         self.controls = Controls(self, scenes)
         self.controls.build_run()
         self.teaching = TeachingView(self)  # the lesson card right after the Run buttons
@@ -256,7 +272,7 @@ class Viewer:
         self.image_panel.dock_left()  # docked before its images exist (see the main panel above)
         self.image_panel.set_width(IMAGE_WIDTH + PANEL_MARGIN)
         with self.image_panel.add_tab("Query and patch labels", viser.Icon.PHOTO):
-            self.images = ImagesView(target, self._names(), on_resize=self._images_resized)
+            self.images = ImagesView(target, self._names(), on_resize=self._images_resized, session=session)
         with self.image_panel.add_tab("Inspector", viser.Icon.ZOOM_IN):
             self.inspector = InspectorView(self)
         target.scene.on_click()(self._scene_click)
@@ -265,6 +281,7 @@ class Viewer:
             self.home_camera(client)
         session.add_listener(self)
         snap = session.latest()
+        self._show_encoder_wait(session)
         if snap is not None:
             self.render(snap)
         self.teaching.autostart()
@@ -552,10 +569,12 @@ class Viewer:
                                                      "used from the next step")
             elif info.get("source") != "viewer":
                 self.notify("Parameters changed", "applied from the next step (see History)")
-            self.encoder_line.content = self._encoder_line(session)
-        elif kind == "encoder":
-            self.encoder_line.content = self._encoder_line(session)
+            self._show_encoder_wait(session)
+        elif kind in ("encoder", "error"):
+            self._show_encoder_wait(session)
             self.controls.sync_encoder()
+            if kind == "error":
+                self.notify("Filter error", info.get("message", ""), error=True)
         elif kind in ("branch", "compare", "teleport"):
             self.cursor = None
             if kind == "teleport":
@@ -567,8 +586,6 @@ class Viewer:
             self.redraw()
             if kind == "compare" and info.get("branch") is None:
                 self.compare.hide()
-        elif kind == "error":
-            self.notify("Filter error", info.get("message", ""), error=True)
         elif kind == "playing":
             self.controls.set_playing(bool(info.get("playing")))
         self.history.content = history_text(session.log)
@@ -593,11 +610,34 @@ class Viewer:
 
     @staticmethod
     def _encoder_line(session: Session) -> str:
-        tr = session.encoder_training
-        if tr is None or session.encoder_wanted != "learned":
+        if not session.waiting_for_encoder:
             return ""
-        return (f"⏳ {training_text(tr)} <small>(the {session.encoder_kind} encoder runs meanwhile; "
-                "the learned one takes over when ready)</small>")
+        tr = session.encoder_training
+        if tr is not None:
+            return (f"⏳ {training_text(tr)} <small>(steps wait for it: nothing runs with the oracle "
+                    "meanwhile)</small>")
+        return f"⚠ {session.encoders.waiting_message()}"
+
+    def _show_encoder_wait(self, session: Session) -> None:
+        """While no encoder is ready: the line under the status, the Train button (missing or
+        failed), and the training progress in place of the predicted labels; once it is ready,
+        the shown snapshot again."""
+        waiting = session.waiting_for_encoder
+        self.encoder_line.content = self._encoder_line(session)
+        want_btn = session.encoder_status() in ("missing", "failed")
+        if self.btn_train.visible != want_btn:
+            self.btn_train.visible = want_btn
+        if waiting:
+            self.images.show_training(session.encoder_training, session.encoders.waiting_message())
+            if session.latest() is None:
+                self.status.content = fixed_lines(["<small>live</small>", "**waiting for the learned encoder**: "
+                                                   "no step runs until it is ready",
+                                                   f"<small>{session.encoders.waiting_message()}</small>"])
+            self._training_shown = True
+        elif self._training_shown:
+            self._training_shown = False
+            if self._shown is not None:
+                self.redraw()  # the labels back in place of the progress
 
     def close(self) -> None:
         self.closed = True

@@ -1,7 +1,8 @@
 """Controls: the status line, scene/sequence pickers, run buttons (Step = one phase, Next frame,
 Run round, Run to end, Play/Pause with speed, Reset, Seed), live filter parameters with a
-preset picker, the encoder picker (simulated / learned / precomputed) with the simulated
-encoder's settings, view toggles, and the history log.
+preset picker, the encoder picker (learned, the default / simulated, the oracle / precomputed,
+by their titles from sg2loc.learned.choice) with the oracle's settings, view toggles, and the
+history log.
 
 Callbacks only enqueue work on the session (its worker thread runs it) and never wait for it;
 outcomes come back through the session's listener (the Viewer) or a future's callback.
@@ -18,6 +19,7 @@ import viser
 from scipy.stats import norm
 
 from sg2loc.core.config import PRESETS, field_docs
+from sg2loc.learned.choice import ENCODER_KINDS, ORACLE, encoder_title
 
 from ..session import SessionError
 
@@ -65,16 +67,20 @@ HINTS = {
 }
 
 
-ENCODER_HINT = ("simulated: from the frame's GT labels at the set accuracy; learned: the map's encoder "
-                "trained from the map alone (shipped or cached, else trained now, in the background); "
-                "precomputed: stored features")
+ENCODER_HINT = ("learned (the default): the map's encoder trained from the map alone, reading only the query's "
+                "pixels (shipped or cached, else trained now while the steps wait); simulated: an " + ORACLE
+                + " at the set accuracy, for teaching: its results are an upper bound; precomputed: stored features")
+KIND_BY_TITLE = {encoder_title(k): k for k in ENCODER_KINDS}  #: the picker shows titles, the session takes kinds
 
 
 def encoder_text(session) -> str:
     """One markdown line: the encoder in use, where its weights came from, or training progress."""
     kind, wanted, tr = session.encoder_kind, session.encoder_wanted, session.encoder_training
-    if tr is not None and wanted == "learned":
-        return "<small>" + training_text(tr) + f"; the {kind} encoder is used meanwhile</small>"
+    if kind is None and wanted == "learned":
+        if tr is not None:
+            return "<small>" + training_text(tr) + "; steps wait for it (no oracle meanwhile)</small>"
+        msg = session.encoders.waiting_message() if hasattr(session, "encoders") else None
+        return f"<small>⚠ {msg or 'waiting for the learned encoder'}</small>"
     if kind == "learned":
         src = session.encoder_source or {}
         acc = src.get("held_out_accuracy")
@@ -88,7 +94,16 @@ def encoder_text(session) -> str:
                 + "): reads only the query's RGB and depth; the panel shows its predictions and confidence</small>")
     if kind == "precomputed":
         return "<small>precomputed: the stored patch features of this sequence</small>"
-    return "<small>simulated from the frame's GT labels (the settings below)</small>"
+    return (f"<small>**{ORACLE}**: the simulated encoder, from the frame's GT labels at the settings below; "
+            "its results are an upper bound, not localization from pixels</small>")
+
+
+def training_eta(tr: dict) -> str:
+    """", about 40 s left in this stage" from the progress record's ``eta_s`` (blank before the rate is known)."""
+    eta = tr.get("eta_s")
+    if eta is None:
+        return ""
+    return f", about {eta:.0f} s left in this stage" if eta < 120 else f", about {eta / 60:.0f} min left in this stage"
 
 
 def training_text(tr: dict) -> str:
@@ -100,7 +115,8 @@ def training_text(tr: dict) -> str:
     net = f" network {member}:" if member else ""
     done, total = int(tr.get("done", 0)), int(tr.get("total", 0))
     frac = f" ({done / total:.0%})" if total else ""
-    return f"learned encoder for map **{tr.get('map', '?')}**:{net} {stage} {done}/{total or '?'} {unit}{frac}"
+    return (f"learned encoder for map **{tr.get('map', '?')}**:{net} {stage} {done}/{total or '?'} {unit}{frac}"
+            + training_eta(tr))
 
 
 def ray_spacings(cfg, intr) -> list[int]:
@@ -200,10 +216,10 @@ class Controls:
             self.speed = g.add_slider("speed (steps/s)", 0.5, 30.0, 0.5, float(s.speed))
             self.btn_reset = g.add_button("Reset", icon=viser.Icon.REFRESH, color="gray")
             self.seed = g.add_number("seed", int(s.seed), min=0, step=1, hint="Seed of the run (reset with it)")
-        self.btn_step.on_click(lambda ev: self._call(self.session.step, "phase"))
-        self.btn_frame.on_click(lambda ev: self._call(self.session.step, "frame"))
-        self.btn_round.on_click(lambda ev: self._call(self.session.step, "round"))
-        self.btn_all.on_click(lambda ev: self._call(self.session.step, "all"))
+        self.btn_step.on_click(lambda ev: self._step("phase"))
+        self.btn_frame.on_click(lambda ev: self._step("frame"))
+        self.btn_round.on_click(lambda ev: self._step("round"))
+        self.btn_all.on_click(lambda ev: self._step("all"))
         self.btn_play.on_click(lambda ev: self._toggle_play())
         self.btn_reset.on_click(lambda ev: self._reset_clicked())
         self.speed.on_update(self._guard(lambda ev: self._call(self.session.set_speed, float(self.speed.value))))
@@ -235,8 +251,8 @@ class Controls:
                     self.rays_md = g.add_markdown(rays_text(s.config, s.window.intrinsics))
         self.preset.on_update(self._guard(lambda ev: self._preset_changed()))
         with g.add_folder("Encoder", expand_by_default=False):
-            self.encoder_kind = g.add_dropdown("encoder", options=tuple(s.encoder_kinds()),
-                                               initial_value=s.encoder_wanted, hint=ENCODER_HINT)
+            self.encoder_kind = g.add_dropdown("encoder", options=tuple(encoder_title(k) for k in s.encoder_kinds()),
+                                               initial_value=encoder_title(s.encoder_wanted), hint=ENCODER_HINT)
             self.encoder_info = g.add_markdown(encoder_text(s))
             for p in ENCODER_PARAMS:
                 self.widgets[p.key] = self._add_param(g, p, HINTS.get(p.key))
@@ -248,19 +264,19 @@ class Controls:
 
     def _encoder_picked(self) -> None:
         # applied to the live run at once (a learned encoder not on disk trains meanwhile)
-        self._call(self.session.configure, encoder={"kind": self.encoder_kind.value}, source="viewer",
-                   origin="encoder.kind")
+        kind = KIND_BY_TITLE.get(self.encoder_kind.value, self.encoder_kind.value)
+        self._call(self.session.configure, encoder={"kind": kind}, source="viewer", origin="encoder.kind")
 
     def sync_encoder(self) -> None:
         """The picker, its info line and the simulated sliders (enabled only while it is chosen)."""
         s = self.session
         self._sync.on = True
         try:
-            kinds = tuple(s.encoder_kinds())
+            kinds = tuple(encoder_title(k) for k in s.encoder_kinds())
             if tuple(self.encoder_kind.options) != kinds:
                 self.encoder_kind.options = kinds
-            if self.encoder_kind.value != s.encoder_wanted:
-                self.encoder_kind.value = s.encoder_wanted
+            if self.encoder_kind.value != encoder_title(s.encoder_wanted):
+                self.encoder_kind.value = encoder_title(s.encoder_wanted)
             text = encoder_text(s)
             if self.encoder_info.content != text:
                 self.encoder_info.content = text
@@ -307,6 +323,13 @@ class Controls:
             self.viewer.timeline.hold(preset=self.preset.value)
             return
         self._call(self.session.configure, preset=self.preset.value, source="viewer")
+
+    def _step(self, unit: str) -> None:
+        """A Run button: queued on the session; while the learned encoder trains, say it waits."""
+        self._call(self.session.step, unit)
+        if self.session.encoder_status() == "training":
+            self.viewer.notify("Step queued", "waiting for the learned encoder: the step runs when it is ready "
+                                              "(the predicted-labels panel shows the training)")
 
     def _call(self, fn, *args, **kwargs) -> None:
         """Enqueue on the session; report failures as a notification and resync widgets."""

@@ -14,6 +14,9 @@ import viser
 
 from sg2loc.io.export import ExportError, export_timeline, render_topdown
 
+from sg2loc.learned.choice import ORACLE
+
+from ..session import encoder_label, encoders_label
 from .common import pose_to_viser
 from .teaching import LESSON_BY_TITLE, LESSONS, explain, weight_modes
 
@@ -146,6 +149,9 @@ class TeachingView:
         self.current = ls
         self.on.value = True
         extra = f"\n\n<small>contrast: {ls.contrast}</small>" if ls.contrast else ""
+        acc = spec.encoder.get("accuracy")
+        extra += (f"\n\n<small>encoder: the simulated **{ORACLE}**, set to accuracy {acc:g}: this lesson turns "
+                  "its knobs on purpose; it is not localization from pixels</small>")
         self.lesson_md.content = (f"**{ls.title}** ({ls.scene}/{ls.sequence}, frames {ls.start}+{ls.length})"
                                   f"\n\n{ls.text}{extra}")
         # Open first (it keeps the current parameters), then set the lesson's, then start over.
@@ -319,7 +325,8 @@ class RecordingsView:
         if snap is None:
             return
         img = render_topdown(v.session.graph, snap, v.compare_snapshot_for(snap),
-                             title=f"{v.session.spec.scene} · branch {v.session.branch.name}")
+                             title=f"{v.session.spec.scene} · branch {v.session.branch.name} · encoder: "
+                                   f"{encoder_label(v.session.snapshot_encoder(snap))}")
         self._send(f"sg2loc-{v.session.id}-step{snap.step}.png", png_bytes(img))
 
     def export_animation(self, fmt: str) -> None:
@@ -327,7 +334,7 @@ class RecordingsView:
         s = v.session
         snaps = s.snapshots()
         others = s.compare_snapshots() or None
-        title = f"{s.spec.scene}/{s.spec.sequence} · branch {s.branch.name}"
+        title = f"{s.spec.scene}/{s.spec.sequence} · branch {s.branch.name} · encoder: {encoders_label(s, snaps)}"
         self.md.content = f"<small>rendering {len(snaps)} frames…</small>"
         with tempfile.TemporaryDirectory() as d:
             p = export_timeline(Path(d) / f"sg2loc-{s.id}.{fmt}", s.graph, snaps, others, fps=4, title=title)

@@ -11,8 +11,9 @@ import cv2
 import numpy as np
 
 from sg2loc.io.visualize import depth_image
+from sg2loc.learned.choice import encoder_title
 
-from ..session import predicted_confidence
+from ..session import encoder_label, predicted_confidence
 from .common import hex_color, instance_color, label_lut, patch_grid_image, resize_width, upscale_nearest
 
 PANEL_WIDTH = 320  #: px; the inspector's images (GUI images show at natural size up to the panel width)
@@ -120,10 +121,62 @@ def confidence_grid_image(conf: np.ndarray, width: int = PANEL_WIDTH) -> np.ndar
     return big
 
 
-def predicted_title(kind: str) -> str:
-    return {"learned": "predicted patch labels (learned encoder)",
-            "precomputed": "predicted patch labels (precomputed features)"}.get(
-        kind, "predicted patch labels (simulated encoder)")
+def predicted_title(info: dict | str | None) -> str:
+    """The predicted-labels panel's title, naming the encoder that produced them (an
+    encoder_info, or a kind): "predicted patch labels · learned (from pixels), 2 networks, …",
+    "predicted patch labels · oracle (reads the frame's ground-truth labels)"."""
+    if isinstance(info, str):
+        info = {"kind": info, "title": encoder_title(info)}
+    return "predicted patch labels · " + encoder_label(info)
+
+
+def training_card(tr: dict | None, message: str | None, width: int = PANEL_WIDTH) -> np.ndarray:
+    """The image shown in place of the predicted labels while no encoder is ready: the learned
+    encoder's training progress (a bar, the percent and the stage's time left) or why it waits."""
+    img = np.full((max(1, int(width * 9 / 16)), width, 3), 245, np.uint8)
+    h, w = img.shape[:2]
+    s = w / 320.0
+    font = cv2.FONT_HERSHEY_SIMPLEX
+
+    def text(y, t, scale=0.45, color=(40, 40, 40), thick=1):
+        cv2.putText(img, t, (int(10 * s), int(y * s)), font, scale * s, color, max(1, int(round(thick * s))),
+                    cv2.LINE_AA)
+
+    if tr is None:
+        text(40, "waiting for the learned encoder", 0.5, thick=1)
+        words, line, y = (message or "").split(), "", 70
+        for wd in words:  # wrap the one-line reason
+            if len(line) + len(wd) > 44:
+                text(y, line, 0.38)
+                line, y = "", y + 18
+            line = (line + " " + wd).strip()
+        if line:
+            text(y, line, 0.38)
+        return img
+    frac = min(1.0, tr["done"] / tr["total"]) if tr.get("total") else 0.0
+    kind, _, member = str(tr.get("stage", "")).partition(" ")
+    stage = ("rendering training views" if kind == "render" else "training") + (f" (network {member})" if member else "")
+    text(32, "training the learned encoder", 0.55, thick=1)
+    text(56, f"map {tr.get('map', '?')}: {stage}", 0.42)
+    x0, x1, y0, y1 = int(10 * s), w - int(10 * s), int(70 * s), int(92 * s)
+    cv2.rectangle(img, (x0, y0), (x1, y1), (190, 190, 190), -1)
+    cv2.rectangle(img, (x0, y0), (x0 + int((x1 - x0) * frac), y1), (40, 100, 235), -1)
+    eta = tr.get("eta_s")
+    left = "" if eta is None else (f" - about {eta:.0f} s left" if eta < 120 else f" - about {eta / 60:.0f} min left")
+    text(118, f"{tr.get('percent', 100 * frac):.0f}% ({tr.get('done', 0)}/{tr.get('total', 0) or '?'}){left}", 0.5)
+    text(146, "steps wait for it; the labels appear here", 0.38, (90, 90, 90))
+    text(164, "when it is ready (no oracle meanwhile)", 0.38, (90, 90, 90))
+    return img
+
+
+def training_label(tr: dict | None, message: str | None) -> str:
+    """The panel title while it shows :func:`training_card`."""
+    if tr is None:
+        return "predicted patch labels · " + (message or "waiting for the learned encoder")
+    eta = tr.get("eta_s")
+    left = "" if eta is None else f", about {eta:.0f} s left in this stage"
+    return (f"predicted patch labels · learned encoder training: {tr.get('stage')} "
+            f"{tr.get('percent', 0):.0f}%{left}")
 
 
 def legend_html(ids, names: dict[int, str]) -> str:
@@ -142,10 +195,18 @@ def legend_html(ids, names: dict[int, str]) -> str:
     return '<div style="font-size:12px;line-height:1.5">' + "".join(items) + "</div>"
 
 
+def target_encoder(session) -> dict | str:
+    """The encoder a session runs (encoder_info), or the kind it waits for."""
+    if session is None:
+        return "learned"
+    cur = session.current_encoder() if hasattr(session, "current_encoder") else None
+    return cur or getattr(session, "encoder_wanted", "learned")
+
+
 class ImagesView:
     """Builds its GUI in the current GUI container (the viewer puts it in a docked panel)."""
 
-    def __init__(self, target, names: dict[int, str] | None = None, on_resize=None):
+    def __init__(self, target, names: dict[int, str] | None = None, on_resize=None, session=None):
         self.target = target
         self.names = names or {}
         self.width = IMAGE_WIDTH
@@ -165,7 +226,9 @@ class ImagesView:
         self.query = g.add_image(blank(self.width), label="query RGB", format="jpeg", visible=False)
         self.depth = g.add_image(blank(self.width), label="query depth (turbo, 0–6 m)", format="jpeg",
                                  visible=False)
-        self.predicted = g.add_image(blank(), label=predicted_title("simulated"), format="png", visible=False)
+        # titled from the first screen by the encoder the session runs (or waits for)
+        self.predicted = g.add_image(blank(), label=predicted_title(target_encoder(session)), format="png",
+                                     visible=False)
         self.confidence = g.add_image(blank(), label="encoder confidence per patch (top object probability: "
                                                      "dark 0 … yellow 1)", format="png", visible=False)
         self.mle = g.add_image(blank(), label="rendered patch labels at the MLE", format="png", visible=False)
@@ -264,9 +327,20 @@ class ImagesView:
                 conf_img = confidence_grid_image(conf, W)
                 self._conf_key = ckey
         stats = match_stats(snap.predicted_labels, snap.rendered_labels_mle, snap.rendered_labels_gt)
+        info = session.snapshot_encoder(snap) if hasattr(session, "snapshot_encoder") else None
         cstats = confidence_stats(conf, snap.predicted_labels)
         return ImagePayload(query, depth, pred, mle, gt, html, stats + ("  \n" + cstats if cstats else ""),
-                            conf_img, conf is not None, predicted_title(getattr(session, "encoder_kind", "")))
+                            conf_img, conf is not None,
+                            predicted_title(info or target_encoder(session)))
+
+    def show_training(self, tr: dict | None, message: str | None) -> None:
+        """No encoder yet: the training progress (or why it waits) in place of the predicted
+        labels; the next snapshot's labels replace it (their key is forgotten here)."""
+        self.predicted.image = training_card(tr, message, self.width)
+        self.predicted.label = training_label(tr, message)
+        if not self.predicted.visible:
+            self.predicted.visible = True
+        self._pred_key = None
 
     def apply(self, p: ImagePayload) -> None:
         for h, img in ((self.query, p.query), (self.depth, p.depth), (self.predicted, p.predicted),

@@ -173,7 +173,9 @@ class Lesson:
     length: int
     preset: str
     overrides: dict = field(default_factory=dict)
-    encoder: dict = field(default_factory=dict)  #: all three encoder settings (accuracy, same_class_share, noise)
+    #: all three settings of the simulated encoder (accuracy, same_class_share, noise): each lesson
+    #: turns the oracle's knobs on purpose (the explorer says it is the oracle)
+    encoder: dict = field(default_factory=dict)
     contrast_overrides: dict = field(default_factory=dict)
     contrast_encoder: dict = field(default_factory=dict)
     contrast: str = ""  #: the contrast in words (the lesson panel)
@@ -184,7 +186,7 @@ class Lesson:
         from ..session import SessionSpec
 
         ov = {**self.overrides, **(self.contrast_overrides if contrast else {})}
-        enc = {**self.encoder, **(self.contrast_encoder if contrast else {})}
+        enc = {"kind": "simulated", **self.encoder, **(self.contrast_encoder if contrast else {})}
         return SessionSpec(scene=self.scene, sequence=self.sequence, start=self.start, length=self.length,
                            preset=self.preset, overrides=ov, encoder=enc, seed=seed)
 
