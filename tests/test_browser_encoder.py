@@ -1,7 +1,8 @@
-"""Real-browser test of the explorer's encoder picker (issue 15; the recipe of
-test_browser_explorer.py): picking "learned" trains the map's encoder in the background (a
-fast config), the progress line says so, and the predicted-labels panel then shows the
-learned encoder's predictions with their confidence; the simulated sliders are disabled."""
+"""Real-browser test of the explorer's encoder (issues 15, 34; the recipe of
+test_browser_explorer.py): the learned default, not on disk, trains in the background (a fast
+config) with its progress in place of the predicted labels, then the panel shows the learned
+encoder's predictions with their confidence (the oracle's sliders disabled); picking the
+oracle by its title enables them and renames the panel."""
 
 from __future__ import annotations
 
@@ -9,7 +10,7 @@ import pytest
 
 from app.server import BackgroundServer
 from app.session import LearnedOptions
-from sg2loc.learned.choice import learned_config
+from sg2loc.learned.choice import ORACLE, learned_config
 
 from conftest import build_tiny_root
 from test_browser_explorer import ARTIFACTS, Page, browser_ctx, open_viewer, poll  # noqa: F401
@@ -27,38 +28,43 @@ def srv(tmp_path_factory):
         yield s
 
 
-def test_picking_the_learned_encoder_changes_the_predicted_panel(browser_ctx, srv):  # noqa: F811
+def test_the_learned_default_trains_with_progress_then_predicts_and_the_oracle_is_named(browser_ctx, srv):  # noqa: F811
     p = Page(browser_ctx.new_page())
     page = p.page
     try:
         _, v = open_viewer(page, srv)
+        # no weights on disk: the learned default trains; its progress stands where the labels go
+        assert v.session.encoder_wanted == "learned"
+        poll(lambda: v.session.encoder_kind == "learned" or v.session.waiting_for_encoder, 30, "the session")
+        if v.session.waiting_for_encoder:  # fast config: it may already be done on a quick machine
+            page.get_by_text("learned encoder training").first.wait_for(timeout=30_000)
+        poll(lambda: v.session.encoder_kind == "learned", 120, "the learned encoder")
+        page.get_by_text("Learned encoder ready").first.wait_for(timeout=30_000)
+        assert any(e["event"] == "encoder_training" for e in v.session.log)
+        poll(lambda: v.session.n_snapshots >= 1 and v._shown is not None, 60, "the queued init, drawn")
         page.get_by_role("button", name="Next frame", exact=True).click()
-        poll(lambda: v.session.latest().phase == "update", 30, "a first update")
-        page.get_by_text("predicted patch labels (simulated encoder)").first.wait_for(timeout=20_000)
-        assert not v.images.confidence.visible and not v.controls.widgets["encoder.accuracy"].disabled
+        poll(lambda: v.session.latest().phase == "update" and v._shown[1] is v.session.latest(), 60,
+             "the first update")
+        page.get_by_text("predicted patch labels · learned (from pixels)").first.wait_for(timeout=20_000)
+        page.get_by_text("encoder confidence per patch").first.wait_for(timeout=20_000)
+        page.get_by_text("encoder confidence of the").first.wait_for(timeout=20_000)  # the stats line
+        assert v.images.confidence.visible and "learned encoder of map" in v.controls.encoder_info.content
+        assert all(v.session.snapshot_encoder(x)["kind"] == "learned" for x in v.session.snapshots())
+        assert v.controls.widgets["encoder.accuracy"].disabled
+        ARTIFACTS.mkdir(exist_ok=True)
+        page.screenshot(path=str(ARTIFACTS / "browser_learned_encoder.png"))
 
         page.get_by_text("Encoder", exact=True).first.click()  # the folder starts collapsed
         row = page.locator("label", has_text="encoder").first.locator(
             "xpath=ancestor::div[contains(@class,'Flex-root')][1]")
         row.locator("input:not([type='hidden'])").first.click()
-        page.get_by_role("option", name="learned", exact=True).first.click()
-        poll(lambda: v.session.encoder_wanted == "learned", 30, "the pick to reach the session")
-        # trained in the background (the weights were not on disk): the progress line, then the swap
-        # the viewer syncs the picker on the session's "encoder" event (its own thread)
-        poll(lambda: v.controls.widgets["encoder.accuracy"].disabled, 30, "the simulated sliders disabled")
-        poll(lambda: v.session.encoder_kind == "learned", 90, "the learned encoder")
-        page.get_by_text("Learned encoder ready").first.wait_for(timeout=30_000)
-        assert any(e["event"] == "encoder_training" for e in v.session.log)
+        page.get_by_role("option", name=ORACLE, exact=True).first.click()
+        poll(lambda: v.session.encoder_kind == "simulated", 30, "the oracle, picked")
+        poll(lambda: not v.controls.widgets["encoder.accuracy"].disabled, 30, "its knobs enabled")
         page.get_by_role("button", name="Next frame", exact=True).click()
         poll(lambda: v.session.latest().frame == 1 and v._shown[1] is v.session.latest(), 30, "the next frame")
-        page.get_by_text("predicted patch labels (learned encoder)").first.wait_for(timeout=20_000)
-        page.get_by_text("encoder confidence per patch").first.wait_for(timeout=20_000)
-        page.get_by_text("encoder confidence of the").first.wait_for(timeout=20_000)  # the stats line
-        assert v.images.confidence.visible and "learned encoder of map" in v.controls.encoder_info.content
-        emb = v.session.loc.embeddings(1)
-        assert emb.confidence is not None and type(v.session.encoder).__name__ == "LearnedEncoder"
-        ARTIFACTS.mkdir(exist_ok=True)
-        page.screenshot(path=str(ARTIFACTS / "browser_learned_encoder.png"))
+        page.get_by_text("predicted patch labels · " + ORACLE).first.wait_for(timeout=20_000)
+        assert not v.images.confidence.visible
         assert p.errors() == [], p.errors()
     finally:
         page.close()

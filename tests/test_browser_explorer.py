@@ -21,6 +21,7 @@ import numpy as np
 import pytest
 
 from app.server import BackgroundServer
+from conftest import tiny_learned_options
 
 
 pytestmark = pytest.mark.browser
@@ -69,7 +70,7 @@ def browser_ctx():
 
 @pytest.fixture(scope="module")
 def srv(tiny_root):  # noqa: F811
-    with BackgroundServer(root=tiny_root) as s:
+    with BackgroundServer(root=tiny_root, learned=tiny_learned_options()) as s:
         yield s
 
 
