@@ -22,7 +22,8 @@ from sg2loc.core.config import preset  # noqa: E402
 from sg2loc.io.datasets.native import SampleRoot, default_root  # noqa: E402
 from sg2loc.core.encoders import SimulatedEncoderConfig  # noqa: E402
 from sg2loc.experiments.engine import LocalEngine, RayEngine, SequentialEngine  # noqa: E402
-from sg2loc.experiments.evaluate import run_benchmark  # noqa: E402
+from sg2loc.experiments.evaluate import run_benchmark
+from sg2loc.experiments.windows import SimulatedEncoderFactory  # noqa: E402
 
 
 def _strip(res):
@@ -59,7 +60,7 @@ def main():
         with eng, tempfile.TemporaryDirectory() as d:
             t0 = time.perf_counter()
             res = run_benchmark(root, cfg, [a.length], Path(d), preset_name=a.preset,
-                                encoder_cfg=SimulatedEncoderConfig(seed=cfg.seed),
+                                encoder=SimulatedEncoderFactory(SimulatedEncoderConfig(seed=cfg.seed)),
                                 windows_per_sequence=a.windows_per_sequence, engine=eng)
             dt = time.perf_counter() - t0
         n = res["lengths"][str(a.length)]["sequences"]

@@ -28,7 +28,8 @@ DATA = HERE / "data" / "broken"
 SEQ = "walk"  #: the tiny root's sequence (conftest.build_tiny_root)
 
 #: CLI arguments that localize a case's scene through its folder (``--scene DIR``).
-LOCALIZE = ["localize", "--length", "3", "--preset", "ci", "--set", "refine.enabled=false"]
+LOCALIZE = ["localize", "--length", "3", "--preset", "ci", "--set", "refine.enabled=false",
+            "--encoder", "simulated"]  # broken tiny maps ship no learned encoder: the oracle, by name
 #: REST body that opens a session on a case's scene.
 API_BODY = {"length": 3, "preset": "ci", "overrides": {"refine.enabled": False}}
 

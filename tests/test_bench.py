@@ -46,6 +46,11 @@ def test_bench_quick_json_schema(tmp_path, capsys):
     assert big["rays_per_particle"] == [1296, 8040, 32400]
     assert _finite_pos(big["schedule_s"]) and _finite_pos(big["schedule_2500_every_stride_s"])
     assert _finite_pos(res["encode_s"]) and ours["localize_particles_per_update"]
+    lr = res["learned"]  # the default encoder: encoding a frame (shipped weights) and training a map
+    assert lr["map"] == "studio" and lr["weights"] == "shipped" and lr["networks"] == 2
+    assert _finite_pos(lr["encode_ms_per_frame"]) and lr["encode_frames"] >= 8
+    assert lr["train_preset"] == "tiny" and lr["train_s"] >= lr["train_steps_s"] > 0
+    assert res["localize"]["encoder"] == "learned" and "learned encoder of studio" in printed
     from sg2loc.core.observation import CASCADE_MIN_KEEP
 
     for c in res["cascade"].values():  # the cascade's raw cast is its own rays (all fine below 64 particles)
@@ -431,7 +436,7 @@ def test_localize_with_cascade_end_to_end(tiny_scene, tmp_path, monkeypatch):
     js = tmp_path / "c.json"
     assert main(["--root", str(root), "localize", "--scene", "tiny", "--sequence", "seq0", "--length", "4",
                  "--preset", "ci", "--set", "refine.enabled=false", "--set", "rounds.cascade_stride=20",
-                 "--set", "rounds.cascade_keep=0.3", "--json", str(js)]) == 0
+                 "--set", "rounds.cascade_keep=0.3", "--json", str(js), "--encoder", "simulated"]) == 0
     res = json.loads(js.read_text())
     # ci: strides (20, 10); only the 4 updates of the stride-10 round are cascaded.
     assert [c[:2] for c in calls] == [(10, 20)] * 4

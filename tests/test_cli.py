@@ -9,6 +9,10 @@ from sg2loc.io.recording import read_recording
 
 from render_fixture import write_native_root
 
+# Plumbing on a tiny map that ships no learned encoder: the oracle, asked for by name (the
+# default, the learned encoder, is tested on the sample scenes in test_learned_default.py).
+ORACLE = ["--encoder", "simulated"]
+
 
 @pytest.fixture(scope="module")
 def root(tiny_scene, tmp_path_factory):
@@ -34,7 +38,7 @@ def test_render_side_by_side(root, tmp_path):
 
 def test_localize_record_and_json(root, tmp_path, capsys):
     rec, js = tmp_path / "run.sg2rec", tmp_path / "r.json"
-    rc = main(["--root", str(root), "localize", "--scene", "tiny", "--sequence", "seq0", "--length", "4",
+    rc = main(["--root", str(root), "localize", "--scene", "tiny", "--sequence", "seq0", "--length", "4", *ORACLE,
                "--preset", "ci", "--set", "refine.enabled=false", "--record", str(rec), "--json", str(js)])
     assert rc == 0
     res = json.loads(js.read_text())
@@ -48,7 +52,7 @@ def test_localize_record_and_json(root, tmp_path, capsys):
 
 def test_localize_lists_the_seeded_modes(root, tmp_path, capsys):
     js = tmp_path / "r.json"
-    rc = main(["--root", str(root), "localize", "--scene", "tiny", "--sequence", "seq0", "--length", "4",
+    rc = main(["--root", str(root), "localize", "--scene", "tiny", "--sequence", "seq0", "--length", "4", *ORACLE,
                "--preset", "ci", "--set", "refine.enabled=false", "--set", "rounds.reinit_modes=8",
                "--set", "rounds.mode_pool=round", "--json", str(js)])
     assert rc == 0
@@ -80,7 +84,7 @@ def test_bad_input_is_one_line(root, argv, msg, capsys):
 
 def test_eval_writes_schema(root, tmp_path, capsys):
     out = tmp_path / "ev"
-    rc = main(["--root", str(root), "eval", "--lengths", "3", "--preset", "ci", "--ablation", "--quiet",
+    rc = main(["--root", str(root), "eval", "--lengths", "3", "--preset", "ci", "--ablation", "--quiet", *ORACLE,
                "--set", "refine.n_views=2", "--out", str(out)])
     assert rc == 0
     res = json.loads((out / "results.json").read_text())
@@ -103,11 +107,12 @@ def test_eval_writes_schema(root, tmp_path, capsys):
 
 
 def test_scene_may_be_a_folder(root, capsys):
-    args = ["localize", "--scene", str(root / "tiny"), "--length", "3", "--preset", "ci",
+    args = ["localize", "--scene", str(root / "tiny"), "--length", "3", "--preset", "ci", *ORACLE,
             "--set", "refine.enabled=false"]
     assert main(args) == 0
     assert "against map tiny" in capsys.readouterr().out
-    assert main(["localize", "--scene", str(root), "--length", "3", "--preset", "ci", "--set", "refine.enabled=false"]) == 0
+    assert main(["localize", "--scene", str(root), "--length", "3", "--preset", "ci", *ORACLE,
+                 "--set", "refine.enabled=false"]) == 0
     assert main(["localize", "--scene", str(root / "tiny" / "map")]) == 2
 
 
@@ -130,7 +135,7 @@ def test_unreadable_frame_is_one_line(root, tmp_path, capsys):
     bad = tmp_path / "bad"
     shutil.copytree(root, bad)
     (bad / "tiny" / "sequences" / "seq0" / "labels" / "000001.png").write_bytes(b"not a png")
-    rc = main(["--root", str(bad), "localize", "--scene", "tiny", "--length", "3", "--preset", "ci"])
+    rc = main(["--root", str(bad), "localize", "--scene", "tiny", "--length", "3", "--preset", "ci", *ORACLE])
     err = capsys.readouterr().err
     assert rc == 2 and "000001.png: missing or unreadable labels image" in err and err.count("\n") == 1
 
@@ -139,7 +144,7 @@ def test_eval_resume_reuses_finished_windows(root, tmp_path, capsys):
     """An interrupted eval resumed with --resume keeps the windows it already finished (their
     rows, timings included) and computes only the rest; a changed setting refuses to resume."""
     out = tmp_path / "ev"
-    args = ["--root", str(root), "eval", "--lengths", "3", "--preset", "ci", "--quiet",
+    args = ["--root", str(root), "eval", "--lengths", "3", "--preset", "ci", "--quiet", *ORACLE,
             "--set", "refine.enabled=false", "--out", str(out)]
     assert main(args) == 0
     first = json.loads((out / "results.json").read_text())
@@ -164,7 +169,7 @@ def test_eval_ablation_on_the_first_windows(root, tmp_path):
     """--ablation-windows K runs the ablation rows on the first K windows; the full row keeps
     every window, and the ablation table's full / +rgb rows use the same K windows."""
     out = tmp_path / "ev"
-    args = ["--root", str(root), "eval", "--lengths", "3", "--preset", "ci", "--quiet",
+    args = ["--root", str(root), "eval", "--lengths", "3", "--preset", "ci", "--quiet", *ORACLE,
             "--set", "refine.enabled=false", "--out", str(out)]
     assert main(args) == 0
     assert main(args + ["--ablation", "--ablation-windows", "1", "--resume"]) == 0

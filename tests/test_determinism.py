@@ -24,7 +24,8 @@ SKIP = {"timings"}  #: wall-clock seconds: the only field allowed to differ
 def _record(root, out, seed: int, hashseed: str) -> list:
     env = {**os.environ, "PYTHONHASHSEED": hashseed}
     p = subprocess.run([sys.executable, "-m", "sg2loc.cli", "--root", str(root), "localize", "--scene", "tiny",
-                        "--preset", "ci", "--length", "4", "--seed", str(seed), "--record", str(out)],
+                        "--preset", "ci", "--length", "4", "--seed", str(seed), "--record", str(out),
+                        "--encoder", "simulated"],  # a tiny map with no shipped learned encoder
                        capture_output=True, text=True, timeout=300, env=env)
     assert p.returncode == 0, p.stderr
     return read_recording(out)[0]

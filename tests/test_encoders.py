@@ -159,13 +159,14 @@ def test_evaluation_and_cli_give_a_rescan_query_its_own_objects(monkeypatch):
     import sg2loc.core.localizer as lz
     from sg2loc.cli import main
     from sg2loc.core.config import preset
+    from sg2loc.experiments.windows import SimulatedEncoderFactory
 
     root, pr, studio, rescan = _sample_rescan()
     cfg = preset("ci")
     enc_cfg = SimulatedEncoderConfig(seed=cfg.seed)
     got, Stop = _captured_encoder(monkeypatch, ev)
     with pytest.raises(Stop):
-        ev.run_window(root, ev.WindowTask(pr, "seq0", 0, 2), cfg, encoder_cfg=enc_cfg)
+        ev.run_window(root, ev.WindowTask(pr, "seq0", 0, 2), cfg, SimulatedEncoderFactory(enc_cfg))
     w = got["window"]
     want = SimulatedEncoder(studio, tuple(cfg.patch_grid), enc_cfg, seen=rescan).encode(w.frames[0], w.keys[0])
     old = SimulatedEncoder(studio, tuple(cfg.patch_grid), enc_cfg).encode(w.frames[0], w.keys[0])
@@ -173,17 +174,17 @@ def test_evaluation_and_cli_give_a_rescan_query_its_own_objects(monkeypatch):
     assert np.array_equal(out.embeddings, want.embeddings) and not np.array_equal(out.embeddings, old.embeddings)
     own = ev.pairings(root, ["office"])[0]
     with pytest.raises(Stop):
-        ev.run_window(root, ev.WindowTask(own, "seq0", 0, 2), cfg, encoder_cfg=enc_cfg)
+        ev.run_window(root, ev.WindowTask(own, "seq0", 0, 2), cfg, SimulatedEncoderFactory(enc_cfg))
     assert got["encoder"].seen is None
 
     got, Stop = _captured_encoder(monkeypatch, lz)
     with pytest.raises(Stop):
-        main(["localize", "--scene", "studio_rescan", "--length", "2", "--preset", "ci"])
+        main(["localize", "--scene", "studio_rescan", "--length", "2", "--preset", "ci", "--encoder", "simulated"])
     w = got["window"]
     want = SimulatedEncoder(studio, tuple(cfg.patch_grid), enc_cfg, seen=rescan).encode(w.frames[1], w.keys[1])
     assert np.array_equal(got["encoder"].encode(w.frames[1], w.keys[1]).embeddings, want.embeddings)
     with pytest.raises(Stop):
-        main(["localize", "--scene", "studio_rescan", "--own-map", "--length", "2", "--preset", "ci"])
+        main(["localize", "--scene", "studio_rescan", "--own-map", "--length", "2", "--preset", "ci", "--encoder", "simulated"])
     assert got["encoder"].seen is None
 
 

@@ -11,6 +11,7 @@ from sg2loc.io.datasets.native import SampleRoot, default_root
 from sg2loc.core.encoders import SimulatedEncoderConfig
 from sg2loc.experiments.engine import LocalEngine, clean_copy, make_engine, ray_available
 from sg2loc.experiments.evaluate import run_benchmark
+from sg2loc.experiments.windows import SimulatedEncoderFactory
 
 TIMED = {"sec_per_frame"}
 
@@ -21,7 +22,7 @@ def _cfg():
 
 def _run(out, engine=None):
     return run_benchmark(SampleRoot(default_root()), _cfg(), [2], out, scenes=["symmetric", "studio_rescan"],
-                         preset_name="ci", encoder_cfg=SimulatedEncoderConfig(seed=0),
+                         preset_name="ci", encoder=SimulatedEncoderFactory(SimulatedEncoderConfig(seed=0)),
                          windows_per_sequence=1, max_sequences=4, engine=engine)
 
 

@@ -128,7 +128,7 @@ def test_cli_on_the_shared_folder(real_import, tmp_path, capsys):
 
     out, _ = real_import
     rc = main(["eval", "--dataset", str(out), "--lengths", "5", "--preset", "ci", "--max-sequences", "1",
-               "--set", "refine.enabled=false", "--out", str(tmp_path / "r"), "--quiet"])
+               "--set", "refine.enabled=false", "--out", str(tmp_path / "r"), "--quiet", "--encoder", "simulated"])
     assert rc == 0
     res = json.loads((tmp_path / "r" / "results.json").read_text())
     assert res["lengths"]["5"]["sequences"] == 1

@@ -183,7 +183,8 @@ def test_cli_import_3rscan_and_eval(root3, tmp_path, capsys):
     idx = json.loads((out / "index.json").read_text())
     assert {e["name"] for e in idx["scenes"]} == {REF, RES}
     rc = main(["eval", "--dataset", str(out), "--lengths", "3", "--preset", "ci", "--max-sequences", "1",
-               "--set", "refine.enabled=false", "--scenes", REF, "--out", str(tmp_path / "r"), "--quiet"])
+               "--set", "refine.enabled=false", "--scenes", REF, "--out", str(tmp_path / "r"), "--quiet",
+               "--encoder", "simulated"])
     assert rc == 0
     res = json.loads((tmp_path / "r" / "results.json").read_text())
     assert res["lengths"]["3"]["sequences"] == 1

@@ -438,7 +438,7 @@ def test_cli_import_and_eval(fixture_root, tmp_path, capsys):
     assert json.loads((out / "index.json").read_text())["scenes"][0]["name"] == Q
     res_dir = tmp_path / "res"
     rc = main(["eval", "--dataset", str(out), "--lengths", "3", "--preset", "ci", "--max-sequences", "1",
-               "--set", "refine.enabled=false", "--out", str(res_dir), "--quiet"])
+               "--set", "refine.enabled=false", "--out", str(res_dir), "--quiet", "--encoder", "simulated"])
     assert rc == 0
     res = json.loads((res_dir / "results.json").read_text())
     assert set(res) >= {"preset", "lengths", "ablation"} and "3" in res["lengths"]

@@ -242,7 +242,7 @@ def test_eval_with_precomputed_features_and_grid_hint(tmp_path, capsys):
     res = json.loads((tmp_path / "pre" / "results.json").read_text())
     assert res["encoder"] == "PrecomputedEncoder" and res["patch_grid"] == [16, 9]
     assert res["lengths"]["3"]["sequences"] >= 1
-    assert main(common + ["--out", str(tmp_path / "sim")]) == 0
+    assert main(common + ["--encoder", "simulated", "--out", str(tmp_path / "sim")]) == 0
     assert "import hint" in capsys.readouterr().err
     res = json.loads((tmp_path / "sim" / "results.json").read_text())
     assert res["encoder"] == "simulated" and res["patch_grid"] == [16, 9]

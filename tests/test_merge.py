@@ -1,6 +1,7 @@
 """Merged multi-room environments (paper appendix: large-scale environments)."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -102,8 +103,10 @@ def test_merge_rejects_bad_input(root):
 def test_merged_experiment_reports_room_recall_and_poses(root):
     cfg = with_overrides(preset("ci"), {"init.cell_size": "0.6", "resample.max_particles": "300",
                                         "resample.min_particles": "100", "refine.enabled": "false"})
-    res = evaluate_merged(root, cfg, ["office", "symmetric"], 2, windows_per_sequence=1, max_windows=2)
+    res = evaluate_merged(root, cfg, ["office", "symmetric"], 2, windows_per_sequence=1, max_windows=2,
+                          encoder="simulated")
     assert res["rooms"] == ["office", "symmetric"] and res["windows"] == 2
+    assert res["encoder"] == "simulated" and res["upper_bound"]
     m = res["methods"]
     assert set(m) == {"SGL (1 frame)", "Seq. SGL (2 frames)", "SG2Loc (merged map)", "Seq. SGL + SG2Loc (two-stage)"}
     for row in res["rows"]:
@@ -113,8 +116,30 @@ def test_merged_experiment_reports_room_recall_and_poses(root):
     assert merged["rt1"] == 1.0
     assert merged["sequences"] == 2 and np.isfinite(merged["mean_pos_m"])
     assert m["Seq. SGL + SG2Loc (two-stage)"]["rt1"] == m["Seq. SGL (2 frames)"]["rt1"]
-    assert merged_table(res).count("\n") == 6
+    assert merged_table(res).count("\n") == 8 and "an upper bound" in merged_table(res).splitlines()[0]
     json.dumps(res)
+
+
+def test_merged_experiment_from_pixels(root, tmp_path):
+    """The default: one learned encoder trained from the merged map alone embeds every frame,
+    for retrieval, the merged map and the retrieved room (a fast recipe: plumbing, not accuracy)."""
+    from sg2loc.learned.choice import learned_config
+
+    cfg = with_overrides(preset("ci"), CHEAP)
+    fast = learned_config("tiny", {"n_views": "16", "n_holdout": "8", "steps": "10", "batch_size": "4"})
+    res = evaluate_merged(root, cfg, ["office", "symmetric"], 2, windows_per_sequence=1, max_windows=2,
+                          learned_config=fast, cache_dir=tmp_path)
+    assert res["encoder"] == "learned" and not res["upper_bound"] and res["windows"] == 2
+    src = res["encoder_source"]
+    assert src["shared_over"] == ["office", "symmetric"] and len(src["encoders"]) == 1
+    assert src["encoders"][0]["source"] == "trained" and Path(src["encoders"][0]["path"]).is_file()
+    for m in res["methods"].values():
+        assert 0.0 <= m["rt1"] <= 1.0
+    assert merged_table(res).startswith("Encoder: learned (from pixels).")
+    again = evaluate_merged(root, cfg, ["office", "symmetric"], 2, windows_per_sequence=1, max_windows=2,
+                            learned_config=fast, cache_dir=tmp_path)  # trained once, then cached
+    assert again["encoder_source"]["encoders"][0]["source"] == "cache"
+    assert [r["sg2loc_pos_m"] for r in again["rows"]] == [r["sg2loc_pos_m"] for r in res["rows"]]
 
 
 def test_cli_merged_errors(capsys, tmp_path):
@@ -163,7 +188,8 @@ def twins(root, tmp_path_factory):
 
 def _merged_rt1(twins, length: int, windows_per_sequence: int) -> float:
     cfg = with_overrides(preset("ci"), CHEAP)
-    res = evaluate_merged(twins, cfg, ["q_a", "q_b"], length, windows_per_sequence=windows_per_sequence)
+    res = evaluate_merged(twins, cfg, ["q_a", "q_b"], length, windows_per_sequence=windows_per_sequence,
+                          encoder="simulated")
     assert res["rooms"] == ["twin_a", "twin_b"]
     assert [r["room"] for r in res["rows"]].count("twin_a") == res["windows"] // 2
     return res["methods"]["SG2Loc (merged map)"]["rt1"]

@@ -139,7 +139,8 @@ def test_plain_simulated_encoder_makes_retrieval_trivial_and_view_noise_does_not
     assert one["r1"] < 0.9  # near-random embeddings: the right room is often not first
     assert one["queries"] == sum(len(q.root.sequence(q.scene, q.sequence)) for q in queries)
     assert noisy["storage_mb"] > 0
-    assert retrieval_table(noisy, [1, 5]).count("\n") == 4
+    table = retrieval_table(noisy, [1, 5])
+    assert table.count("\n") == 6 and table.startswith("Encoder: oracle (reads the frame's ground-truth labels); an upper bound")
 
 
 def test_query_encoder_view_noise_is_shared_by_an_objects_patches(rooms):
@@ -166,9 +167,10 @@ def test_query_encoder_view_noise_is_shared_by_an_objects_patches(rooms):
 
 def test_cli_retrieve_json_layout_and_errors(rooms, tmp_path, capsys):
     out = tmp_path / "r.json"
-    assert main(["retrieve", "--db", str(rooms), "--lengths", "1", "5",
+    assert main(["retrieve", "--db", str(rooms), "--lengths", "1", "5", "--encoder", "simulated",
                  "--candidates", "3", "6", "--json", str(out), "--quiet"]) == 0
     res = json.loads(out.read_text())
+    assert res["encoder"] == "simulated" and res["upper_bound"]
     assert set(res["candidates"]) == {"3", "6"} and set(res["candidates"]["6"]) == {"1", "5"}
     assert set(res["candidates"]["3"]["5"]) >= {"r1", "r3", "r5", "ms"} and res["storage_mb"] > 0
     assert "| 5 |" in capsys.readouterr().out
@@ -177,6 +179,8 @@ def test_cli_retrieve_json_layout_and_errors(rooms, tmp_path, capsys):
     assert main(["retrieve", "--db", str(rooms), "--candidates", "50", "--quiet"]) == 2
     assert "cannot draw 50 candidates" in capsys.readouterr().err
     assert main(["retrieve", "--db", str(tmp_path / "missing")]) == 2
+    assert main(["retrieve", "--db", str(rooms), "--set", "observation.sigma=1", "--quiet"]) == 2
+    assert "learned encoder settings only" in capsys.readouterr().err
     assert main(["samples", "build", "--rooms", "3"]) == 2  # never into sample_scenes/
     assert "own folder" in capsys.readouterr().err
     assert main(["samples", "build", "--rooms", "0", "--out", str(tmp_path / "x")]) == 2
@@ -211,3 +215,31 @@ def test_explorer_panel_ranks_the_query_scene(tmp_path):
         v.close()
         s.close()
         srv.stop()
+
+
+def test_retrieval_from_pixels_ranks_with_one_encoder_over_the_database(rooms, tmp_path, monkeypatch, capsys):
+    """The default: one learned encoder trained from the database's maps (set side by side)
+    embeds the query frames in the maps' shared embedding space; a fast recipe (plumbing)."""
+    monkeypatch.setenv("SG2LOC_CACHE_DIR", str(tmp_path / "cache"))
+    out = tmp_path / "r.json"
+    fast = ["--encoder-preset", "tiny", "--set", "learned.n_views=16", "--set", "learned.n_holdout=8",
+            "--set", "learned.steps=10", "--set", "learned.batch_size=4"]
+    assert main(["retrieve", "--db", str(rooms), "--lengths", "1", "--candidates", "3", "--json", str(out),
+                 "--quiet", *fast]) == 0
+    res = json.loads(out.read_text())
+    assert res["encoder"] == "learned" and not res["upper_bound"] and res["view_noise"] is None
+    src = res["encoder_source"]
+    db, _ = database_from_roots([SampleRoot(rooms)])
+    assert src["shared_over"] == list(db.names) and src["encoders"][0]["source"] == "trained"
+    assert src["config"]["n_views"] == 32  # 16 views x 6 maps x 1/3
+    one = res["candidates"]["3"]["1"]
+    assert one["queries"] > 0 and 0.0 <= one["r1"] <= one["r3"] <= 1.0
+    assert capsys.readouterr().out.startswith("Encoder: learned (from pixels).")
+
+
+def test_shared_config_scales_the_views_with_the_maps():
+    from sg2loc.experiments.shared_encoder import shared_config
+    from sg2loc.learned import LearnedEncoderConfig
+
+    assert shared_config(None, 1).n_views == LearnedEncoderConfig().n_views == 1500
+    assert shared_config(None, 3).n_views == 1500 and shared_config(None, 10).n_views == 5000

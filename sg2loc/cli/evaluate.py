@@ -75,8 +75,12 @@ def cmd_merged(args) -> int:
         root._check(s)
     if len(args.scenes) < 2:
         raise UserError("--scenes: merging needs at least two scenes")
+    oracle_notice(args.encoder, root, args.scenes)
+    bars = train_progress(args.quiet)
     res = evaluate_merged(root, cfg, args.scenes, args.length, windows_per_sequence=args.windows_per_sequence,
-                          gap=args.gap, view_noise=args.view_noise,
+                          gap=args.gap, view_noise=args.view_noise, encoder=args.encoder,
+                          learned_config=learned_config_of(args) if args.encoder == "learned" else None,
+                          train_progress=None if bars is None else (lambda st, d, t: bars("merged map", st, d, t)),
                           progress=None if args.quiet else (lambda m: print(m, file=sys.stderr, flush=True)))
     res["preset"] = args.preset
     out = Path(args.out)
@@ -93,10 +97,34 @@ def cmd_merged(args) -> int:
 def cmd_retrieve(args) -> int:
     from sg2loc.experiments.retrieval import database_from_roots, evaluate_retrieval, open_roots, retrieval_table
 
-    db, queries = database_from_roots(open_roots(args.db))
+    from sg2loc.core.config import parse_set_args
+
+    bad = [k for k in parse_set_args(args.set) if not k.startswith("learned.")]
+    if bad:
+        raise UserError(f"--set {bad[0]}: retrieve takes learned encoder settings only (learned.KEY=VALUE)")
+    if args.set and args.encoder != "learned":
+        raise UserError("--set learned.*: learned encoder settings need --encoder learned")
+    roots = open_roots(args.db)
+    db, queries = database_from_roots(roots)
     print(f"database: {len(db)} scenes, {len(queries)} query sequences, "
           f"{db.storage_bytes / 1e6:.2f} MB of object embeddings", file=sys.stderr)
-    res = evaluate_retrieval(db, queries, args.lengths, args.candidates, seed=args.seed,
+    encoder = None
+    if args.encoder == "learned":
+        from sg2loc.experiments.merge import merge_scenes
+        from sg2loc.experiments.retrieval import reference_graphs
+        from sg2loc.experiments.shared_encoder import LearnedQueryEncoder, SharedLearnedEncoder
+
+        graphs = list(reference_graphs(roots).values())
+        union = merge_scenes(graphs, name=f"retrieval_db_{len(graphs)}").graph if len(graphs) > 1 else graphs[0]
+        bars = train_progress(args.quiet)
+        encoder = LearnedQueryEncoder(SharedLearnedEncoder(
+            union, len(graphs), (16, 9), learned_config_of(args),
+            progress=None if bars is None else (lambda st, d, t: bars(union.name, st, d, t))))
+    else:
+        from sg2loc.learned.choice import ORACLE
+
+        print(f"encoder: simulated, an {ORACLE}: the results are an upper bound", file=sys.stderr)
+    res = evaluate_retrieval(db, queries, args.lengths, args.candidates, seed=args.seed, encoder=encoder,
                              view_noise=args.view_noise, view_correlation=args.view_correlation,
                              progress=None if args.quiet else (lambda m: print(m, file=sys.stderr, flush=True)))
     print(retrieval_table(res, args.lengths), end="")
@@ -179,9 +207,12 @@ def add_parsers(sub) -> None:
     s.add_argument("--length", type=int, default=10)
     s.add_argument("--windows-per-sequence", type=int, default=1)
     s.add_argument("--gap", type=float, default=1.0, help="metres between neighbouring rooms")
-    s.add_argument("--view-noise", type=float, default=5.0, help="retrieval encoder's view noise (see `retrieve`)")
+    s.add_argument("--view-noise", type=float, default=5.0,
+                   help="the oracle's retrieval view noise (see `retrieve`; --encoder simulated only)")
     s.add_argument("--out", required=True)
     s.add_argument("--quiet", action="store_true")
+    add_encoder_option(s, ("learned", "simulated"))
+    add_learned_options(s)
     add_run_options(s)
     s.set_defaults(fn=cmd_merged)
 
@@ -191,10 +222,15 @@ def add_parsers(sub) -> None:
     s.add_argument("--lengths", type=int, nargs="+", default=[1, 5, 10, 25])
     s.add_argument("--candidates", type=int, nargs="+", default=[10, 50])
     s.add_argument("--seed", type=int, default=0)
+    add_encoder_option(s, ("learned", "simulated"))
+    add_learned_options(s)
+    s.add_argument("--set", action="append", metavar="learned.KEY=VALUE",
+                   help="override a learned encoder config field (repeatable)")
     s.add_argument("--view-noise", type=float, default=5.0,
-                   help="simulated encoder's per-view object noise (docs/scale.md); 0 = the plain simulated encoder")
+                   help="the oracle's per-view object noise (docs/scale.md; --encoder simulated only); 0 = the plain "
+                        "simulated encoder")
     s.add_argument("--view-correlation", type=float, default=0.5,
-                   help="share of the view noise that persists over a sequence")
+                   help="share of the oracle's view noise that persists over a sequence")
     s.add_argument("--json", help="write the results as JSON")
     s.add_argument("--quiet", action="store_true")
     s.set_defaults(fn=cmd_retrieve)

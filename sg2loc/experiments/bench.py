@@ -261,8 +261,50 @@ def measure_config(bench: Bench, n: int, stride: int | None, where: str, repeats
             "threads": bench.caster.threads, "repeats": repeats}
 
 
+def learned_seconds(root: SampleRoot, scene: str, grid, repeats: int, quick: bool,
+                    progress: Callable[[str], None] | None = None) -> dict:
+    """The learned encoder (the default) of ``scene``'s queries' map: encoding one query frame
+    (median over the first sequence's frames, ``repeats`` passes; the weights shipped or
+    cached, loaded before timing) and training it from scratch into a throw-away cache (the
+    default recipe; ``quick``: the ``tiny`` preset, seconds, and says so)."""
+    import tempfile
+
+    from sg2loc.learned.choice import LearnedEncoderFactory, learned_config, learned_encoder
+
+    from .windows import pairings
+
+    qscene = _query_scene(root, scene)
+    pr = pairings(root, [qscene])[0]
+    seq = root.sequence(qscene, root.scenes[qscene].sequences[0])
+    sg = root.scene_graph(pr.map_scene)
+    enc, src = LearnedEncoderFactory().get(root, pr.map_scene, grid, seq.intrinsics, sg)
+    frames = [seq.frame(k) for k in range(min(len(seq), 8))]
+    enc.encode(frames[0], "warm-up")
+    times = []
+    for r in range(repeats):
+        for k, f in enumerate(frames):
+            t0 = time.perf_counter()
+            enc.encode(f, f"bench/{r}/{k}")
+            times.append(time.perf_counter() - t0)
+    preset_name = "tiny" if quick else "default"
+    if progress:
+        progress(f"training the learned encoder of {pr.map_scene} ({preset_name} recipe)")
+    with tempfile.TemporaryDirectory() as d:
+        t0 = time.perf_counter()
+        trained, _ = learned_encoder(sg, None, grid, seq.intrinsics, learned_config(preset_name), cache_dir=d)
+        train_s = time.perf_counter() - t0
+    rep = trained.report
+    return {"map": pr.map_scene, "weights": src.source, "networks": src.networks,
+            "encode_ms_per_frame": 1e3 * float(np.median(times)), "encode_frames": len(times),
+            "train_preset": preset_name, "train_s": train_s, "train_render_s": rep.render_seconds,
+            "train_steps_s": rep.train_seconds}
+
+
 def localize_seconds(root: SampleRoot, scene: str, length: int, cfg: LocalizerConfig) -> dict:
-    """One full localization (all rounds, PnP included) on the scene's first sequence, timed."""
+    """One full localization (all rounds, PnP included) on the scene's first sequence, timed,
+    with the default encoder (the map's learned one; its encoding is part of the time)."""
+    from sg2loc.learned.choice import LearnedEncoderFactory
+
     from .windows import make_window, pairings
 
     pr = pairings(root, [scene])[0]
@@ -270,7 +312,7 @@ def localize_seconds(root: SampleRoot, scene: str, length: int, cfg: LocalizerCo
     length = min(length, len(root.sequence(scene, sequence)))
     win = make_window(root, pr, sequence, 0, length)
     sg = root.scene_graph(pr.map_scene)
-    enc = SimulatedEncoder(sg, tuple(cfg.patch_grid), SimulatedEncoderConfig(seed=cfg.seed))
+    enc = LearnedEncoderFactory().for_window(root, pr, cfg, sg, win)
     loc = Localizer(sg, win, enc, cfg)
     per_round: dict[int, float] = {}
     refine_s = 0.0
@@ -282,7 +324,7 @@ def localize_seconds(root: SampleRoot, scene: str, length: int, cfg: LocalizerCo
         else:
             per_round[snap.round] = per_round.get(snap.round, 0.0) + snap.timings.get("total", 0.0)
     total = time.perf_counter() - t0
-    return {"scene": scene, "map": pr.map_scene, "length": length, "seconds": total,
+    return {"scene": scene, "map": pr.map_scene, "length": length, "encoder": "learned", "seconds": total,
             "s_per_frame": total / length, "position_error_m": snap.pos_error,
             "rotation_error_deg": snap.rot_error,
             "round_seconds": {str(cfg.rounds.strides[r] if r < len(cfg.rounds.strides) else r): v
@@ -451,6 +493,9 @@ def run_bench(root: SampleRoot, scene: str = "studio", quick: bool = False, repe
     else:
         loc = localize_seconds(root, _query_scene(root, scene), 10, cfg)
 
+    say("learned encoder")
+    learned = learned_seconds(root, scene, tuple(cfg.patch_grid), max(1, rep // 2), quick, say)
+
     say("mapping")
     maps = {name: mapping_seconds(root, name, 1 if quick else 3) for name in root.scenes}
 
@@ -490,6 +535,7 @@ def run_bench(root: SampleRoot, scene: str = "studio", quick: bool = False, repe
         "teaching_updates_per_s": 1.0 / teach["update_s"],
         "teaching": teach,
         "initial_update_s": init_s, "initial_particles": len(ps0), "encode_s": encode_s,
+        "learned": learned,
         "localize_L10_s": loc["seconds"],
         "localize": loc,
         "schedule_20_8_4_s": sched, "paper_gpu_s_per_frame": PAPER_GPU_S_PER_FRAME,
@@ -706,8 +752,14 @@ def format_table(res: dict) -> str:
               f"teaching @ {t['particles']}: {res['teaching_updates_per_s']:.1f} updates/s "
               f"(update {t['update_s']:.4f} s, raw cast {t['raw_cast_s']:.4f} s, ratio {t['ratio']:.2f})",
               f"initial global update ({res['initial_particles']} particles @ 20): {res['initial_update_s']:.3f} s",
-              f"encoder (simulated) on one frame, outside update_s: {res['encode_s'] * 1000:.1f} ms",
-              f"localize L={res['localize']['length']} incl. PnP ({res['localize']['scene']} vs "
+              f"oracle encoder (simulated, reads the frame's GT labels) on one frame, outside update_s: "
+              f"{res['encode_s'] * 1000:.1f} ms",
+              *([] if "learned" not in res else [
+                  f"learned encoder of {res['learned']['map']} ({res['learned']['networks']} networks, "
+                  f"{res['learned']['weights']}): {res['learned']['encode_ms_per_frame']:.1f} ms per frame; training "
+                  f"it ({res['learned']['train_preset']} recipe): {res['learned']['train_s']:.1f} s (render "
+                  f"{res['learned']['train_render_s']:.1f} s, steps {res['learned']['train_steps_s']:.1f} s)"]),
+              f"localize L={res['localize']['length']} with the learned encoder, incl. PnP ({res['localize']['scene']} vs "
               f"{res['localize']['map']}): {res['localize_L10_s']:.2f} s "
               f"({res['localize']['s_per_frame']:.2f} s/frame; per round: "
               + ", ".join(f"stride {k} {v:.1f} s" for k, v in res["localize"]["round_seconds"].items())

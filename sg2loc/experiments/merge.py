@@ -30,7 +30,9 @@ from sg2loc.core.encoders import SimulatedEncoder, SimulatedEncoderConfig
 from sg2loc.core.geometry import pose_errors
 from sg2loc.core.localizer import Localizer, QueryWindow
 from .metrics import summarize
+from sg2loc.learned.choice import DEFAULT_ENCODER, encoder_title
 from .retrieval import VIEW_NOISE, QueryEncoder, QuerySequence, RetrievalDatabase, ranking
+from .shared_encoder import LearnedQueryEncoder, SharedLearnedEncoder
 from sg2loc.core.scene import Edge, SceneGraph, SceneObject
 from .windows import Pairing, make_window, pairings, window_starts
 
@@ -133,25 +135,42 @@ def _tie_rng(seed: int, key: str) -> np.random.Generator:
 
 def evaluate_merged(root: SampleRoot, cfg: LocalizerConfig, query_scenes: list[str], length: int, *,
                     windows_per_sequence: int | None = 1, gap: float = 1.0, view_noise: float = VIEW_NOISE,
-                    encoder_cfg: SimulatedEncoderConfig | None = None, max_windows: int | None = None,
-                    progress=None) -> dict:
+                    encoder: str = DEFAULT_ENCODER, encoder_cfg: SimulatedEncoderConfig | None = None,
+                    learned_config=None, cache_dir=None, train_progress=None,
+                    max_windows: int | None = None, progress=None) -> dict:
     """SG2Loc over the merged environment vs retrieval (1 frame / the window) and the two-stage
     pipeline (sequential retrieval, then SG2Loc in the retrieved room), on the same windows:
-    the first ``windows_per_sequence`` windows of every query sequence (at most ``max_windows``)."""
+    the first ``windows_per_sequence`` windows of every query sequence (at most ``max_windows``).
+
+    ``encoder`` "learned" (default): one encoder trained from the merged map alone
+    (shared_encoder.py) embeds every query frame, for retrieval, the merged map and the room
+    alike; "simulated": the oracle (``room_blind_encoder``, ``encoder_cfg``; retrieval's
+    ``QueryEncoder`` with ``view_noise``), an upper bound."""
+    if encoder not in ("learned", "simulated"):
+        raise ValueError(f"merged: encoder must be learned or simulated, got {encoder!r}")
     prs = pairings(root, query_scenes)
     maps = [p.map_scene for p in prs]
     env = merge_scenes([root.scene_graph(m) for m in maps], gap=gap)
     enc_cfg = encoder_cfg or SimulatedEncoderConfig(seed=cfg.seed)
     grid = tuple(cfg.patch_grid)
     db = RetrievalDatabase.from_graphs({m: root.scene_graph(m) for m in maps})
-    qenc = QueryEncoder(grid, enc_cfg, view_noise)
     room_graphs = [env.room_graph(r) for r in range(len(maps))]
+    shared = None
+    if encoder == "learned":
+        shared = SharedLearnedEncoder(env.graph, len(maps), grid, learned_config, cache_dir, train_progress)
+        qenc = LearnedQueryEncoder(shared)
+    else:
+        qenc = QueryEncoder(grid, enc_cfg, view_noise)
     rows = []
     for pr in prs:
-        seen = root.scene_graph(pr.query_scene)
-        merged_enc = room_blind_encoder(env.graph, seen, grid, enc_cfg)
-        room_encs = [room_blind_encoder(g, seen, grid, enc_cfg) for g in room_graphs]
+        if shared is None:
+            seen = root.scene_graph(pr.query_scene)
+            merged_enc = room_blind_encoder(env.graph, seen, grid, enc_cfg)
+            room_encs = [room_blind_encoder(g, seen, grid, enc_cfg) for g in room_graphs]
         for seq in root.scenes[pr.query_scene].sequences:
+            if shared is not None:  # one embedding space: one encoder for the merged map and every room
+                merged_enc = shared.for_camera(root.sequence(pr.query_scene, seq).intrinsics)
+                room_encs = [merged_enc] * len(room_graphs)
             n = len(root.sequence(pr.query_scene, seq))
             for start in window_starts(n, length, windows_per_sequence):
                 if max_windows is not None and len(rows) >= max_windows:
@@ -185,6 +204,8 @@ def evaluate_merged(root: SampleRoot, cfg: LocalizerConfig, query_scenes: list[s
     merged = summarize([x["sg2loc_pos_m"] for x in rows], [x["sg2loc_rot_deg"] for x in rows])
     two = summarize([x["two_stage_pos_m"] for x in rows], [x["two_stage_rot_deg"] for x in rows])
     return {"rooms": list(maps), "query_scenes": list(query_scenes), "length": length,
+            "encoder": encoder, "encoder_title": encoder_title(encoder), "upper_bound": encoder == "simulated",
+            **({"encoder_source": shared.describe()} if shared is not None else {"view_noise": view_noise}),
             "windows": len(rows), "merged_objects": len(env.graph.objects),
             "merged_bounds": [env.graph.bounds_min.tolist(), env.graph.bounds_max.tolist()],
             "methods": {
@@ -199,8 +220,11 @@ def evaluate_merged(root: SampleRoot, cfg: LocalizerConfig, query_scenes: list[s
 
 
 def merged_table(res: dict) -> str:
-    """The paper's large-environment table layout (plus R@0.25m,2° and seconds per window)."""
-    lines = ["| method | R^t@1 | mean pos (m) | mean rot (°) | med pos (m) | med rot (°) | R@10cm,5° | "
+    """The paper's large-environment table layout (plus R@0.25m,2° and seconds per window),
+    under a line naming the encoder (the oracle's rows as the upper bound they are)."""
+    kind = res.get("encoder", "simulated")
+    lines = [f"Encoder: {encoder_title(kind)}" + ("; an upper bound, not localization from images." if
+                                                 kind == "simulated" else "."), "","| method | R^t@1 | mean pos (m) | mean rot (°) | med pos (m) | med rot (°) | R@10cm,5° | "
              "R@25cm,10° | R@0.25m,2° | s / window |", "|" + "---|" * 10]
     for name, m in res["methods"].items():
         if "recall" not in m:

@@ -39,6 +39,7 @@ import numpy as np
 from sg2loc.io.datasets.native import SampleRoot
 from sg2loc.core.encoders import PatchEmbeddings, SimulatedEncoder, SimulatedEncoderConfig
 from sg2loc.core.scene import SceneFormatError, SceneGraph
+from sg2loc.learned.choice import encoder_title
 from .windows import window_starts
 
 RECALL_KS = (1, 3, 5)
@@ -120,11 +121,10 @@ def open_roots(paths) -> list[SampleRoot]:
     return [SampleRoot(Path(p)) for p in paths]
 
 
-def database_from_roots(roots: list[SampleRoot]) -> tuple[RetrievalDatabase, list[QuerySequence]]:
-    """The reference scenes of ``roots`` as a database, and every query sequence with its target."""
+def reference_graphs(roots: list[SampleRoot]) -> dict[str, SceneGraph]:
+    """The reference scenes (not a rescan) of ``roots``: {name: map}, in database order."""
     graphs: dict[str, SceneGraph] = {}
     where: dict[str, SampleRoot] = {}
-    storage = 0
     for r in roots:
         for name, info in r.scenes.items():
             if info.rescan_of:
@@ -133,7 +133,14 @@ def database_from_roots(roots: list[SampleRoot]) -> tuple[RetrievalDatabase, lis
                 raise SceneFormatError(f"scene {name!r} is in both {where[name].root} and {r.root}")
             graphs[name] = SceneGraph.load(r.root / name / "map")
             where[name] = r
-            storage += (r.root / name / "map" / "embeddings.npz").stat().st_size
+    return graphs
+
+
+def database_from_roots(roots: list[SampleRoot]) -> tuple[RetrievalDatabase, list[QuerySequence]]:
+    """The reference scenes of ``roots`` as a database, and every query sequence with its target."""
+    graphs = reference_graphs(roots)
+    storage = sum((r.root / name / "map" / "embeddings.npz").stat().st_size
+                  for r in roots for name in r.scenes if name in graphs and not r.scenes[name].rescan_of)
     db = RetrievalDatabase.from_graphs(graphs, storage)
     queries = []
     for r in roots:
@@ -154,7 +161,9 @@ VIEW_CORRELATION = 0.5
 
 
 class QueryEncoder:
-    """Patch embeddings of query frames, cached per (scene, sequence, frame).
+    """The oracle's patch embeddings of query frames (they start from each frame's GT labels:
+    an upper bound; from pixels: shared_encoder.LearnedQueryEncoder), cached per (scene,
+    sequence, frame).
 
     The simulated encoder (encoders.py) aims every patch at an object of the query scene's own
     graph, with per-patch noise that averages out over a frame's patches: on its own it makes
@@ -177,6 +186,7 @@ class QueryEncoder:
             raise ValueError(f"view correlation must be in [0, 1], got {view_correlation}")
         self.grid, self.config, self.view_noise = tuple(grid), config or SimulatedEncoderConfig(), float(view_noise)
         self.view_correlation = float(view_correlation)
+        self.name = "simulated"
         self._enc: dict = {}
         self._cache: dict = {}
 
@@ -244,8 +254,10 @@ def evaluate_retrieval(db: RetrievalDatabase, queries: list[QuerySequence], leng
             raise ValueError(f"the database has {len(db)} scenes; cannot draw {K} candidates")
     enc = encoder or QueryEncoder(grid, SimulatedEncoderConfig(seed=seed), view_noise, view_correlation)
     index = {n: i for i, n in enumerate(db.names)}
+    kind = getattr(enc, "name", "simulated")
     out: dict = {"candidates": {}, "storage_mb": db.storage_bytes / 1e6, "scenes": len(db),
-                 "query_sequences": len(queries), "view_noise": enc.view_noise,
+                 "query_sequences": len(queries), "encoder": kind, "encoder_title": encoder_title(kind),
+                 "upper_bound": kind == "simulated", "view_noise": enc.view_noise,
                  "view_correlation": enc.view_correlation}
     for K in candidates:
         per_len = {}
@@ -272,12 +284,18 @@ def evaluate_retrieval(db: RetrievalDatabase, queries: list[QuerySequence], leng
                 progress(f"K={K} L={L}: {s['queries']} queries, R@1 {s['r1']:.3f} R@3 {s['r3']:.3f} "
                          f"R@5 {s['r5']:.3f}, {s['ms']:.2f} ms")
         out["candidates"][str(K)] = per_len
+    if hasattr(enc, "describe"):
+        out["encoder_source"] = enc.describe()
     return out
 
 
 def retrieval_table(res: dict, lengths: list[int]) -> str:
-    """The paper's Table 4 layout (one row per sequence length, a column block per K)."""
+    """The paper's Table 4 layout (one row per sequence length, a column block per K), under a
+    line naming the encoder (the oracle's rows as the upper bound they are)."""
     Ks = list(res["candidates"])
+    kind = res.get("encoder", "simulated")
+    note = f"Encoder: {encoder_title(kind)}" + (
+        "; an upper bound, not retrieval from images.\n\n" if kind == "simulated" else ".\n\n")
     head = "| # frames | " + " | ".join(f"{K} scenes: R@1 | R@3 | R@5 | ms" for K in Ks) + " | storage MB |"
     lines = [head, "|" + "---|" * (2 + 4 * len(Ks))]
     for L in lengths:
@@ -287,7 +305,7 @@ def retrieval_table(res: dict, lengths: list[int]) -> str:
             cells += [f"{s['r1']:.3f}", f"{s['r3']:.3f}", f"{s['r5']:.3f}", f"{s['ms']:.2f}"] if s else ["–"] * 4
         cells.append(f"{res['storage_mb']:.2f}")
         lines.append("| " + " | ".join(cells) + " |")
-    return "\n".join(lines) + "\n"
+    return note + "\n".join(lines) + "\n"
 
 
 def rank_frames(db: RetrievalDatabase, frames: list[PatchEmbeddings]) -> list[tuple[str, float]]:
