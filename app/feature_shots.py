@@ -13,7 +13,10 @@ landing page's upload), export_gif_frame (one frame of the server-side GIF), lea
 weights, else trained first, minutes), depth_refine (a refined run at the refine phase: the depth
 points before and after, the decision in the status line; 1600 x 1000), multimode (the
 learned encoder on office/seq1 with the multimode preset at round 2's start: a cube per seeded
-mode). Each shot is
+mode), learned_default (a sample scene opened from the landing page: the learned encoder's labels
+on the first screen; 1600 x 1000), encoder_training (a generated room, no weights shipped: the
+default learned encoder training, its progress in place of the predicted labels; 1600 x 1000).
+Each shot is
 driven through the UI (buttons, sliders, dropdowns, the landing page's file upload); Python
 waits on the session's state and places this client's camera (closer to the room or to the
 particles). Prints one line per screenshot.
@@ -28,10 +31,13 @@ import shutil
 import tempfile
 from pathlib import Path
 
+from sg2loc.learned.choice import encoder_title
+
 from .bench import ARGS, _wait, wait_viewer_ready
 
 SHOTS = ("timeline", "branches", "inspector", "compare", "kidnap", "teaching", "lessons", "recordings",
-         "landing", "export", "learned", "depth_refine", "multimode")
+         "landing", "export", "learned", "depth_refine", "multimode", "learned_default", "encoder_training")
+WIDE = {"width": 1600, "height": 1000}  #: the issue-34 shots' viewport
 # The refined preset at the teaching preset's sizes (depth_refine shot): minutes, not an hour, on 2 vCPUs.
 REFINED_SHOT = {"init.cell_size": 0.4, "init.heights": "1.6", "init.samples_per_cell": 3, "observation.ssim_gray": True,
                 "observation.ssim_window": 3, "patch_centre_rays": True, "resample.min_particles": 200,
@@ -234,7 +240,7 @@ def main(argv=None) -> int:
             d = Driver(ctx, srv, out)
 
             if "timeline" in only or "branches" in only:
-                d.open("?scene=studio_rescan&sequence=seq0&length=6")
+                d.open("?scene=studio_rescan&sequence=seq0&length=6&preset=teaching")
                 d.button("Run round")
                 d.idle()
                 d.button("Run to end")
@@ -257,7 +263,7 @@ def main(argv=None) -> int:
                     d.page.keyboard.press("Escape")
 
             if "inspector" in only:
-                d.open("?scene=symmetric")
+                d.open("?scene=symmetric&preset=teaching")
                 lesson(d, "symmetric room → two modes until a view breaks the tie")
                 # Frame 3's update: the MLE sits on the twin, and GT scores a little lower than it.
                 d.run_to(lambda: d.session.latest().frame >= 2 and d.session.latest().phase == "update")
@@ -274,7 +280,7 @@ def main(argv=None) -> int:
                 d.page.get_by_text("Query and patch labels", exact=True).first.click()
 
             if "compare" in only:
-                d.open("?scene=office")
+                d.open("?scene=office&preset=teaching")
                 lesson(d, "σ too small → particle depletion")
                 d.button("Compare with the contrast (A/B)")
                 wait(lambda: d.session.compare_id is not None, 60, "run B")
@@ -289,7 +295,7 @@ def main(argv=None) -> int:
                 d.shot("compare")
 
             if "kidnap" in only:
-                d.open("?scene=studio_rescan&sequence=seq0&length=10")
+                d.open("?scene=studio_rescan&sequence=seq0&length=10&preset=teaching")
                 d.run_to(lambda: d.session.latest().frame >= 3 and d.session.latest().phase == "update")
                 d.folder("Timeline", False)
                 d.folder("Kidnap and relocalize", True)
@@ -308,7 +314,7 @@ def main(argv=None) -> int:
                 d.height(1100)
 
             if "teaching" in only or "lessons" in only:
-                d.open("?scene=office")
+                d.open("?scene=office&preset=teaching")
                 lesson(d, "σ too small → particle depletion")
                 d.run_to(lambda: d.session.latest().frame >= 2)
                 d.button("Step")  # a resample: teaching mode counts the survivors
@@ -343,9 +349,9 @@ def main(argv=None) -> int:
                     d.height(1100)
 
             if "learned" in only:
-                d.open("?scene=studio_rescan&sequence=seq0&length=8")
+                d.open("?scene=studio_rescan&sequence=seq0&length=8&preset=teaching")
                 d.folder("Encoder", True)
-                d.choose("encoder", "learned")
+                d.choose("encoder", encoder_title("learned"))  # the default already; chosen as a user would
                 wait(lambda: d.session.encoder_kind == "learned", 3600,
                      "the learned encoder (trained first when the map ships none and none is cached)")
                 d.run_to(lambda: d.session.latest().frame >= 3 and d.session.latest().phase == "update")
@@ -361,7 +367,7 @@ def main(argv=None) -> int:
                 # sample benchmark): round 2 starts around the modes pooled over round 1.
                 d.open("?scene=office&sequence=seq1&length=10&preset=multimode")
                 d.folder("Encoder", True)
-                d.choose("encoder", "learned")
+                d.choose("encoder", encoder_title("learned"))
                 wait(lambda: d.session.encoder_kind == "learned", 3600, "the learned encoder")
                 d.session.step("round").result(timeout=1800)
                 snap = d.session.step("phase").result(timeout=600)  # the re-initialisation
@@ -399,9 +405,55 @@ def main(argv=None) -> int:
                 d.page.set_viewport_size({"width": 1500, "height": 1100})
                 ctx.set_default_timeout(30_000)
 
+            if "learned_default" in only:
+                # The landing page's button for studio_rescan/seq0: every default (the learned
+                # encoder, shipped with the map; the default preset), nothing picked by hand.
+                if d.page is not None:
+                    d.page.close()
+                page = ctx.new_page()
+                page.set_viewport_size(WIDE)
+                page.goto(srv.url + "/")
+                page.locator("a[data-scene='studio_rescan'][data-sequence='seq0']").click()
+                page.wait_for_url(re.compile(r"/viewer/"), timeout=60_000)
+                d.attach(page)
+                wait(lambda: d.session.encoder_kind == "learned" and d.viewer._shown is not None, 120,
+                     "the first screen")
+                d.idle()
+                print(f"  {d.session.spec.preset} preset, encoder {d.session.encoder_source.get('source')}: "
+                      f"{d.viewer.images.predicted.label}")
+                d.shot("learned_default")
+                d.page.set_viewport_size({"width": 1500, "height": 1100})
+
+            if "encoder_training" in only:
+                # A generated room (no encoder shipped, an empty cache): the default learned
+                # encoder trains (minutes) while the steps wait; shot once the training stage runs.
+                from sg2loc.synth.variants import build_variants
+
+                from .session import LearnedOptions
+
+                rooms = Path(ud) / "rooms"
+                build_variants(rooms, 1)
+                with BackgroundServer(root=rooms, learned=LearnedOptions(cache_dir=str(Path(ud) / "cache"))) as srv2:
+                    if d.page is not None:
+                        d.page.close()
+                    page = ctx.new_page()
+                    page.set_viewport_size(WIDE)
+                    page.goto(srv2.url + "/viewer/?scene=room_000_rescan")
+                    sid = wait_viewer_ready(page)
+                    d.page, d.srv = page, srv2
+                    d.viewer = wait(lambda: srv2.explorer.viewer_for_session(sid), 60, "the viewer")
+                    d.zoom(0.72)
+                    d.button("Next frame")  # queued behind the training
+                    tr = wait(lambda: (t := d.session.encoder_training) and t["stage"].startswith("train")
+                              and t["percent"] >= 10 and t["eta_s"] is not None and t, 1800, "the training stage")
+                    print(f"  training: {tr}")
+                    d.shot("encoder_training", 1500)
+                    page.close()
+                    d.page, d.viewer, d.srv = None, None, srv
+
             rec_bytes = None
             if "recordings" in only or "landing" in only or "export" in only:
-                d.open("?scene=studio_rescan&sequence=seq0&length=6")
+                d.open("?scene=studio_rescan&sequence=seq0&length=6&preset=teaching")
                 d.button("Run round")
                 d.idle()
                 d.scrub_to(4)  # a second branch: re-run from snapshot 4 with σ 0.5

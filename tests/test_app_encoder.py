@@ -78,7 +78,8 @@ def test_training_shows_in_place_of_the_labels_while_steps_wait(server, tiny_sam
         assert s.n_snapshots == 0 and s.waiting_for_encoder
         assert v.images.predicted.visible and "learned encoder training" in v.images.predicted.label
         assert "waiting for the learned encoder" in v.status.content
-        assert v.encoder_line.content.startswith("⏳ learned encoder for map **tiny**")
+        assert v.encoder_line.content.startswith("**Training:** learned encoder for map **tiny**")
+        assert v.images.query.visible and v.images.depth.visible  # the query, before any snapshot
         assert "nothing runs with the oracle meanwhile" in v.encoder_line.content and not v.btn_train.visible
         v.controls.btn_frame.value = True  # queued behind the training
         wait_for(lambda: any(t == "Step queued" for t, _ in v.notices), what="the queued notice")
@@ -126,7 +127,7 @@ def test_a_replay_missing_its_learned_encoder_offers_to_train_it(server, tiny_sa
         v.btn_train.value = True
         wait_for(lambda: r.encoder_kind == "learned", 240, what="the trained encoder")
         wait_for(lambda: not v.btn_train.visible, what="the button hidden")
-        assert v.images.predicted.label.startswith(LEARNED)  # the stored snapshot's labels again
+        wait_for(lambda: v.images.predicted.label.startswith(LEARNED), 30, "the stored labels again")
     finally:
         v.close()
         r.close()

@@ -375,6 +375,8 @@ def test_landing_page_links_the_lessons_and_names_its_buttons():
     js, html = (static / "app.js").read_text(), (static / "index.html").read_text()
     assert '"Open " + s.name + "/" + q.name + " in the explorer"' in js and 'text: "Open in explorer"' not in js
     assert 'id="lessons"' in html and 'href="#lessons"' in html
+    note = html.split('id="encoder-note"')[1].split("</p>")[0]  # issue 34: pixels by default, the oracle named
+    assert "<strong>learned</strong>" in note and "<strong>oracle</strong>" in note and "ground-truth" in note
     found = re.findall(r'key: "(\w+)", title: "([^"]+)", scene: "(\w+)", sequence: "(\w+)", start: (\d+), '
                        r'length: (\d+)', js)
     assert [(k, t, sc, sq, int(a), int(b)) for k, t, sc, sq, a, b in found] == \

@@ -44,6 +44,11 @@ def encoder_info(kind: str | None, source: dict | None = None) -> dict | None:
     return out
 
 
+def duration_text(seconds: float) -> str:
+    """"40 s" below two minutes, else "16 min" (training times left)."""
+    return f"{seconds:.0f} s" if seconds < 120 else f"{seconds / 60:.0f} min"
+
+
 def training_progress(tr: dict | None, now: float | None = None) -> dict | None:
     """The training record as the API and the panels show it: {map, stage, done, total} plus
     ``percent`` of the current stage, ``elapsed_s`` in it and ``eta_s`` (its time left, from
@@ -182,7 +187,7 @@ class EncoderChoice:
         tr = training_progress(self.training)
         if tr is None:
             return "waiting for the learned encoder"
-        eta = "" if tr["eta_s"] is None else f", about {tr['eta_s']:.0f} s left in this stage"
+        eta = "" if tr["eta_s"] is None else f", about {duration_text(tr['eta_s'])} left in this stage"
         return (f"waiting for the learned encoder of map {tr.get('map')}: {tr.get('stage')} "
                 f"{tr['percent']:.0f}%{eta}; steps are queued and run when it is ready")
 

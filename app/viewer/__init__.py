@@ -614,9 +614,9 @@ class Viewer:
             return ""
         tr = session.encoder_training
         if tr is not None:
-            return (f"⏳ {training_text(tr)} <small>(steps wait for it: nothing runs with the oracle "
+            return (f"**Training:** {training_text(tr)} <small>(steps wait for it: nothing runs with the oracle "
                     "meanwhile)</small>")
-        return f"⚠ {session.encoders.waiting_message()}"
+        return f"**Waiting:** {session.encoders.waiting_message()}"
 
     def _show_encoder_wait(self, session: Session) -> None:
         """While no encoder is ready: the line under the status, the Train button (missing or
@@ -629,6 +629,8 @@ class Viewer:
             self.btn_train.visible = want_btn
         if waiting:
             self.images.show_training(session.encoder_training, session.encoders.waiting_message())
+            if session.latest() is None and not self.images.query.visible:
+                self.images.show_query(session.window.frames[0])
             if session.latest() is None:
                 self.status.content = fixed_lines(["<small>live</small>", "**waiting for the learned encoder**: "
                                                    "no step runs until it is ready",

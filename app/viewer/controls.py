@@ -22,6 +22,7 @@ from sg2loc.core.config import PRESETS, field_docs
 from sg2loc.learned.choice import ENCODER_KINDS, ORACLE, encoder_title
 
 from ..session import SessionError
+from ..session.encoders import duration_text
 
 STRIDE_OPTIONS = ("20", "20,12", "20,8", "20,8,4", "20,12,20", "16,8,4", "12,6")
 BOX_OPTIONS = ("1.2", "1.6", "1.6,0.8", "1.2,0.6", "2.0,1.0", "1.6,0.8,0.4")
@@ -80,7 +81,7 @@ def encoder_text(session) -> str:
         if tr is not None:
             return "<small>" + training_text(tr) + "; steps wait for it (no oracle meanwhile)</small>"
         msg = session.encoders.waiting_message() if hasattr(session, "encoders") else None
-        return f"<small>⚠ {msg or 'waiting for the learned encoder'}</small>"
+        return f"<small>**waiting:** {msg or 'waiting for the learned encoder'}</small>"
     if kind == "learned":
         src = session.encoder_source or {}
         acc = src.get("held_out_accuracy")
@@ -103,7 +104,7 @@ def training_eta(tr: dict) -> str:
     eta = tr.get("eta_s")
     if eta is None:
         return ""
-    return f", about {eta:.0f} s left in this stage" if eta < 120 else f", about {eta / 60:.0f} min left in this stage"
+    return f", about {duration_text(eta)} left in this stage"
 
 
 def training_text(tr: dict) -> str:

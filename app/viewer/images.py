@@ -14,6 +14,7 @@ from sg2loc.io.visualize import depth_image
 from sg2loc.learned.choice import encoder_title
 
 from ..session import encoder_label, predicted_confidence
+from ..session.encoders import duration_text
 from .common import hex_color, instance_color, label_lut, patch_grid_image, resize_width, upscale_nearest
 
 PANEL_WIDTH = 320  #: px; the inspector's images (GUI images show at natural size up to the panel width)
@@ -162,7 +163,7 @@ def training_card(tr: dict | None, message: str | None, width: int = PANEL_WIDTH
     cv2.rectangle(img, (x0, y0), (x1, y1), (190, 190, 190), -1)
     cv2.rectangle(img, (x0, y0), (x0 + int((x1 - x0) * frac), y1), (40, 100, 235), -1)
     eta = tr.get("eta_s")
-    left = "" if eta is None else (f" - about {eta:.0f} s left" if eta < 120 else f" - about {eta / 60:.0f} min left")
+    left = "" if eta is None else f" - about {duration_text(eta)} left"
     text(118, f"{tr.get('percent', 100 * frac):.0f}% ({tr.get('done', 0)}/{tr.get('total', 0) or '?'}){left}", 0.5)
     text(146, "steps wait for it; the labels appear here", 0.38, (90, 90, 90))
     text(164, "when it is ready (no oracle meanwhile)", 0.38, (90, 90, 90))
@@ -173,10 +174,10 @@ def training_label(tr: dict | None, message: str | None) -> str:
     """The panel title while it shows :func:`training_card`."""
     if tr is None:
         return "predicted patch labels · " + (message or "waiting for the learned encoder")
-    eta = tr.get("eta_s")
-    left = "" if eta is None else f", about {eta:.0f} s left in this stage"
+    from .controls import training_eta
+
     return (f"predicted patch labels · learned encoder training: {tr.get('stage')} "
-            f"{tr.get('percent', 0):.0f}%{left}")
+            f"{tr.get('percent', 0):.0f}%{training_eta(tr)}")
 
 
 def legend_html(ids, names: dict[int, str]) -> str:
@@ -332,6 +333,19 @@ class ImagesView:
         return ImagePayload(query, depth, pred, mle, gt, html, stats + ("  \n" + cstats if cstats else ""),
                             conf_img, conf is not None,
                             predicted_title(info or target_encoder(session)))
+
+    def show_query(self, frame) -> None:
+        """The query RGB and depth of ``frame`` before any snapshot exists (the session waits for
+        its encoder), so the first screen shows what is being localised."""
+        rgb = resize_width(np.asarray(frame.rgb), self.width)
+        d = frame.depth if frame.depth is not None else np.zeros(frame.rgb.shape[:2], np.float32)
+        dep = np.ascontiguousarray(cv2.resize(depth_image(d), (self.width, rgb.shape[0]),
+                                              interpolation=cv2.INTER_NEAREST))
+        for h, img in ((self.query, rgb), (self.depth, dep)):
+            h.image = img
+            if not h.visible:
+                h.visible = True
+        self._frame_key = None
 
     def show_training(self, tr: dict | None, message: str | None) -> None:
         """No encoder yet: the training progress (or why it waits) in place of the predicted
