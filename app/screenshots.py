@@ -50,7 +50,7 @@ def main(argv=None) -> int:
                 print(f"{out / name}: {st['scene']} round {st['round'] + 1}/{st['n_rounds']} frame {st['frame'] + 1} "
                       f"{st['phase']} N={st['n_particles']} error {st['pos_error']:.2f} m {st['rot_error']:.1f}°")
 
-            q = f"?scene={a.scene}" if a.scene else ""
+            q = f"?scene={a.scene}&preset=teaching" if a.scene else "?preset=teaching"  # fast: minutes in all
             page, sid = open_viewer(q)
             shot(page, sid, "start.png")
             page.get_by_role("button", name="Run round", exact=True).click()
@@ -65,8 +65,10 @@ def main(argv=None) -> int:
             page.close()
 
             scene, seq, start, length, acc = a.failure.split(":")
-            page, sid = open_viewer(f"?scene={scene}&sequence={seq}&start={start}&length={length}")
-            api.post(f"/api/sessions/{sid}/config", json={"encoder": {"accuracy": float(acc)}}).raise_for_status()
+            page, sid = open_viewer(f"?scene={scene}&sequence={seq}&start={start}&length={length}&preset=teaching")
+            # a failure made on purpose: the oracle's accuracy knob (the simulated encoder, picked explicitly)
+            api.post(f"/api/sessions/{sid}/config",
+                     json={"encoder": {"kind": "simulated", "accuracy": float(acc)}}).raise_for_status()
             api.post(f"/api/sessions/{sid}/reset", json={}).raise_for_status()
             api.post(f"/api/sessions/{sid}/step", json={"unit": "all"}).raise_for_status()
             shot(page, sid, "failure.png")

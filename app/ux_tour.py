@@ -269,7 +269,7 @@ def visitor(t: Tour):
 def researcher(t: Tour):
     p, ev = t.page, t.evidence
     t0 = time.perf_counter()
-    p.goto(t.srv.url + "/viewer/?scene=office&sequence=seq0")
+    p.goto(t.srv.url + "/viewer/?scene=office&sequence=seq0&preset=teaching")
     sid = t.wait_ready()
     t.times["open viewer URL -> status shown"] = round((time.perf_counter() - t0) * 1000.0, 1)
     t.open_folder("Encoder", "open Encoder folder")
@@ -348,7 +348,7 @@ def researcher(t: Tour):
 
 def teacher(t: Tour):
     p, ev = t.page, t.evidence
-    p.goto(t.srv.url + "/viewer/?scene=office&sequence=seq0")
+    p.goto(t.srv.url + "/viewer/?scene=office&sequence=seq0&preset=teaching")
     t.wait_ready()
     run_y = t.box(t.button("Step"))["y"]
     t.open_folder("Teaching", "open Teaching folder")
