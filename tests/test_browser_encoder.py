@@ -39,7 +39,8 @@ def test_the_learned_default_trains_with_progress_then_predicts_and_the_oracle_i
         if v.session.waiting_for_encoder:  # fast config: it may already be done on a quick machine
             page.get_by_text("learned encoder training").first.wait_for(timeout=30_000)
         poll(lambda: v.session.encoder_kind == "learned", 120, "the learned encoder")
-        page.get_by_text("Learned encoder ready").first.wait_for(timeout=30_000)
+        # the notification shows for 3 s only: checked where it was sent (the page then shows the labels)
+        poll(lambda: any(t == "Learned encoder ready" for t, _ in v.notices), 30, "the ready notice")
         assert any(e["event"] == "encoder_training" for e in v.session.log)
         poll(lambda: v.session.n_snapshots >= 1 and v._shown is not None, 60, "the queued init, drawn")
         page.get_by_role("button", name="Next frame", exact=True).click()
