@@ -146,8 +146,9 @@ def add_encoder_option(sp, kinds: tuple[str, ...]) -> None:
                     help="patch embeddings. " + "; ".join(what[k] for k in kinds))
 
 
-def oracle_notice(kind: str, root, scenes) -> None:
-    """Say on stderr, once, that the oracle runs; a warning line when a scene is real data."""
+def oracle_notice(kind: str, root, scenes, quiet: bool = False) -> None:
+    """Say on stderr, once, that the oracle runs (not with ``quiet``); a warning line when a
+    scene is real data (always)."""
     from sg2loc.learned.choice import ORACLE, oracle_warning
 
     if kind != "simulated":
@@ -163,7 +164,7 @@ def oracle_notice(kind: str, root, scenes) -> None:
             print(line, file=sys.stderr)
             warned = True
             break
-    if not warned:
+    if not warned and not quiet:
         print(f"encoder: simulated, an {ORACLE}: the results are an upper bound", file=sys.stderr)
 
 

@@ -35,7 +35,7 @@ def cmd_eval(args) -> int:
         cfg, note = grid_of_dataset(cfg, args, root, args.scenes)
         if note:
             print(note, file=sys.stderr)
-        oracle_notice(args.encoder, root, args.scenes)
+        oracle_notice(args.encoder, root, args.scenes, args.quiet)
     if args.encoder == "learned":
         from sg2loc.learned.choice import LearnedEncoderFactory
         from sg2loc.experiments.windows import pairings
@@ -75,7 +75,7 @@ def cmd_merged(args) -> int:
         root._check(s)
     if len(args.scenes) < 2:
         raise UserError("--scenes: merging needs at least two scenes")
-    oracle_notice(args.encoder, root, args.scenes)
+    oracle_notice(args.encoder, root, args.scenes, args.quiet)
     bars = train_progress(args.quiet)
     res = evaluate_merged(root, cfg, args.scenes, args.length, windows_per_sequence=args.windows_per_sequence,
                           gap=args.gap, view_noise=args.view_noise, encoder=args.encoder,
@@ -120,7 +120,7 @@ def cmd_retrieve(args) -> int:
         encoder = LearnedQueryEncoder(SharedLearnedEncoder(
             union, len(graphs), (16, 9), learned_config_of(args),
             progress=None if bars is None else (lambda st, d, t: bars(union.name, st, d, t))))
-    else:
+    elif not args.quiet:
         from sg2loc.learned.choice import ORACLE
 
         print(f"encoder: simulated, an {ORACLE}: the results are an upper bound", file=sys.stderr)

@@ -325,8 +325,9 @@ def _paper() -> LocalizerConfig:
 
 
 def _refined() -> LocalizerConfig:
-    # The paper's method plus the depth refinement after the rounds (before PnP). Opt-in until
-    # it is measured on the real ScanNet windows (docs/results.md).
+    # The paper's method plus the depth refinement after the rounds (before PnP): the default
+    # (DEFAULT_PRESET), chosen with the learned encoder on the sample tuning set, where it tied
+    # paper and multimode on recall with the lowest median error (docs/results.md).
     return LocalizerConfig(depth_refine=DepthRefineConfig(enabled=True))
 
 
@@ -380,7 +381,7 @@ PRESETS = {"paper": _paper, "refined": _refined, "multimode": _multimode, "refer
            "teaching": _teaching, "ci": _ci}
 
 
-DEFAULT_PRESET = "multimode"
+DEFAULT_PRESET = "refined"
 """The preset every command, REST session and the explorer picks when none is named: the one
 measured best with the learned encoder (the default encoder) on the tuning sets, never on the
 reported windows (docs/results.md, "The default preset")."""
