@@ -240,7 +240,8 @@ def test_eval_with_precomputed_features_and_grid_hint(tmp_path, capsys):
               "--set", "refine.enabled=false"]
     assert main(common + ["--encoder", "precomputed", "--out", str(tmp_path / "pre")]) == 0
     res = json.loads((tmp_path / "pre" / "results.json").read_text())
-    assert res["encoder"] == "PrecomputedEncoder" and res["patch_grid"] == [16, 9]
+    assert res["encoder"] == "precomputed" and res["patch_grid"] == [16, 9]
+    assert (tmp_path / "pre" / "table.md").read_text().startswith("Encoder: precomputed (stored patch features).")
     assert res["lengths"]["3"]["sequences"] >= 1
     assert main(common + ["--encoder", "simulated", "--out", str(tmp_path / "sim")]) == 0
     assert "import hint" in capsys.readouterr().err

@@ -70,7 +70,7 @@ def grid_of_dataset(cfg, args, root, scenes):
     if any(kv.split("=", 1)[0].strip() == "patch_grid" for kv in args.set or []):
         return cfg, None
     hint = root.patch_grid_hint(scenes)
-    if hint is None or tuple(hint) == tuple(cfg.patch_grid):
+    if hint is None:
         return cfg, None
     return (with_overrides(cfg, {"patch_grid": f"{hint[0]},{hint[1]}"}),
             f"patch grid {hint[0]}x{hint[1]} (the dataset's import hint; override with --set patch_grid=C,R)")

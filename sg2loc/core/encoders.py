@@ -312,6 +312,8 @@ class PrecomputedEncoder:
     ``features``: mapping key -> (P, D) array in ``layout``; rows are L2-normalised here.
     """
 
+    name = "precomputed"  #: the encoder kind results and panels name (sg2loc.learned.choice)
+
     def __init__(self, features: dict, grid: tuple[int, int], layout: str = "image"):
         self.features = features
         self.grid = tuple(grid)
