@@ -46,8 +46,8 @@ def test_the_oracle_says_it_is_one_and_warns_on_real_data(tmp_path, capsys):
     assert main(args) == 0
     res = json.loads((tmp_path / "o.json").read_text())
     assert res["encoder"] == "simulated" and res["upper_bound"] and res["encoder_title"] == ORACLE
-    err = capsys.readouterr().err
-    assert f"encoder: simulated, an {ORACLE}" in err and "warning" not in err
+    cap = capsys.readouterr()
+    assert f"encoder {ORACLE}" in cap.out and "warning" not in cap.err
     g = json.loads(graph.read_text())
     g.setdefault("meta", {})["real_data"] = True
     graph.write_text(json.dumps(g))

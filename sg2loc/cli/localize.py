@@ -47,7 +47,7 @@ def cmd_localize(args) -> int:
             progress=(lambda st, d, t: progress(pr.map_scene, st, d, t)))
         print(describe_learned(learned_src), file=sys.stderr)
     else:
-        oracle_notice(args.encoder, root, [pr.map_scene])
+        oracle_notice(args.encoder, root, [pr.map_scene], quiet=True)  # the run's first line names it
         enc = SimulatedEncoder(sg, tuple(cfg.patch_grid), SimulatedEncoderConfig(seed=cfg.seed), seen=seen_graph(root, pr))
     loc = Localizer(sg, win, enc, cfg)
     print(f"localizing {args.scene}/{sequence} frames {args.start}..{args.start + length - 1} "
