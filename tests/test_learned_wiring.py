@@ -99,8 +99,8 @@ def test_train_encoder_dataset_skips_a_map_only_scene(tmp_path, cache, capsys):
     (["train-encoder", "--scene", "tiny", "--grid", "16"], "--grid must be COLS,ROWS"),
     (["train-encoder", "--scene", "tiny", "--set", "stepz=3"], "unknown learned encoder setting 'stepz'"),
     (["train-encoder", "--scene", "tiny", "--encoder-preset", "huge"], "unknown learned encoder preset"),
-    (["localize", "--scene", "tiny", "--set", "learned.steps=3"], "need --encoder learned"),
-    (["eval", "--out", "x", "--set", "learned.steps=3"], "need --encoder learned"),
+    (["localize", "--scene", "tiny", "--encoder", "simulated", "--set", "learned.steps=3"], "need --encoder learned"),
+    (["eval", "--out", "x", "--encoder", "simulated", "--set", "learned.steps=3"], "need --encoder learned"),
 ])
 def test_bad_inputs_are_one_line_errors(root, cache, capsys, argv, msg):
     assert main(["--root", str(root)] + argv) == 2

@@ -231,10 +231,12 @@ class LearnedEncoder:
         sd = self.net.state_dict()
         arrays = {f"w/{k}": (v.numpy().astype(np.float16) if v.is_floating_point() else v.numpy())
                   for k, v in sd.items()}
-        meta = {"format": "sg2loc-learned-encoder", "version": FORMAT_VERSION, "key": key, "recipe": recipe_id(),
+        meta = {"format": "sg2loc-learned-encoder", "version": FORMAT_VERSION, "key": key,
                 "map": self.scene.name, "map_hash": map_content_hash(self.scene), "grid": list(self.grid),
                 "n_objects": self.n_objects, "config": self.config.stable_dict(), "camera": self.camera.to_dict(),
                 "held_out_accuracy": None if self.report is None else self.report.held_out_accuracy}
+        if recipe_id() != "1":  # version 1's records are as before (the shipped files, byte for byte)
+            meta["recipe"] = recipe_id()
         arrays["meta"] = np.frombuffer(json.dumps(meta, sort_keys=True).encode(), np.uint8)
         with atomic_path(path) as tmp:
             _savez_deterministic(Path(tmp), **arrays)
