@@ -12,6 +12,7 @@ from pathlib import Path
 
 from sg2loc.core.config import preset as make_preset
 from sg2loc.io.recording import read_recording
+from sg2loc.learned.choice import UNRECORDED_ENCODER
 
 from .session import DEFAULT_PRESET, SessionError, SessionSpec, flatten_config
 
@@ -35,7 +36,7 @@ def spec_from_meta(meta: dict) -> SessionSpec:
                            length=meta.get("length"), preset=b0.get("preset", DEFAULT_PRESET),
                            overrides=dict(b0.get("overrides") or {}), seed=meta.get("seed"),
                            # the branch's encoder kind (older files: simulated, then the only kind)
-                           encoder={**dict(b0.get("encoder") or {}), "kind": b0.get("encoder_kind") or "simulated"})
+                           encoder={**dict(b0.get("encoder") or {}), "kind": b0.get("encoder_kind") or UNRECORDED_ENCODER})
     res = meta.get("result") or {}
     if "scene" not in res:
         raise SessionError("the recording names no scene (neither an explorer nor a `sg2loc localize` recording)")
@@ -56,7 +57,7 @@ def spec_from_meta(meta: dict) -> SessionSpec:
         ov = {k: v for k, v in cur.items() if k in base and base.get(k) != v and k != "seed"}
     return SessionSpec(scene=res["scene"], sequence=res.get("sequence"), start=int(res.get("start", 0)),
                        length=res.get("length"), preset=preset_name, overrides=ov, seed=res.get("seed"),
-                       encoder={"kind": res.get("encoder") or "simulated"})  # older files: simulated
+                       encoder={"kind": res.get("encoder") or UNRECORDED_ENCODER})
 
 
 def summary(snaps: list, meta: dict) -> dict:

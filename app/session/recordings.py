@@ -9,12 +9,11 @@ from typing import Any
 from sg2loc.core.config import preset as make_preset
 from sg2loc.core.localizer import Localizer, QueryWindow
 from sg2loc.experiments.windows import make_window
+from sg2loc.learned.choice import UNRECORDED_ENCODER, encoder_title
 
 from .branches import Branch
 from .encoders import encoder_info
 from .kidnap import teleported_window
-from sg2loc.learned.choice import encoder_title
-
 from .spec import DEFAULT_PRESET, ENCODER_FIELDS, SessionError, flatten_config, make_config, make_encoder_config
 
 
@@ -86,7 +85,7 @@ class Recordings:
         tl = s.timeline
         if meta.get("kind") != "sg2loc-session":  # `sg2loc localize --record`: one branch
             res = meta.get("result") or {}
-            info = encoder_info(res.get("encoder") or "simulated", res.get("encoder_source"))
+            info = encoder_info(res.get("encoder") or UNRECORDED_ENCODER, res.get("encoder_source"))
             for sn in snaps:
                 s.snapshot_encoders[sn] = info
             if snaps:
@@ -116,7 +115,7 @@ class Recordings:
             window = self.segments_window(segs)
             # the recorded kind (files from before the kind was recorded: the simulated one, then
             # the only kind); a learned encoder not on disk here is reported, never replaced
-            kind = bm.get("encoder_kind") or "simulated"
+            kind = bm.get("encoder_kind") or UNRECORDED_ENCODER
             if kind not in s.encoder_kinds():
                 raise SessionError(f"the recording's branch {bm.get('name')!r} used the {kind} encoder, which "
                                    f"{s.spec.scene}/{s.spec.sequence} does not have here")

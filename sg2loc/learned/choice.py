@@ -31,6 +31,9 @@ import numpy as np
 
 ENCODER_KINDS = ("learned", "simulated", "precomputed")  #: the first is every path's default
 DEFAULT_ENCODER = "learned"  #: localization from pixels: CLI, REST sessions, explorer, library
+UNRECORDED_ENCODER = "simulated"
+"""The encoder of a recording written before recordings named theirs: the simulated one, the
+only kind then. Only for reading such files back, never a default for a new run."""
 ORACLE = "oracle (reads the frame's ground-truth labels)"
 """What the simulated encoder is: it reads each query frame's GT labels, so every number it
 gives is an upper bound, never localization from images (docs/results.md)."""
