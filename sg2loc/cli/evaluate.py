@@ -111,14 +111,14 @@ def cmd_retrieve(args) -> int:
     encoder = None
     if args.encoder == "learned":
         from sg2loc.experiments.merge import merge_scenes
-        from sg2loc.experiments.retrieval import reference_graphs
+        from sg2loc.experiments.retrieval import QUERY_GRID, reference_graphs
         from sg2loc.experiments.shared_encoder import LearnedQueryEncoder, SharedLearnedEncoder
 
         graphs = list(reference_graphs(roots).values())
         union = merge_scenes(graphs, name=f"retrieval_db_{len(graphs)}").graph if len(graphs) > 1 else graphs[0]
         bars = train_progress(args.quiet)
         encoder = LearnedQueryEncoder(SharedLearnedEncoder(
-            union, len(graphs), (16, 9), learned_config_of(args),
+            union, len(graphs), QUERY_GRID, learned_config_of(args),
             progress=None if bars is None else (lambda st, d, t: bars(union.name, st, d, t))))
     elif not args.quiet:
         from sg2loc.learned.choice import ORACLE

@@ -154,6 +154,8 @@ def database_from_roots(roots: list[SampleRoot]) -> tuple[RetrievalDatabase, lis
     return db, queries
 
 
+QUERY_GRID = (16, 9)
+"""Patch grid (cols, rows) of the query encoders here (the localizer's default grid)."""
 VIEW_NOISE = 5.0
 """Default view noise of the query encoder (see :class:`QueryEncoder`)."""
 VIEW_CORRELATION = 0.5
@@ -178,7 +180,7 @@ class QueryEncoder:
     drawn per frame. 0 noise gives the plain simulated encoder.
     """
 
-    def __init__(self, grid: tuple[int, int] = (16, 9), config: SimulatedEncoderConfig | None = None,
+    def __init__(self, grid: tuple[int, int] = QUERY_GRID, config: SimulatedEncoderConfig | None = None,
                  view_noise: float = VIEW_NOISE, view_correlation: float = VIEW_CORRELATION):
         if view_noise < 0:
             raise ValueError(f"view noise must be >= 0, got {view_noise}")
@@ -237,7 +239,7 @@ def candidate_indices(n_scenes: int, target: int, k: int, query_key: str, seed: 
 
 
 def evaluate_retrieval(db: RetrievalDatabase, queries: list[QuerySequence], lengths: list[int],
-                       candidates: list[int], *, seed: int = 0, grid: tuple[int, int] = (16, 9),
+                       candidates: list[int], *, seed: int = 0, grid: tuple[int, int] = QUERY_GRID,
                        encoder: QueryEncoder | None = None, view_noise: float = VIEW_NOISE,
                        view_correlation: float = VIEW_CORRELATION, progress=None) -> dict:
     """R^t@1/3/5 and ms per query for every candidate-set size and window length.
