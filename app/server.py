@@ -39,13 +39,16 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from sg2loc.io.datasets.native import SampleRoot, default_root
 from sg2loc.core.scene import SceneFormatError
 
+from .page import PAGE_ID, EventHub, HubListener
 from .session import DEFAULT_PRESET, LearnedOptions, SessionError, SessionManager, SessionSpec
 
 log = logging.getLogger("sg2loc.app")
 
 STATIC = Path(__file__).resolve().parents[1] / "static"
 DEFAULT_SCENES = ("studio_rescan", "studio")  #: first present is the default (cross-temporal pair)
-OPEN_KEYS = ("scene", "sequence", "start", "length", "preset", "seed", "recording")
+OPEN_KEYS = ("scene", "sequence", "start", "length", "preset", "seed", "recording", "page", "lesson")
+#: ``page``: the explorer page (``/explore/``) whose embedded 3D view this is (app/page.py);
+#: ``lesson``: a lesson link (the landing page's "Start the lesson"): only then a lesson starts
 
 
 def encode_open(params: dict) -> str:
@@ -76,6 +79,8 @@ def decode_open(token: str) -> dict:
                     raise ValueError(f"{k} must be an integer, got {v!r}") from None
             elif not isinstance(v, str):
                 raise ValueError(f"{k} must be a string")
+            elif k == "page" and not PAGE_ID.match(v):
+                raise ValueError("page must be 8-32 lowercase hex digits")
             out[k] = v
     return out
 
@@ -105,6 +110,9 @@ class Explorer:
         self.relay_bytes = 0  #: bytes relayed from viser to browsers (all viewers; for benchmarks)
         self.relay_frames = 0
         self._maps: dict[str, str] = {}
+        self.hub = EventHub()  #: server-sent events for the explorer page (app/page.py)
+        self.pages: dict[str, str] = {}  #: explorer page id -> the session its 3D view opened
+        self.page_errors: dict[str, str] = {}  #: explorer page id -> why its link could not open as asked
         from .replay import RecordingStore
 
         self.recordings = RecordingStore()  #: files `sg2loc replay` and the landing page open
@@ -147,6 +155,7 @@ class Explorer:
         return int(self.viser.get_port())
 
     def stop(self) -> None:
+        self.hub.closing.set()  # ends the pages' event streams
         with self._viewer_lock:
             viewers, self.viewers = list(self.viewers.values()), {}
         for v in viewers:
@@ -175,6 +184,7 @@ class Explorer:
         from .viewer import Viewer
 
         params, err = self._open_params(client)
+        page = params.get("page")
         spec = SessionSpec(scene=params.get("scene", self.default_scene), sequence=params.get("sequence"),
                            start=params.get("start", 0), length=params.get("length"),
                            preset=params.get("preset", self.default_preset), seed=params.get("seed"))
@@ -188,6 +198,8 @@ class Explorer:
             session = self.sessions.create(spec, kind="viewer", **extra)
         except SessionError as e:
             if e.status == 429:
+                if page:
+                    self.page_errors[page] = e.message
                 self._show_full(client, e.message)
                 return
             # A bad link: say so and open the default scene instead.
@@ -196,16 +208,28 @@ class Explorer:
                 session = self.sessions.create(SessionSpec(scene=self.default_scene, preset=self.default_preset),
                                                kind="viewer")
             except SessionError as e2:
+                if page:
+                    self.page_errors[page] = e2.message
                 self._show_full(client, e2.message)
                 return
+        if page:
+            session.add_listener(HubListener(self.hub))
         try:
-            viewer = Viewer(client, session, client=client, scenes=list(self.root.scenes))
+            viewer = Viewer(client, session, client=client, scenes=list(self.root.scenes), page_mode=bool(page),
+                            lesson=params.get("lesson"),
+                            on_shown=(lambda ev, sid=session.id: self.hub.publish(sid, ev)) if page else None)
         except Exception:
             log.exception("viewer for client %s failed", client.client_id)
             self.sessions.discard(session)
             raise
         with self._viewer_lock:
             self.viewers[client.client_id] = viewer
+            if page:
+                self.pages[page] = session.id
+                if err:
+                    self.page_errors[page] = f"{err}; opened {session.spec.scene} instead"
+                while len(self.pages) > 1000:  # old pages' ids
+                    self.pages.pop(next(iter(self.pages)))
         if err:
             viewer.notify("Could not open the link", f"{err}; opened {session.spec.scene} instead", error=True)
         if client.client_id not in {c for c in self.viser.get_clients()}:  # left while we built it
@@ -222,6 +246,7 @@ class Explorer:
         with self._viewer_lock:
             viewer = self.viewers.pop(client.client_id, None)
         if viewer is not None:
+            self.hub.publish(viewer.session.id, {"type": "closed"})
             viewer.close()
             self.sessions.discard(viewer.session)
 
@@ -447,6 +472,9 @@ def create_app(explorer: Explorer | None = None, token: str | None = None, max_b
     from .api_features import build_feature_router
 
     app.include_router(build_feature_router(explorer))
+    from .page import build_page_router
+
+    app.include_router(build_page_router(explorer))
     app.add_middleware(BodyLimitMiddleware, max_bytes=max_body_bytes)
     if token:
         app.add_middleware(TokenMiddleware, token=token)  # added last = runs first
@@ -456,6 +484,16 @@ def create_app(explorer: Explorer | None = None, token: str | None = None, max_b
         return FileResponse(STATIC / "index.html", media_type="text/html")
 
     app.mount("/static", StaticFiles(directory=STATIC), name="static")
+
+    @app.get("/explore/", include_in_schema=False)
+    def explore_page():
+        """The explorer page: viser's 3D view embedded, our timeline, plots, images and status."""
+        return FileResponse(STATIC / "explorer.html", media_type="text/html", headers={"Cache-Control": "no-cache"})
+
+    @app.get("/explore", include_in_schema=False)
+    def explore_redirect(request: Request):
+        q = f"?{request.url.query}" if request.url.query else ""
+        return RedirectResponse(f"/explore/{q}", status_code=307)
 
     def viewer_page() -> HTMLResponse:
         return HTMLResponse(viewer_html, headers={"Cache-Control": "no-cache"})
@@ -546,8 +584,9 @@ async def _relay(ws: WebSocket, explorer: Explorer, path: str) -> None:
 def _uvicorn_config(app, host: str, port: int):
     import uvicorn
 
+    # timeout_graceful_shutdown: an explorer page's open event stream must not hold a stop up
     return uvicorn.Config(app, host=host, port=port, log_level="warning", ws_per_message_deflate=False,
-                          ws_max_size=64 << 20, lifespan="on")
+                          ws_max_size=64 << 20, lifespan="on", timeout_graceful_shutdown=3)
 
 
 class BackgroundServer:

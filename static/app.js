@@ -12,11 +12,13 @@ function el(tag, attrs, ...children) {
   return e;
 }
 
-function viewerLink(scene, sequence, extra) {
+// The explorer page (/explore/: the 3D view with our timeline, plots and images around it), or
+// viser's own page (/viewer/: everything in its side panels).
+function viewerLink(scene, sequence, extra, path) {
   const q = new URLSearchParams({ scene });
   if (sequence) q.set("sequence", sequence);
   for (const [k, v] of Object.entries(extra || {})) q.set(k, String(v));
-  return "/viewer/?" + q.toString();
+  return (path || "/explore/") + "?" + q.toString();
 }
 
 // The lessons of app/viewer/teaching.py (LESSONS; tests/test_app_ux.py checks they agree).
@@ -34,7 +36,8 @@ function listLessons(scenes) {
     ul.append(el("li", {},
       el("span", { text: ls.title + " · " + ls.scene + "/" + ls.sequence }),
       el("a", { class: "button primary small", "data-lesson": ls.key,
-                href: viewerLink(ls.scene, ls.sequence, { start: ls.start, length: ls.length, preset: "teaching" }),
+                href: viewerLink(ls.scene, ls.sequence, { start: ls.start, length: ls.length, preset: "teaching",
+                                                          lesson: ls.key }),
                 text: "Start the lesson" })));
   }
   document.getElementById("lessons").hidden = ul.children.length === 0;
@@ -60,9 +63,14 @@ async function main() {
     for (const q of s.sequences) {
       seqs.append(el("li", {},
         el("span", { text: q.name + " · " + q.frames + " frames" }),
-        el("a", { class: "button primary small", href: viewerLink(s.name, q.name),
-                  "data-scene": s.name, "data-sequence": q.name,
-                  text: "Open " + s.name + "/" + q.name + " in the explorer" })));
+        el("span", { class: "links" },
+          el("a", { class: "button primary small", href: viewerLink(s.name, q.name),
+                    "data-scene": s.name, "data-sequence": q.name, "data-layout": "page",
+                    text: "Open " + s.name + "/" + q.name + " in the explorer" }),
+          el("a", { class: "button small", href: viewerLink(s.name, q.name, null, "/viewer/"),
+                    "data-scene": s.name, "data-sequence": q.name, "data-layout": "panels",
+                    title: "viser's own page: the 3D view with every panel in its side columns",
+                    text: "3D only" }))));
     }
     const meta = "map: " + s.map_scene + " · " + s.objects + " objects" +
       (s.rescan_of ? " · rescan of " + s.rescan_of : "");

@@ -62,9 +62,13 @@ STATUS_LINES = 6  #: the status block always has this many lines, so the control
 BLANK_LINE = "&nbsp;"
 
 
-def has_estimate(snap) -> bool:
+def has_estimate(snap, estimate: bool | None = None) -> bool:
     """False before the run's first update: at init every particle weighs the same, so the
-    "MLE" would only be particle 0 (often outside the room); nothing is drawn as an estimate."""
+    "MLE" would only be particle 0 (often outside the room); nothing is drawn as an estimate.
+    ``estimate``: the history's answer (app.page.estimate_at: also False after a global
+    re-initialisation until the next update), when known."""
+    if estimate is not None:
+        return snap is not None and bool(estimate)
     return snap is not None and snap.phase != "init"
 
 
@@ -83,7 +87,7 @@ def fixed_lines(lines: list[str], n: int = STATUS_LINES) -> str:
 
 
 def status_text(session: Session, snap, draw_ms: float | None = None, live: bool = True,
-                head: str = "") -> str:
+                head: str = "", estimate: bool | None = None) -> str:
     """The status block (markdown), always :data:`STATUS_LINES` lines: ``head`` (the timeline's
     "viewing snapshot" line, or the live notice), round/frame/phase, counts and errors, the depth
     refinement's decision (or blank), timings, and what the phase did.
@@ -93,7 +97,7 @@ def status_text(session: Session, snap, draw_ms: float | None = None, live: bool
     if snap is None:
         return fixed_lines([head, "no step yet"])
     L = len(session.window)
-    if not has_estimate(snap):
+    if not has_estimate(snap, estimate):
         err = " · error – (no estimate before the first update)"
     else:
         err = "" if snap.pos_error is None else f" · error **{snap.pos_error:.2f} m / {snap.rot_error:.1f}°**"
@@ -176,8 +180,18 @@ class Viewer:
     """All panels of one browser client, bound to one session (a session listener)."""
 
     def __init__(self, target, session: Session, client: viser.ClientHandle | None = None,
-                 scenes: list[str] | None = None, set_camera: bool = True):
+                 scenes: list[str] | None = None, set_camera: bool = True, page_mode: bool = False,
+                 lesson: str | None = None, on_shown=None):
+        """``page_mode``: the 3D view of the explorer page (app/page.py), which draws the
+        timeline, plots, images and status around it: the left edge is left to the 3D view (the
+        image and inspector tabs split the right column under the controls) and the control
+        column starts minimised (one click on its rail, or the page's "Controls", opens it).
+        ``lesson``: a lesson link's key (only then a lesson starts). ``on_shown``: called with
+        ``{"type": "shown", "index", "n", "live"}`` after each draw."""
         self.target = target
+        self.page_mode = bool(page_mode)
+        self.lesson_key = lesson
+        self.on_shown = on_shown
         self.client = client
         self.session = session
         self.notices: list[tuple[str, str]] = []
@@ -202,6 +216,8 @@ class Viewer:
         # their blob URLs while the <img>s still load them (net::ERR_FILE_NOT_FOUND).
         g.main_panel.dock_right()
         g.main_panel.set_width(CONTROL_WIDTH)
+        if self.page_mode:  # minimised before its contents exist too (a later collapse remounts them)
+            g.main_panel.minimize()
 
         self.map = MapView(target)
         self.map.load(session.graph)
@@ -243,8 +259,9 @@ class Viewer:
         self.retrieval = RetrievalView(self)
         with g.add_folder("View", expand_by_default=False):
             self.color_mode = g.add_dropdown("map colours", options=COLOR_MODES, initial_value="instance")
-            self.show_graph = g.add_checkbox("scene graph", initial_value=True,
-                                             hint="Objects as labelled spheres, relations as lines")
+            self.show_graph = g.add_checkbox("scene graph", initial_value=False,
+                                             hint="Objects as labelled spheres, relations as lines (off by default: "
+                                                  "29-47 labels and their edges hid the particles)")
             self.walls = g.add_dropdown("walls", options=WALL_MODES, initial_value="translucent")
             self.show_ceiling = g.add_checkbox("ceiling", initial_value=False)
             self.weight_scale = g.add_dropdown("weight colour scale", options=SCALES, initial_value="log")
@@ -269,10 +286,17 @@ class Viewer:
         self.follow.on_update(lambda ev: self._follow_toggled(ev))
 
         self.image_panel = g.add_panel()
-        self.image_panel.dock_left()  # docked before its images exist (see the main panel above)
-        self.image_panel.set_width(IMAGE_WIDTH + PANEL_MARGIN)
+        if self.page_mode:  # the page shows the images: the tabs go under the controls, right
+            self.image_panel.dock_below(g.main_panel)
+        else:
+            self.image_panel.dock_left()  # docked before its images exist (see the main panel above)
+            self.image_panel.set_width(IMAGE_WIDTH + PANEL_MARGIN)
         with self.image_panel.add_tab("Query and patch labels", viser.Icon.PHOTO):
             self.images = ImagesView(target, self._names(), on_resize=self._images_resized, session=session)
+            if self.page_mode:
+                self.images.disable()
+                g.add_markdown("The query, its labels and depth are on the explorer page, beside the 3D view "
+                               "(hover them to name the objects).")
         with self.image_panel.add_tab("Inspector", viser.Icon.ZOOM_IN):
             self.inspector = InspectorView(self)
         target.scene.on_click()(self._scene_click)
@@ -284,7 +308,30 @@ class Viewer:
         self._show_encoder_wait(session)
         if snap is not None:
             self.render(snap)
-        self.teaching.autostart()
+        self.teaching.autostart(self.lesson_key)
+
+    # ---- the explorer page's commands (app/page.py) ---------------------------------------
+    def set_graph(self, on: bool) -> None:
+        """The scene graph toggle (View → scene graph), from the page."""
+        self.show_graph.value = bool(on)  # fires its on_update: the map follows
+
+    def set_panel(self, how: str) -> None:
+        """viser's control column: "expand" or "minimize" (the page's Controls button)."""
+        if how == "expand":
+            self.target.gui.main_panel.expand()
+        else:
+            self.target.gui.main_panel.minimize()
+
+    def estimate_shown(self, index: int | None) -> bool:
+        """Whether snapshot ``index`` (None: the newest) has an estimate (app.page.estimate_at)."""
+        from ..page import estimate_at
+
+        snaps = self.session.snapshots()
+        if not snaps:
+            return False
+        n = self.session.n_snapshots
+        j = len(snaps) - 1 if index is None else int(index) - (n - len(snaps))
+        return estimate_at(snaps, max(0, min(j, len(snaps) - 1)))
 
     # ---- helpers -------------------------------------------------------------------------
     def _images_resized(self, width: int) -> None:
@@ -486,9 +533,10 @@ class Viewer:
             tilt = s.window.tilt(int(snap.frame))
         except Exception:
             tilt = None
+        est = self.estimate_shown(index) if (index is not None or snap is s.latest()) else None
         pp = self.particles.prepare(snap, tilt)
-        cp = self.cameras.prepare(s, snap)
-        ip = self.images.prepare(s, snap)
+        cp = self.cameras.prepare(s, snap, estimate=est)
+        ip = self.images.prepare(s, snap, estimate=est) if self.images.enabled else None
         snaps = s.snapshots()
         cmp_snaps = s.compare_snapshots() if s.compare_id is not None else None
         plp = self.plots.prepare(snaps, cursor=None if index is None else idx - (n - len(snaps)),
@@ -497,7 +545,8 @@ class Viewer:
         rp = self.retrieval.prepare(snap)
         dp = self.depth.prepare(s, snap)
         head = "" if index is None else f"**viewing snapshot {idx} of {n - 1}** (timeline; **Live** returns to {n - 1})"
-        status = status_text(s, snap, self.last_draw_ms, live=index is None, head=self.status_head or head)
+        status = status_text(s, snap, self.last_draw_ms, live=index is None, head=self.status_head or head,
+                             estimate=est)
         prev = None
         if idx > 0 and self.teaching.on.value:
             try:
@@ -509,7 +558,8 @@ class Viewer:
         with self.target.atomic():
             self.particles.apply(pp)
             self.cameras.apply(cp)
-            self.images.apply(ip)
+            if ip is not None:
+                self.images.apply(ip)
             self.plots.apply(plp)
             self.compare.apply(bp)
             self.retrieval.apply(rp)
@@ -525,6 +575,11 @@ class Viewer:
             self._follow_estimate()
         self.last_draw_ms = (time.perf_counter() - t0) * 1e3
         self.renders += 1
+        if self.on_shown is not None:
+            try:
+                self.on_shown({"type": "shown", "index": idx, "n": n, "live": index is None})
+            except Exception:  # noqa: BLE001 - the page's stream never stops a draw
+                log.debug("on_shown failed", exc_info=True)
 
     def on_snapshot(self, session: Session, snap) -> None:
         with self._render_lock:

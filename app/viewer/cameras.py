@@ -14,7 +14,7 @@ from .common import BOX_COLOR, GT_COLOR, MLE_COLOR, MODE_BOX_COLOR, pose_to_vise
 
 MAX_MODE_BOXES = 7  #: cubes drawn for the modes after the heaviest (rounds.reinit_modes <= 8 in the presets)
 
-INSPECT_COLOR = (170, 60, 200)  #: the inspector's pose: purple
+INSPECT_COLOR = (225, 30, 120)  #: the inspector's pose: pink (the scene graph's "same class" edges are purple)
 IMAGE_WIDTH = 200  #: px of the images drawn on the frustums
 RENDER_WIDTH = 160  #: px of the MLE render (a full ray cast per step; kept small)
 
@@ -82,11 +82,14 @@ class CamerasView:
         self.teleport_label = sc.add_label("/cams/teleport/label", "the query after the teleport",
                                            position=(0.0, 0.0, -0.1), font_screen_scale=1.0, visible=True)
 
-    def prepare(self, session, snap) -> CameraPayload:
+    def prepare(self, session, snap, estimate: bool | None = None) -> CameraPayload:
         win = session.window
         k = int(snap.frame)
-        # No estimate before the first update (uniform weights: the "MLE" would be particle 0).
-        mle_pose = snap.mle_pose if snap.phase != "init" else None
+        # No estimate before the first update (uniform weights: the "MLE" would be particle 0),
+        # nor after a global re-initialisation until the next update (``estimate``).
+        if estimate is None:
+            estimate = snap.phase != "init"
+        mle_pose = snap.mle_pose if estimate else None
         gt = pose_to_viser(snap.gt_pose) if snap.gt_pose is not None else None
         mle = pose_to_viser(mle_pose) if mle_pose is not None else None
         self.last_gt = None if snap.gt_pose is None else np.asarray(snap.gt_pose, float)
@@ -148,7 +151,7 @@ class CamerasView:
         self._box = None
 
     def show_inspected(self, T) -> None:
-        """A purple frustum at the pose the inspector scored (None hides it)."""
+        """A pink frustum at the pose the inspector scored (None hides it)."""
         if getattr(self, "inspected", None) is None:
             fov = float(2 * np.arctan2(self.intr.height / 2, self.intr.fy))
             self.inspected = self.target.scene.add_camera_frustum(

@@ -79,11 +79,13 @@ class TeachingView:
         self.btn_lesson.on_click(lambda ev: self.start_lesson(self.lesson.value))
         self.btn_contrast.on_click(lambda ev: self.compare_contrast())
 
-    def autostart(self) -> bool:
-        """A session opened at a lesson's exact window (a landing page lesson link): start it."""
+    def autostart(self, key: str | None = None) -> bool:
+        """A lesson link (the landing page's "Start the lesson": ``lesson=<key>`` in the viewer
+        link) opened at its lesson's exact window: start it. A scene card's link at the same
+        window (``key`` None) no longer starts a lesson silently."""
         s = self.viewer.session
         ls = lesson_for(s.spec)
-        if ls is None or getattr(s, "replayed", None) or s.n_snapshots > 1:
+        if key is None or ls is None or ls.key != key or getattr(s, "replayed", None) or s.n_snapshots > 1:
             return False
         self.lesson.value = ls.title
         self.start_lesson(ls.title)

@@ -211,6 +211,7 @@ class ImagesView:
         self.target = target
         self.names = names or {}
         self.width = IMAGE_WIDTH
+        self.enabled = True  #: False on the explorer page, which draws the images itself (nothing sent)
         self._on_resize = on_resize  #: called with the new width (the viewer widens its panel, redraws)
         g = target.gui
         self.size = g.add_slider("image width (px)", WIDTH_RANGE[0], WIDTH_RANGE[1], 40, IMAGE_WIDTH,
@@ -270,7 +271,9 @@ class ImagesView:
         self._conf_key = None
         self._mle_key = self._gt_key = None
 
-    def prepare(self, session, snap) -> ImagePayload:
+    def prepare(self, session, snap, estimate: bool | None = None) -> ImagePayload:
+        if estimate is None:  # no estimate before the first update (or after a global re-init)
+            estimate = snap.phase != "init"
         win = session.window
         k = int(snap.frame)
         key = (id(win), k)
@@ -279,7 +282,7 @@ class ImagesView:
         pl = snap.predicted_labels
         over = bool(self.overlay.value) and pl is not None
         agree = bool(self.agreement.value) and pl is not None and snap.rendered_labels_mle is not None \
-            and snap.phase != "init"
+            and estimate
         qkey = (key, W, over, agree, None if not (over or agree) else (pl.tobytes(), None if not agree else
                                                                        snap.rendered_labels_mle.tobytes()))
         if qkey != self._frame_key:
@@ -302,11 +305,11 @@ class ImagesView:
         # Each grid is sent only when it changed: a re-sent image costs the browser a decode, and
         # viser's client revokes the old blob URL at once, which a busy page then fails to load
         # ("net::ERR_FILE_NOT_FOUND" in the console).
-        mle_ids = None if snap.phase == "init" else snap.rendered_labels_mle
-        mkey = (W, nm is not None, "init" if snap.phase == "init" else
+        mle_ids = None if not estimate else snap.rendered_labels_mle
+        mkey = (W, nm is not None, "init" if not estimate else
                 None if mle_ids is None else (mle_ids.shape, mle_ids.tobytes()))
-        if mkey != self._mle_key and (snap.phase == "init" or mle_ids is not None):
-            mle = blank(W) if snap.phase == "init" else patch_grid_image(mle_ids, W, nm, self.names)
+        if mkey != self._mle_key and (not estimate or mle_ids is not None):
+            mle = blank(W) if not estimate else patch_grid_image(mle_ids, W, nm, self.names)
             self._mle_key = mkey
         gt_ids = snap.rendered_labels_gt
         gkey = (W, nm is not None, None if gt_ids is None else (gt_ids.shape, gt_ids.tobytes()))
@@ -334,9 +337,19 @@ class ImagesView:
                             conf_img, conf is not None,
                             predicted_title(info or target_encoder(session)))
 
+    def disable(self) -> None:
+        """The explorer page draws the images (app/page.py): none are sent to viser's panel, so
+        viser's client never revokes a blob an <img> still loads, and a step costs fewer bytes."""
+        self.enabled = False
+        for h in (self.size, self.overlay, self.agreement, self.show_names, self.query, self.depth, self.predicted,
+                  self.confidence, self.mle, self.gt, self.stats, self.legend):
+            h.visible = False
+
     def show_query(self, frame) -> None:
         """The query RGB and depth of ``frame`` before any snapshot exists (the session waits for
         its encoder), so the first screen shows what is being localised."""
+        if not self.enabled:
+            return
         rgb = resize_width(np.asarray(frame.rgb), self.width)
         d = frame.depth if frame.depth is not None else np.zeros(frame.rgb.shape[:2], np.float32)
         dep = np.ascontiguousarray(cv2.resize(depth_image(d), (self.width, rgb.shape[0]),
@@ -350,6 +363,8 @@ class ImagesView:
     def show_training(self, tr: dict | None, message: str | None) -> None:
         """No encoder yet: the training progress (or why it waits) in place of the predicted
         labels; the next snapshot's labels replace it (their key is forgotten here)."""
+        if not self.enabled:
+            return
         self.predicted.image = training_card(tr, message, self.width)
         self.predicted.label = training_label(tr, message)
         if not self.predicted.visible:

@@ -14,6 +14,23 @@ from .common import colorbar, colorize, weight_values
 SCALES = ("log", "rank")
 TICKS = 60  #: heading ticks drawn for the top particles
 TICK_LEN = 0.28  #: m
+COLLAPSED_RADIUS = 0.3  #: m: particles this close to the heaviest one count as one blob
+COLLAPSED_SHARE = 0.5  #: ... and when at least this share of the shown ones are, the blob gets a count
+
+
+def collapsed_count(xyz: np.ndarray, total: int) -> tuple[np.ndarray, str] | None:
+    """(label position, text) when the cloud has collapsed into a blob around its heaviest
+    particle (which draws as a ~40 px dot: its count is not readable from the dots), else None."""
+    if len(xyz) < 2:
+        return None
+    d = np.linalg.norm(xyz[:, :2] - xyz[0, :2], axis=1)
+    near = int((d <= COLLAPSED_RADIUS).sum())
+    if near < COLLAPSED_SHARE * len(xyz):
+        return None
+    share = near / len(xyz)
+    n = int(round(share * total))
+    return (np.asarray(xyz[0], float) + np.array([0.0, 0.0, 0.45]),
+            f"{n} of {total} particles within {COLLAPSED_RADIUS * 100:.0f} cm")
 
 
 @dataclass
@@ -28,6 +45,7 @@ class ParticlePayload:
     total: int
     cap: int
     weight_range: str = ""  #: "weights 5e-09 … 5e-03" (the colour bar's ends)
+    blob: tuple | None = None  #: (position, text) of a collapsed cloud's count label
 
 
 class ParticlesView:
@@ -43,6 +61,8 @@ class ParticlesView:
         self.count_md = target.gui.add_markdown("particles: –")
         self.legend = target.gui.add_image(colorbar("log", 1e-6, 1.0, numbers=False), label=None, format="png",
                                            visible=False)  # shown with its first draw (see ImagesView)
+        self.blob = target.scene.add_label("/particles_count", "", position=(0.0, 0.0, 0.0),
+                                           font_screen_scale=0.9, anchor="bottom-center", visible=False)
         self._legend_key: tuple = ()
         self._last = None  # (snapshot, tilt) to recolour without a new step
 
@@ -68,7 +88,7 @@ class ParticlesView:
         legend = colorbar(self.scale, lo, hi, numbers=False) if key != self._legend_key else None
         rng = f"weights {lo:.0e} … {hi:.0e}" if self.scale == "log" else "weights by rank"
         return ParticlePayload(xyz, colors, ticks, tcols, legend, key, len(xyz), int(snap.n_particles),
-                               int(len(xyz)), rng)
+                               int(len(xyz)), rng, collapsed_count(xyz, int(snap.n_particles)))
 
     def apply(self, p: ParticlePayload) -> None:
         if p.shown:
@@ -77,6 +97,12 @@ class ParticlesView:
             self.cloud.visible = True
         else:
             self.cloud.visible = False
+        if p.blob is not None and p.shown:
+            self.blob.position = tuple(float(v) for v in p.blob[0])
+            self.blob.text = p.blob[1]
+            self.blob.visible = True
+        elif self.blob.visible:
+            self.blob.visible = False
         if p.ticks is not None and len(p.ticks):
             self.ticks.points = p.ticks
             self.ticks.colors = p.tick_colors

@@ -71,7 +71,7 @@ class MapView:
         self.labels: list = []
         self.edges = None
         self.color_mode = "instance"
-        self.show_graph = True
+        self.show_graph = False  #: the scene graph (spheres, labels, relations): off by default (a toggle)
         self.show_ceiling = False
         self.walls = "translucent"
 
@@ -189,13 +189,13 @@ class MapView:
         self.refresh()
 
     def top_view(self, fov: float, aspect: float, margin: float = 1.15,
-                 covered: float = 0.28) -> tuple[np.ndarray, np.ndarray]:
+                 covered: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
         """(camera position, look-at) straight above the room, looking down (world +z stays the
         camera's up axis: the eye sits 1 % of the height south of the target, so the view is
-        0.6° off vertical, +y up on screen), high enough that the floor fills the view
-        (``fov``: vertical field of view in rad; ``aspect``: canvas width / height). The control
-        panel floats over the right ``covered`` share of the canvas, so the room is fitted to
-        the rest and the target moved east by half that share."""
+        0.6° off vertical, +y up on screen), high enough that the whole floor is in the view
+        (``fov``: vertical field of view in rad; ``aspect``: canvas width / height). The panels
+        are docked beside the canvas, so nothing covers it (``covered``: a share of the canvas'
+        right side to keep clear, 0 by default)."""
         g = self.graph
         lo = np.array([*g.bounds_min[:2], g.floor_z])
         hi = np.asarray(g.bounds_max, float)
@@ -214,17 +214,13 @@ class MapView:
         hi = np.asarray(g.bounds_max, float)
         c = (lo + hi) / 2
         ext = hi - lo
-        span = max(ext[0], ext[1], 2.0)
-        # From the south, slightly west, 58 degrees down; far enough for the room to fit
-        # between the side panels.
+        # From the south, slightly west, 58 degrees down, aimed at the room's centre (the panels
+        # are docked beside the canvas, nothing floats over it), as far as the room's bounding
+        # sphere needs to fit a 66 degree cone (viser's default vertical field of view is 75
+        # degrees; the margin keeps the room whole on a canvas taller than wide).
         el, az = np.deg2rad(58.0), np.deg2rad(-100.0)
-        d = 1.35 * span + 2.0
+        radius = 0.5 * float(np.linalg.norm([ext[0], ext[1], max(ext[2], 1.0)]))
+        d = max(radius / np.sin(np.deg2rad(33.0)), 2.5)
         centre = np.array([c[0], c[1], g.floor_z + 0.4])
         back = np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
-        eye = centre + d * back
-        # The control panel floats over the right of the canvas: aim right of the room centre
-        # so the room sits in the middle of what is visible.
-        right = np.cross(-back, [0.0, 0.0, 1.0])
-        right /= np.linalg.norm(right)
-        shift = 0.16 * d * right
-        return eye + shift, centre + shift
+        return centre + d * back, centre
