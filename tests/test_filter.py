@@ -3,7 +3,7 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 from sg2loc.core.config import InitConfig, MotionConfig, ResampleConfig
-from sg2loc.core.filter import (ParticleSet, init_uniform, kld_count, kld_resample, predict,
+from sg2loc.core.filter import (ParticleSet, init_uniform, kld_count, kld_resample, mode_mean, predict,
                            stratified_indices, top_modes, uniform, update)
 
 
@@ -130,3 +130,32 @@ def test_logsumexp_is_scipys_bit_for_bit(values, ties):
     lw = np.random.default_rng(len(values)).normal(0, 30, 1000)
     lw -= scipy_lse(lw)
     assert logsumexp(2.0 * lw) == float(scipy_lse(2.0 * lw))
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.floats(-np.pi, np.pi), st.integers(0, 10_000))
+def test_mode_mean_averages_the_mle_mode_only_and_across_the_yaw_seam(yaw0, seed):
+    """Particles around the MLE (symmetric offsets, equal weights) average back to it, a
+    heavier far mode and far-yawed particles are left out, and a mode straddling +-pi
+    averages to the seam, not to 0."""
+    rng = np.random.default_rng(seed)
+    c = rng.uniform(-3, 3, 3)
+    off = rng.normal(0, 0.05, (20, 3))
+    dy = rng.normal(0, 0.02, 20)
+    xyz = np.vstack([c, c + off, c - off, c + [2.0, 0, 0], c + [0.01, 0, 0]])
+    yaw = np.concatenate([[yaw0], yaw0 + dy, yaw0 - dy, [yaw0], [yaw0 + 1.0]])
+    from sg2loc.core.geometry import wrap_angle
+    yaw = wrap_angle(yaw)
+    lw = np.concatenate([[np.log(2.0)], np.zeros(40), [np.log(1.9)], [np.log(1.9)]])
+    ps = ParticleSet(xyz, yaw, lw - np.log(np.exp(lw).sum()))
+    m_xyz, m_yaw, n = mode_mean(ps, 0.5, np.radians(10))
+    assert n == 41
+    np.testing.assert_allclose(m_xyz, c, atol=1e-9)
+    assert abs(wrap_angle(m_yaw - yaw0)) < 1e-9
+
+
+def test_mode_mean_moves_towards_the_heavier_neighbour():
+    ps = ParticleSet(np.array([[0.0, 0, 0], [0.1, 0, 0]]), np.array([0.0, 0.02]),
+                     np.log(np.array([0.6, 0.4])))
+    xyz, yaw, n = mode_mean(ps, 0.25, np.radians(5))
+    assert n == 2 and np.isclose(xyz[0], 0.04) and np.isclose(yaw, 0.008)

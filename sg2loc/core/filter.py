@@ -280,3 +280,16 @@ def top_modes(ps: ParticleSet, k: int, sep: float, yaw_sep: float) -> list[tuple
         out.append((i, float(w[near].sum())))
         w[near] = 0.0
     return out
+
+
+def mode_mean(ps: ParticleSet, radius: float, yaw_radius: float) -> tuple[np.ndarray, float, int]:
+    """The weighted mean state of the MLE's mode: the particles within ``radius`` (m, 3D) and
+    ``yaw_radius`` (rad) of the highest-weight one. -> (xyz (3,), yaw, particles averaged).
+    Yaw is averaged as offsets from the MLE's, so the mean never wraps the wrong way."""
+    m = ps.mle_index
+    d_yaw = wrap_angle(ps.yaw - ps.yaw[m])
+    near = (np.linalg.norm(ps.xyz - ps.xyz[m], axis=1) <= radius) & (np.abs(d_yaw) <= yaw_radius)
+    w = np.exp(ps.log_w[near] - ps.log_w[near].max())
+    w /= w.sum()
+    xyz = (w[:, None] * ps.xyz[near]).sum(0)
+    return xyz, float(wrap_angle(ps.yaw[m] + (w * d_yaw[near]).sum())), int(near.sum())

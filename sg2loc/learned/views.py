@@ -10,7 +10,7 @@ with the ray casts' majority / "mixed" rule (raycast.patch_labels, min fraction 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -40,13 +40,15 @@ class TrainingViews:
     ids: np.ndarray  #: (N, H, W) int16 object index, -1 on a miss
     labels: np.ndarray  #: (N, P) int64 object index per patch, n_objects = none / mixed
     poses: np.ndarray  #: (N, 4, 4) float32 world_from_cam
+    #: the hit fraction the views had to reach (cfg.min_hit_fraction, lower on an open map)
+    min_hit_fraction: float | None = None
 
     def __len__(self) -> int:
         return len(self.rgb)
 
     def subset(self, idx) -> "TrainingViews":
         return TrainingViews(self.rgb[idx], self.depth[idx], self.normals[idx], self.ids[idx],
-                             self.labels[idx], self.poses[idx])
+                             self.labels[idx], self.poses[idx], self.min_hit_fraction)
 
 
 def resize_rgb(rgb: np.ndarray, size: tuple[int, int]) -> np.ndarray:
@@ -93,13 +95,17 @@ def training_camera(grid: tuple[int, int], cfg: LearnedEncoderConfig,
 
 
 def sample_poses(scene: SceneGraph, n: int, rng: np.random.Generator,
-                 cfg: LearnedEncoderConfig) -> np.ndarray:
+                 cfg: LearnedEncoderConfig, aim: bool = False) -> np.ndarray:
     """n world_from_cam poses (n, 4, 4) float32 in the map's free space (see module docstring).
 
     Positions: uniform over the floor region at a uniform height, not inside furniture boxes,
     map geometry straight below, at least ``min_clearance`` from the map in 14 directions.
+    ``aim`` (open maps, see ``make_views``): heights are not capped by the map's top (an open
+    map has no ceiling to stay under), and each view looks towards a point of the map
+    (``aim_yaws``) instead of along a uniform yaw.
     """
     lo, hi = np.asarray(scene.bounds_min, float), np.asarray(scene.bounds_max, float)
+    top = hi[2] - 0.05 if not aim else max(hi[2] - 0.05, scene.floor_z + cfg.height_range[1])
     caster = scene.caster
     kept: list[np.ndarray] = []
     total, tries = 0, 0
@@ -111,7 +117,7 @@ def sample_poses(scene: SceneGraph, n: int, rng: np.random.Generator,
         m = max(64, 3 * (n - total))
         xy = lo[:2] + rng.random((m, 2)) * (hi[:2] - lo[:2])
         z = scene.floor_z + rng.uniform(*cfg.height_range, m)
-        xyz = np.column_stack([xy, np.minimum(z, hi[2] - 0.05)])
+        xyz = np.column_stack([xy, np.minimum(z, top)])
         xyz = xyz[~inside_objects(scene, xyz, 0.1)]
         if len(xyz):
             xyz = xyz[above_geometry(scene, xyz)]
@@ -122,7 +128,7 @@ def sample_poses(scene: SceneGraph, n: int, rng: np.random.Generator,
         kept.append(xyz)
         total += len(xyz)
     xyz = np.concatenate(kept)[:n]
-    yaw = rng.uniform(-np.pi, np.pi, n)
+    yaw = rng.uniform(-np.pi, np.pi, n) if not aim else aim_yaws(scene, xyz, cfg.hfov_deg, rng)
     pitch = np.radians(rng.uniform(*cfg.pitch_range_deg, n))
     roll = np.radians(rng.uniform(-cfg.roll_range_deg, cfg.roll_range_deg, n))
     T = np.zeros((n, 4, 4), np.float32)
@@ -131,6 +137,28 @@ def sample_poses(scene: SceneGraph, n: int, rng: np.random.Generator,
     T[:, :3, 3] = xyz
     T[:, 3, 3] = 1.0
     return T
+
+
+def aim_yaws(scene: SceneGraph, xyz: np.ndarray, hfov_deg: float, rng: np.random.Generator) -> np.ndarray:
+    """(n,) yaws from positions xyz (n, 3) towards a point of the map: an object drawn with
+    equal odds (so a large floor does not swamp a few boxes), a point on it by area, then a
+    uniform offset within half the horizontal field of view."""
+    objs = [o for o in scene.objects if len(o.faces)]
+    pick = rng.integers(0, len(objs), len(xyz))
+    target = np.zeros((len(xyz), 3))
+    for k in np.unique(pick):
+        o = objs[k]
+        tri = o.vertices[o.faces].astype(np.float64)
+        area = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+        sel = np.flatnonzero(pick == k)
+        f = rng.choice(len(tri), len(sel), p=area / area.sum() if area.sum() > 0 else None)
+        u = rng.random((len(sel), 2))
+        u = np.where(u.sum(1, keepdims=True) > 1, 1 - u, u)
+        target[sel] = tri[f, 0] + u[:, :1] * (tri[f, 1] - tri[f, 0]) + u[:, 1:] * (tri[f, 2] - tri[f, 0])
+    d = target[:, :2] - xyz[:, :2]
+    half = math.radians(hfov_deg) / 2
+    # rot_z(yaw) @ tilt_matrix(0, 0) looks along (cos yaw, sin yaw, 0).
+    return np.arctan2(d[:, 1], d[:, 0]) + rng.uniform(-half, half, len(xyz))
 
 
 def patch_labels(ids: np.ndarray, grid: tuple[int, int], n_objects: int) -> np.ndarray:
@@ -193,29 +221,58 @@ def render_views(scene: SceneGraph, poses: np.ndarray, intr: Intrinsics, grid: t
     return TrainingViews(rgb, depth, normals, ids, labels, poses.astype(np.float32)), hitfrac
 
 
+#: On an open map (no ceiling, partial walls) a view need only hit the map on this share of its
+#: rays, the least the adapted threshold of ``make_views`` may fall to.
+OPEN_MIN_HIT_FRACTION = 0.3
+
+
 def make_views(scene: SceneGraph, n: int, intr: Intrinsics, grid: tuple[int, int],
                cfg: LearnedEncoderConfig, rng: np.random.Generator, progress=None) -> TrainingViews:
-    """n accepted views (hit fraction >= cfg.min_hit_fraction), zoom levels in equal shares."""
+    """n accepted views (hit fraction >= cfg.min_hit_fraction), zoom levels in equal shares.
+
+    A closed room fills its views; an open map (a few boxes, a floor, partial walls, no
+    ceiling: what box-level importers write) leaves most uniform views looking past it. When
+    six rounds of uniform views fall short, the rest are drawn as open-map views: aimed at the
+    map (``sample_poses(aim=True)``) and kept when they hit the map on at least the median hit
+    fraction of the first aimed round (between OPEN_MIN_HIT_FRACTION and cfg.min_hit_fraction),
+    so the threshold follows how much of a view the map can fill. The views accepted so far
+    stay; ``TrainingViews.min_hit_fraction`` records the threshold the last views met. A map
+    that is closed enough trains exactly as before: its views never reach the fallback.
+    """
     out: list[TrainingViews] = []
-    got, rounds = 0, 0
+    got, rounds, aim, thr, acc = 0, 0, False, float(cfg.min_hit_fraction), None
     while got < n:
         rounds += 1
         if rounds > 6:
-            raise ValueError(f"scene {scene.name!r}: only {got} of {n} rendered views see enough of the map")
-        want = int((n - got) * 1.15) + 4
-        poses = sample_poses(scene, want, rng, cfg)
+            if aim:
+                raise ValueError(f"scene {scene.name!r}: only {got} of {n} rendered views see enough of the "
+                                 f"map (hit fraction >= {thr:.2f}, aimed at the map); is the map empty?")
+            aim, rounds, thr, acc = True, 1, None, None
+        # An aimed round draws for the share its predecessors kept (about half, by the median).
+        want = int((n - got) * 1.15 / (acc if aim and acc else 1.0)) + 4
+        poses = sample_poses(scene, want, rng, cfg, aim=aim)
         zoom = np.asarray(cfg.zoom_levels)[np.arange(want) % len(cfg.zoom_levels)]
+        rendered = []
         for z in np.unique(zoom):
             sel = np.flatnonzero(zoom == z)
             zi = Intrinsics(intr.fx * z, intr.fy * z, intr.cx, intr.cy, intr.width, intr.height)
-            v, hf = render_views(scene, poses[sel], zi, grid, supersample=cfg.render_supersample,
-                                 progress=(lambda s, d, t, base=got: progress(s, min(n, base + d), n)) if progress else None)
-            v = v.subset(np.flatnonzero(hf >= cfg.min_hit_fraction))
+            rendered.append(render_views(scene, poses[sel], zi, grid, supersample=cfg.render_supersample,
+                                         progress=(lambda s, d, t, base=got: progress(s, min(n, base + d), n))
+                                         if progress else None))
+        if thr is None:  # the first aimed round sets the open map's threshold
+            med = float(np.median(np.concatenate([hf for _, hf in rendered])))
+            thr = min(float(cfg.min_hit_fraction), max(OPEN_MIN_HIT_FRACTION, med))
+        kept = 0
+        for v, hf in rendered:
+            v = v.subset(np.flatnonzero(hf >= thr))
             out.append(v)
-            got += len(v)
+            kept += len(v)
+        got += kept
+        acc = max(kept / want, 0.05)
     views = _concat(out)
     # Shuffle (the concatenation is sorted by zoom level), then keep n.
-    return views.subset(rng.permutation(len(views))[:n])
+    views = views.subset(rng.permutation(len(views))[:n])
+    return replace(views, min_hit_fraction=thr)
 
 
 def _concat(vs: list[TrainingViews]) -> TrainingViews:
