@@ -91,13 +91,15 @@ def main(argv=None) -> int:
     for i, r in enumerate(a.root):
         root = SampleRoot(r)
         cap = caps[i] if i < len(caps) else None
+        hint = root.patch_grid_hint(None)  # as `sg2loc eval` does (ScanNet: 32x24)
+        rcfg = cfg if hint is None else with_overrides(cfg, {"patch_grid": f"{hint[0]},{hint[1]}"})
         tasks = window_tasks(root, None, a.length, a.windows_per_sequence)
         if cap is not None:  # the first ``cap`` sequences of each query scene
             seqs = {s: root.scenes[s].sequences[:cap] for s in root.scenes}
             tasks = [t for t in tasks if t.seq in seqs[t.pairing.query_scene]]
         enc = window_encoder(None)
         for t in tasks:
-            rows.append(probe_window(root, t, cfg, enc))
+            rows.append(probe_window(root, t, rcfg, enc))
             a.out.write_text(json.dumps({"preset": a.preset, "set": a.set, "rows": rows}, indent=1))
     return 0
 
