@@ -91,7 +91,7 @@ def test_eval_writes_schema(root, tmp_path, capsys):
     assert res["preset"] == "ci"
     per = res["lengths"]["3"]
     assert per["sequences"] == 2  # 6 frames -> two non-overlapping windows of 3
-    assert set(per["recall"]) == {"0.25m,2deg", "0.25m", "2deg", "0.1m,5deg", "0.25m,10deg"}
+    assert set(per["recall"]) == {"0.25m,2deg", "0.25m", "2deg", "0.1m,5deg", "0.25m,5deg", "0.25m,10deg"}
     for k in ("median_pos_m", "median_rot_deg", "sec_per_frame"):
         assert isinstance(per[k], float)
     assert set(res["ablation"]) == {"semantic", "semantic+depth", "semantic+depth+rgb", "+PnP",
@@ -100,7 +100,7 @@ def test_eval_writes_schema(root, tmp_path, capsys):
         ["full"] * 2 + ["semantic"] * 2 + ["semantic+depth"] * 2
     assert res["ablation"]["full"]["3"] == per
     table = (out / "table.md").read_text()
-    assert "semantic+depth" in table and "R@0.25m" in table
+    assert "semantic+depth" in table and "R@0.25m" in table and "R@0.25m,5°" in table
     assert (out / "error_cdf.png").stat().st_size > 1000
     rows = (out / "sequence_poses_and_errors_full_L3.csv").read_text().splitlines()
     assert rows[0].startswith("ScanID,MapID,FrameID") and "MLEPose_15" in rows[0] and len(rows) == 3

@@ -10,6 +10,7 @@ RECALLS = {
     "0.25m": (0.25, None),
     "2deg": (None, 2.0),
     "0.1m,5deg": (0.10, 5.0),
+    "0.25m,5deg": (0.25, 5.0),
     "0.25m,10deg": (0.25, 10.0),
 }
 
@@ -44,8 +45,9 @@ def summarize(pos, rot, seconds_per_frame: float | None = None) -> dict:
 
 def markdown_table(rows: dict[str, dict[str, dict]], lengths: list[int]) -> str:
     """Rows (name -> {"<L>": summary}) in the paper's Table 1 layout plus two more recalls."""
-    head1 = "| method | " + " | ".join(f"L={L}: R@0.25m | R@2° | R@0.25m,2° | med m | med ° | R@10cm,5° | R@25cm,10°" for L in lengths) + " |"
-    ncol = 1 + 7 * len(lengths)
+    head1 = "| method | " + " | ".join(f"L={L}: R@0.25m | R@2° | R@0.25m,2° | R@0.25m,5° | med m | med ° | R@10cm,5° | R@25cm,10°"
+                                       for L in lengths) + " |"
+    ncol = 1 + 8 * len(lengths)
     sep = "|" + "---|" * ncol
     lines = [head1, sep]
     for name, per in rows.items():
@@ -53,10 +55,10 @@ def markdown_table(rows: dict[str, dict[str, dict]], lengths: list[int]) -> str:
         for L in lengths:
             s = per.get(str(L))
             if not s or not s["sequences"]:
-                cells += ["–"] * 7
+                cells += ["–"] * 8
                 continue
             r = s["recall"]
-            cells += [f"{r['0.25m']:.2f}", f"{r['2deg']:.2f}", f"{r['0.25m,2deg']:.2f}",
+            cells += [f"{r['0.25m']:.2f}", f"{r['2deg']:.2f}", f"{r['0.25m,2deg']:.2f}", f"{r['0.25m,5deg']:.2f}",
                       f"{s['median_pos_m']:.2f}", f"{s['median_rot_deg']:.2f}",
                       f"{r['0.1m,5deg']:.2f}", f"{r['0.25m,10deg']:.2f}"]
         lines.append("| " + " | ".join(cells) + " |")
