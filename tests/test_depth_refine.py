@@ -11,7 +11,8 @@ from sg2loc.core import depth_refine as D
 from sg2loc.core.config import ConfigError, preset, with_overrides
 from sg2loc.io.datasets.native import SampleRoot, default_root
 from sg2loc.core.encoders import SimulatedEncoder
-from sg2loc.experiments.evaluate import Pairing, make_window, refine_columns
+from sg2loc.experiments.evaluate import make_window, refine_columns
+from sg2loc.io.datasets.pairing import Pairing
 from sg2loc.core.geometry import pose_errors, pose_from_state, state_from_pose
 from sg2loc.core.localizer import FilterState, Localizer, QueryWindow
 from sg2loc.io.recording import read_recording, write_recording

@@ -102,7 +102,7 @@ def test_same_class_confusion(tiny_scene):
 
 def _sample_rescan():
     from sg2loc.io.datasets.native import SampleRoot, default_root
-    from sg2loc.experiments.evaluate import pairings
+    from sg2loc.io.datasets.pairing import pairings
 
     root = SampleRoot(default_root())
     pr = pairings(root, ["studio_rescan"])[0]

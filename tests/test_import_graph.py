@@ -18,8 +18,10 @@ PACKAGES = ("sg2loc", "app")
 # What the library must never import (the app, the web stack, the 3D viewer).
 FORBIDDEN_IN_LIBRARY = ("app", "viser", "fastapi", "uvicorn", "starlette")
 # The library's layers, bottom first (docs/architecture.md, "Folders"): a module may import its
-# own layer and the layers below it, never one above. `core` is the method itself.
-LAYERS = ("core", "sim", "io", "learned", "experiments", "synth", "cli")
+# own layer and the layers below it, never one above. `core` is the method itself; `synth` (the
+# sample generator, which ships each map's learned encoder) lies below `experiments`, because the
+# pairings it needs are the dataset's (sg2loc/io/datasets/pairing.py).
+LAYERS = ("core", "sim", "io", "learned", "synth", "experiments", "cli")
 
 def _module_name(path: Path, root: Path) -> str:
     parts = list(path.relative_to(root).with_suffix("").parts)
@@ -187,6 +189,39 @@ def test_the_core_method_imports_only_the_core(modules):
     bad = [f"{m} -> {d}" for m in core for d in sorted(graph[m])
            if not d.startswith("sg2loc.core") and d != "sg2loc"]
     assert not bad, "the core method imports experiments or I/O:\n" + "\n".join(bad)
+
+
+def reachable(graph: dict[str, set[str]], start: set[str]) -> set[str]:
+    """Every module `start` imports, directly or through others."""
+    seen: set[str] = set()
+    todo = list(start)
+    while todo:
+        for dep in graph.get(todo.pop(), ()):
+            if dep not in seen:
+                seen.add(dep)
+                todo.append(dep)
+    return seen
+
+
+def test_the_house_in_one_assertion(modules):
+    # Issue 38: no cycles, nothing upward, and the sample generator below the experiments.
+    graph = import_graph(modules)
+    assert find_cycles(graph) == []
+    assert upward_imports(modules) == []
+    assert layer_violations(graph) == []
+    synth = {m for m in graph if m == "sg2loc.synth" or m.startswith("sg2loc.synth.")}
+    assert "sg2loc.synth.build" in synth
+    into_experiments = sorted(d for d in reachable(graph, synth)
+                              if d == "sg2loc.experiments" or d.startswith("sg2loc.experiments."))
+    assert not into_experiments, f"sg2loc.synth imports (directly or not) {into_experiments}"
+
+
+def test_the_synth_check_sees_an_indirect_import():
+    graph = {"sg2loc.synth.build": {"sg2loc.learned.choice"},
+             "sg2loc.learned.choice": {"sg2loc.experiments.windows"}}
+    assert reachable(graph, {"sg2loc.synth.build"}) == {"sg2loc.learned.choice", "sg2loc.experiments.windows"}
+    assert layer_violations(graph) == [
+        "sg2loc.learned.choice (learned) -> sg2loc.experiments.windows (experiments)"]
 
 
 def test_the_layer_check_catches_an_upward_import():

@@ -11,7 +11,7 @@ import pytest
 
 from sg2loc.io.datasets import scannet as S
 from sg2loc.io.datasets.native import SampleRoot
-from sg2loc.experiments.evaluate import pairings
+from sg2loc.io.datasets.pairing import pairings
 from sg2loc.core.geometry import invert, ray_bundle
 
 REAL = Path(__file__).resolve().parents[2] / "shared" / "realdata" / "scannet_scene0000"

@@ -10,7 +10,8 @@ from scan3r_fixture import COLOR_K, DEPTH_K, OBJ, REF, RES, T_RR, appearance, ge
 from sg2loc.io.datasets import importers as I
 from sg2loc.io.datasets import scan3r as R3
 from sg2loc.io.datasets.native import SampleRoot
-from sg2loc.experiments.evaluate import make_window, pairings
+from sg2loc.experiments.evaluate import make_window
+from sg2loc.io.datasets.pairing import pairings
 from sg2loc.core.geometry import (Intrinsics, gravity_in_camera, invert, ray_bundle, state_from_pose,
                              rotation_from_yaw_tilt)
 from sg2loc.core.observation import sample_depth

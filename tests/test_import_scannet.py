@@ -14,7 +14,7 @@ import trimesh
 from sg2loc.io.datasets import importers as I
 from sg2loc.io.datasets import scannet as S
 from sg2loc.io.datasets.native import SampleRoot
-from sg2loc.experiments.evaluate import pairings
+from sg2loc.io.datasets.pairing import pairings
 from sg2loc.core.geometry import Intrinsics, invert, pose_from_state, ray_bundle, rot_z, tilt_matrix
 from sg2loc.core.observation import sample_depth
 from sg2loc.core.raycast import Mesh, RayCaster

@@ -231,7 +231,7 @@ def test_eval_with_precomputed_features_and_grid_hint(tmp_path, capsys):
     --set grid that contradicts the stored features is a one-line error."""
     from sg2loc.cli import main
 
-    from sg2loc.experiments.evaluate import pairings
+    from sg2loc.io.datasets.pairing import pairings
 
     out, _ = _import_with_features(tmp_path)
     # every scan's queries meet the other scan's map, never the one built from their own patches

@@ -7,7 +7,8 @@ import pytest
 from sg2loc.core.config import preset, with_overrides
 from sg2loc.io.datasets.native import SampleRoot, default_root
 from sg2loc.core.encoders import SimulatedEncoder
-from sg2loc.experiments.evaluate import make_window, pairings
+from sg2loc.experiments.windows import make_window
+from sg2loc.io.datasets.pairing import pairings
 from sg2loc.core.geometry import pose_errors
 from sg2loc.core.localizer import Localizer
 

@@ -370,7 +370,7 @@ def test_every_sample_map_ships_both_networks_of_the_default(root):
     """The default lookup finds every member of every sample map shipped next to the map, so
     the explorer and `--encoder learned` on the sample scenes never train."""
     from sg2loc.core.config import LocalizerConfig
-    from sg2loc.experiments.windows import pairings
+    from sg2loc.io.datasets.pairing import pairings
     from sg2loc.learned.choice import learned_encoder, locate_learned
 
     grid, seen = tuple(LocalizerConfig().patch_grid), set()

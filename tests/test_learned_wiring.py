@@ -123,7 +123,8 @@ def test_factory_pickles_and_gives_each_window_its_maps_encoder(root, cache):
     """What the process and Ray engines rely on: the factory travels as its config and the
     window's encoder is the map's learned one (the same rows as a fixed encoder)."""
     from sg2loc.core.config import preset
-    from sg2loc.experiments.evaluate import WindowTask, make_window, pairings, run_window
+    from sg2loc.experiments.evaluate import WindowTask, make_window, run_window
+    from sg2loc.io.datasets.pairing import pairings
 
     r = SampleRoot(root)
     pr = pairings(r)[0]

@@ -13,7 +13,7 @@ from sg2loc.cli import main
 from sg2loc.core.config import preset, with_overrides
 from sg2loc.io.datasets.native import SampleRoot, default_root
 from sg2loc.core.encoders import SimulatedEncoder, SimulatedEncoderConfig
-from sg2loc.experiments.evaluate import pairings
+from sg2loc.io.datasets.pairing import pairings
 from sg2loc.experiments.merge import evaluate_merged, merge_scenes, merged_table
 from sg2loc.core.scene import SceneGraph
 

@@ -14,7 +14,8 @@ import pytest
 import sg2loc.core.refine as refine
 from sg2loc.core.config import preset
 from sg2loc.io.datasets.native import SampleRoot, default_root
-from sg2loc.experiments.evaluate import make_window, pairings
+from sg2loc.experiments.evaluate import make_window
+from sg2loc.io.datasets.pairing import pairings
 from sg2loc.core.geometry import pose_errors, pose_from_state, state_from_pose
 from sg2loc.core.refine import FrameRefinement, refine_frame, refine_window, render_view, view_pans
 
@@ -192,7 +193,7 @@ def studio_loc():
     """A real localizer on studio/seq2@10 (L=10; simulated encoder, exact labels), PnP on all frames."""
     from sg2loc.core.encoders import SimulatedEncoder
     from sg2loc.core.localizer import Localizer
-    from sg2loc.experiments.windows import Pairing
+    from sg2loc.io.datasets.pairing import Pairing
 
     root = SampleRoot(ROOT)
     sg = root.scene_graph("studio")

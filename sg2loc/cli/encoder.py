@@ -11,7 +11,7 @@ from .common import UserError, add_learned_options, learned_config_of, root_of, 
 def cmd_train_encoder(args) -> int:
     from sg2loc.core.config import LocalizerConfig
     from sg2loc.learned.choice import learned_encoder
-    from sg2loc.experiments.windows import pairings
+    from sg2loc.io.datasets.pairing import pairings
 
     if bool(args.scene) == bool(args.root_dataset):
         raise UserError("train-encoder needs --scene S (its queries' map) or --dataset DIR (every map it uses)")

@@ -38,7 +38,7 @@ def cmd_eval(args) -> int:
         oracle_notice(args.encoder, root, args.scenes, args.quiet)
     if args.encoder == "learned":
         from sg2loc.learned.choice import LearnedEncoderFactory
-        from sg2loc.experiments.windows import pairings
+        from sg2loc.io.datasets.pairing import pairings
 
         # one encoder per map of the pairings: trained here (progress bars) unless shipped or
         # cached; the windows, on any engine, load the weights from disk

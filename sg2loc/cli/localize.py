@@ -15,7 +15,8 @@ def cmd_localize(args) -> int:
     from tqdm import tqdm
 
     from sg2loc.core.encoders import SimulatedEncoder, SimulatedEncoderConfig
-    from sg2loc.experiments.windows import make_window, pairings, seen_graph
+    from sg2loc.io.datasets.pairing import pairings
+    from sg2loc.experiments.windows import make_window, seen_graph
     from sg2loc.core.localizer import Localizer
     from sg2loc.learned.choice import encoder_title
 

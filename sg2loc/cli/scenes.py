@@ -45,7 +45,7 @@ def cmd_render(args) -> int:
     if f.world_from_cam_gt is None:
         raise UserError(f"{args.scene}/{args.sequence} has no ground-truth poses to render at")
     if args.map:
-        from sg2loc.experiments.windows import pairings
+        from sg2loc.io.datasets.pairing import pairings
 
         pr = [p for p in pairings(root, [args.scene])][0]
         sg = root.scene_graph(pr.map_scene)

@@ -271,7 +271,7 @@ def learned_seconds(root: SampleRoot, scene: str, grid, repeats: int, quick: boo
 
     from sg2loc.learned.choice import LearnedEncoderFactory, learned_config, learned_encoder
 
-    from .windows import pairings
+    from sg2loc.io.datasets.pairing import pairings
 
     qscene = _query_scene(root, scene)
     pr = pairings(root, [qscene])[0]
@@ -305,7 +305,9 @@ def localize_seconds(root: SampleRoot, scene: str, length: int, cfg: LocalizerCo
     with the default encoder (the map's learned one; its encoding is part of the time)."""
     from sg2loc.learned.choice import LearnedEncoderFactory
 
-    from .windows import make_window, pairings
+    from sg2loc.io.datasets.pairing import pairings
+
+    from .windows import make_window
 
     pr = pairings(root, [scene])[0]
     sequence = root.scenes[scene].sequences[0]

@@ -26,7 +26,8 @@ from sg2loc.learned.choice import EncoderFactory, encoder_title
 from sg2loc.core.geometry import pose_errors
 from sg2loc.core.localizer import Localizer
 from .metrics import markdown_table, summarize
-from .windows import Pairing, make_window, pairings, window_encoder, window_starts
+from sg2loc.io.datasets.pairing import Pairing, pairings
+from .windows import make_window, window_encoder, window_starts
 
 _NO_REFINE = {"refine.enabled": False, "depth_refine.enabled": False}
 ABLATIONS = {

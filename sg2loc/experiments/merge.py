@@ -34,7 +34,8 @@ from sg2loc.learned.choice import DEFAULT_ENCODER, encoder_title
 from .retrieval import VIEW_NOISE, QueryEncoder, QuerySequence, RetrievalDatabase, ranking
 from .shared_encoder import LearnedQueryEncoder, SharedLearnedEncoder
 from sg2loc.core.scene import Edge, SceneGraph, SceneObject
-from .windows import Pairing, make_window, pairings, window_starts
+from sg2loc.io.datasets.pairing import Pairing, pairings
+from .windows import make_window, window_starts
 
 
 @dataclass(frozen=True, eq=False)

@@ -1,51 +1,20 @@
-"""Query windows of a native benchmark: which map each query scene is localised against, the
-paper's evaluation windows, and the :class:`~sg2loc.core.localizer.QueryWindow` of one of them.
-
-Pairing is cross-temporal where a rescan exists: a rescan's queries are localised against the
-original's map and the original's queries against the rescan's map (the stored
-``reference_from_scan`` alignment brings GT into the map frame); other scenes use their own
-map. Shared by the evaluation (evaluate.py), scene retrieval, the merged-map experiment, the
-CLI and the explorer, so none of them imports another for it.
+"""Query windows of a native benchmark: the paper's evaluation windows and the
+:class:`~sg2loc.core.localizer.QueryWindow` of one of them, for a
+:class:`~sg2loc.io.datasets.pairing.Pairing` (which map a query scene is localised against: a
+property of the dataset, in sg2loc/io/datasets/pairing.py). Shared by the evaluation
+(evaluate.py), scene retrieval, the merged-map experiment, the CLI and the explorer, so none
+of them imports another for it.
 """
 
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 
-import numpy as np
-
 from sg2loc.core.encoders import SimulatedEncoder, SimulatedEncoderConfig
 from sg2loc.io.datasets.native import SampleRoot
+from sg2loc.io.datasets.pairing import Pairing, pairings  # noqa: F401  (pairings: benchmarks/ and app/ name it here)
 from sg2loc.learned.choice import EncoderFactory
-from sg2loc.core.geometry import invert
 from sg2loc.core.localizer import QueryWindow
-
-
-@dataclass(frozen=True)
-class Pairing:
-    """A query scene and the map it is localised against (GT brought into that map's frame)."""
-
-    query_scene: str
-    map_scene: str
-    map_from_query: np.ndarray
-
-
-def pairings(root: SampleRoot, scenes: list[str] | None = None) -> list[Pairing]:
-    names = scenes or list(root.scenes)
-    out = []
-    for name in names:
-        info = root._check(name)
-        if info.rescan_of and info.rescan_of in root.scenes:
-            m, T = root.map_for(name)
-            out.append(Pairing(name, m, T))
-            continue
-        rescans = [s for s, i in root.scenes.items() if i.rescan_of == name]
-        if rescans:
-            T = np.asarray(root.scene_graph(rescans[0]).meta.get("reference_from_scan", np.eye(4)), float)
-            out.append(Pairing(name, rescans[0], invert(T)))
-        else:
-            out.append(Pairing(name, name, np.eye(4)))
-    return out
 
 
 def window_starts(n_frames: int, length: int, limit: int | None = None) -> list[int]:

@@ -197,7 +197,7 @@ def ship_learned_encoders(out_dir: str | Path, scenes: tuple[str, ...] | None = 
     from sg2loc.core.config import LocalizerConfig
     from sg2loc.io.datasets.native import SampleRoot
     from sg2loc.learned.choice import learned_encoder, locate_learned, shipped_dir
-    from sg2loc.experiments.windows import pairings
+    from sg2loc.io.datasets.pairing import pairings
     from ..learned import LearnedEncoderConfig
     from ..learned.encoder import cache_path, members_with_progress
 

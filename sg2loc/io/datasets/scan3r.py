@@ -312,7 +312,7 @@ LICENSE_NOTE = "3RScan / 3DSSG data (research licence of the dataset terms; do n
 
 def own_map_scans(todo: list[str], transforms: dict) -> list[str]:
     """The scans of ``todo`` whose queries would be localised against their own map: those
-    imported with neither their reference nor one of their rescans (``windows.pairings`` pairs
+    imported with neither their reference nor one of their rescans (``pairing.pairings`` pairs
     a rescan with its reference and a reference with a rescan)."""
     paired: set[str] = set()
     for s in todo:
