@@ -115,6 +115,13 @@ class HubListener:
         self.hub.publish(session.id, ev)
 
 
+def ensure_listener(session, hub: EventHub) -> None:
+    """Forward ``session``'s snapshots and events to ``hub`` (once per session)."""
+    with session._lock:
+        if not any(isinstance(li, HubListener) for li in session._listeners):
+            session._listeners.append(HubListener(hub))
+
+
 def _num(x) -> float | None:
     return None if x is None or not np.isfinite(x) else round(float(x), 5)
 
@@ -285,18 +292,22 @@ def build_page_router(explorer) -> APIRouter:
     @r.get("/sessions/{sid}/events", summary="Server-sent events: snapshots, the 3D view's shown snapshot, "
                                              "session events")
     async def events(sid: str, request: Request):
-        explorer.sessions.get(sid)
+        ensure_listener(explorer.sessions.get(sid), hub)  # an API session's too
         q = hub.subscribe(sid)
 
         async def gen():
+            # One q.get() at a time, never cancelled on a quiet second: asyncio.wait_for (3.11)
+            # can drop the item a cancelled get had just taken.
             quiet = 0.0
+            getter = None
             try:
                 yield "retry: 1000\n\n"
                 yield f"data: {json.dumps({'type': 'hello', 'session': sid})}\n\n"
                 while not hub.closing.is_set():
-                    try:
-                        ev = await asyncio.wait_for(q.get(), 1.0)
-                    except asyncio.TimeoutError:
+                    if getter is None:
+                        getter = asyncio.ensure_future(q.get())
+                    done, _ = await asyncio.wait({getter}, timeout=1.0)
+                    if not done:
                         if await request.is_disconnected():
                             return
                         quiet += 1.0
@@ -304,10 +315,13 @@ def build_page_router(explorer) -> APIRouter:
                             quiet = 0.0
                             yield ": keepalive\n\n"
                         continue
+                    ev, getter = getter.result(), None
                     yield f"data: {json.dumps(ev)}\n\n"
                     if ev.get("type") == "closed":
                         return
             finally:
+                if getter is not None:
+                    getter.cancel()
                 hub.unsubscribe(sid, q)
 
         return StreamingResponse(gen(), media_type="text/event-stream",

@@ -24,7 +24,6 @@ import json
 import os
 import re
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -32,6 +31,15 @@ from app.ux_tour import ARGS, CHROMIUM, STATUS_JS, TIMELINE_JS, VIEWPORTS, Serve
 
 RESEARCHER = "scene=symmetric&sequence=seq2&start=0&length=10&preset=teaching"
 LESSON = "depletion"
+
+
+def post_json(srv, path: str, body: dict) -> dict:
+    import urllib.request
+
+    req = urllib.request.Request(srv.url + path, data=json.dumps(body).encode(), method="POST",
+                                 headers={"content-type": "application/json"})
+    with urllib.request.urlopen(req, timeout=300) as r:
+        return json.loads(r.read())
 
 
 def ms_since(t0: float) -> float:
@@ -114,6 +122,22 @@ class Run:
         b.scroll_into_view_if_needed()
         return b
 
+    def run_button(self, name: str):
+        """A Run button: viser's (panels) or the page's own (page)."""
+        if self.layout == "panels":
+            return self.button(name)
+        act = {"Step": "phase", "Next frame": "frame", "Run round": "round", "Run to end": "all", "Play": "play",
+               "Pause": "play"}[name]
+        return self.page.locator(f"button[data-act={act}]")
+
+    def controls(self, open_: bool = True):
+        """The page's viser control column (minimised at open) opened / closed."""
+        if self.layout == "page":
+            b = self.page.locator("button[data-act=panel]")
+            if ("active" in (b.get_attribute("class") or "")) != open_:
+                b.click()
+                self.page.wait_for_timeout(800)
+
     def row_input(self, label: str):
         row = self.gui.locator("label", has_text=label).first.locator(
             "xpath=ancestor::div[contains(@class,'Flex-root')][1]")
@@ -145,26 +169,37 @@ def visitor(r: Run):
     p = r.page
     p.goto(r.srv.url + "/")
     p.wait_for_selector(".card a[data-scene='studio_rescan']", timeout=60_000)
-    link = p.locator(".card a[data-scene='studio_rescan'][data-sequence='seq0']").first
+    link = p.locator(f".card a[data-scene='studio_rescan'][data-sequence='seq0'][data-layout='{r.layout}']").first
     t0 = time.perf_counter()
-    if r.layout == "page":
-        link = p.locator(".card a[data-scene='studio_rescan'][data-sequence='seq0'][data-layout='page']").first
     link.click()
     r.ready()
     r.times["explorer ready (landing click -> status shown)"] = ms_since(t0)
     sj = r.status_js()
     for k in range(2):
-        r.measure(f"Step #{k + 1}", r.button("Step").click, sj)
+        r.measure(f"Step #{k + 1}", r.run_button("Step").click, sj)
         r.idle(sj, 600)
-    r.measure("Play (first change)", r.button("Play").click, sj)
+    if r.layout == "page":  # a step from elsewhere: the REST API, and viser's own panel
+        sid = p.evaluate("() => window.__sg2locPage.sid")
+        rows = "() => window.__sg2locPage.data.rows.length"
+        n = post_json(r.srv, f"/api/sessions/{sid}/step", {"unit": "phase"})["snapshots"]
+        t0 = time.perf_counter()
+        ok = r.wait_for(f"() => ({rows})() >= {n}")
+        r.times["Step (REST, after it returns) -> the page's plots show it"] = ms_since(t0) if ok else None
+        r.idle(sj, 600)
+        r.controls(True)
+        r.measure("Step (viser's panel) -> the page's plots show it", r.button("Step").click, rows)
+        r.controls(False)
+        r.idle(sj, 600)
+    r.measure("Play (first change)", r.run_button("Play").click, sj)
     p.wait_for_timeout(1500)
-    pause = r.gui.get_by_role("button", name=re.compile("^Pause")).first
+    pause = (r.gui.get_by_role("button", name=re.compile("^Pause")).first if r.layout == "panels"
+             else r.run_button("Pause"))
     try:
         pause.click(timeout=5000)
     except Exception:  # noqa: BLE001 - already finished
         pass
     r.idle(sj, 1000)
-    r.button("Run to end").click()
+    r.run_button("Run to end").click()
     r.wait_for("() => /run finished|phase done/.test(document.body.innerText)", timeout_ms=300_000, where=r.frame)
     r.idle(sj, 1500)
     r.shot("visitor")
@@ -174,11 +209,12 @@ def researcher(r: Run):
     p = r.page
     r.open_url(RESEARCHER)
     sj = r.status_js()
-    r.button("Run round").click()
+    r.run_button("Run round").click()
     r.wait_for("() => /round 2\\/2|round 1\\/2 · frame 10\\/10|run finished/.test(document.body.innerText)",
                timeout_ms=180_000, where=r.frame)
     r.idle(sj, 1200)
     # inspect the heaviest particle (viser's Inspector tab, in both layouts)
+    r.controls(True)
     r.gui.get_by_role("tab", name="Inspector").click()
     box = r.row_input("inspect")
     box.scroll_into_view_if_needed()
@@ -192,7 +228,6 @@ def researcher(r: Run):
     r.measure("inspect (Inspect -> table shown)", ib.click, body, where=r.frame)
     r.idle(body, 800, where=r.frame)
     # seek to snapshot 2
-    three_js = TIMELINE_JS
     if r.layout == "panels":
         r.measure("seek (to snapshot 2)", lambda: (r.row_input("snapshot").fill("2"), r.row_input("snapshot").press("Enter")),
                   TIMELINE_JS)
@@ -215,6 +250,7 @@ def researcher(r: Run):
         r.row_input("snapshot").press("Enter")
         r.idle(TIMELINE_JS, 800)
     else:
+        r.controls(False)
         plot = p.locator("[data-role=plot]").first
         bb = plot.locator(".u-over").bounding_box()
         cursor_js = "() => document.querySelector('[data-role=timeline]').dataset.cursor"
@@ -253,11 +289,15 @@ def teacher(r: Run):
     p = r.page
     p.goto(r.srv.url + "/")
     p.wait_for_selector(f"a[data-lesson='{LESSON}']", timeout=60_000)
-    p.locator(f"a[data-lesson='{LESSON}']").first.click()
+    lesson = p.locator(f"a[data-lesson='{LESSON}']").first
+    if r.layout == "panels":  # the lesson link opens the explorer page: viser's own page at the same window
+        p.goto(r.srv.url + lesson.get_attribute("href").replace("/explore/", "/viewer/"))
+    else:
+        lesson.click()
     r.ready()
     sj = r.status_js()
     r.idle(sj, 1500)
-    nf = r.button("Next frame")
+    nf = r.run_button("Next frame")
     for _ in range(3):
         nf.click()
         r.idle(sj, 900)

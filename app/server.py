@@ -39,7 +39,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from sg2loc.io.datasets.native import SampleRoot, default_root
 from sg2loc.core.scene import SceneFormatError
 
-from .page import PAGE_ID, EventHub, HubListener
+from .page import PAGE_ID, EventHub, ensure_listener
 from .session import DEFAULT_PRESET, LearnedOptions, SessionError, SessionManager, SessionSpec
 
 log = logging.getLogger("sg2loc.app")
@@ -213,7 +213,7 @@ class Explorer:
                 self._show_full(client, e2.message)
                 return
         if page:
-            session.add_listener(HubListener(self.hub))
+            ensure_listener(session, self.hub)
         try:
             viewer = Viewer(client, session, client=client, scenes=list(self.root.scenes), page_mode=bool(page),
                             lesson=params.get("lesson"),

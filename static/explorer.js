@@ -115,7 +115,7 @@ function scheduleRefresh(ms) {
   if (S.refreshTimer !== null) return;
   S.refreshTimer = setTimeout(async () => {
     S.refreshTimer = null;
-    try { await refresh(); } catch (e) { /* the next event retries */ }
+    try { await refresh(); } catch (e) { console.warn("refresh failed: " + e + " " + e.stack); }
   }, ms);
 }
 
@@ -326,6 +326,9 @@ function decades(lo, hi) {
   return out.length ? out : [lo, hi];
 }
 
+// at least 8 snapshots wide, so the first screen's axes already have ticks
+const X_SCALE = { time: false, range: (u, lo, hi) => (lo === null || !Number.isFinite(lo) ? [0, 8] : [lo, Math.max(hi, lo + 8)]) };
+
 function kilo(v) { return v >= 1000 ? (v / 1000) + "k" : String(v); }
 
 function plotSpecs(hasB) {
@@ -341,7 +344,7 @@ function plotSpecs(hasB) {
     series: [sn, line("A position (m)", "m", COLORS.a, undefined, 2), line("A rotation (°)", "deg", COLORS.a2, [5, 3], 1)],
     axes: [xAxis, { ...AXIS, scale: "m", label: "position (m)", labelSize: 14, size: 44 },
            { ...AXIS, scale: "deg", side: 1, label: "rotation (°)", labelSize: 14, size: 40, grid: { show: false } }],
-    scales: { x: { time: false }, m: { range: (u, lo, hi) => [0, Math.max(hi * 1.1, 0.1)] },
+    scales: { x: X_SCALE, m: { range: (u, lo, hi) => [0, Math.max(hi * 1.1, 0.1)] },
               deg: { range: (u, lo, hi) => [0, Math.max(hi * 1.1, 1)] } },
     cols: (r) => [r.pos, r.rot],
   };
@@ -350,14 +353,15 @@ function plotSpecs(hasB) {
     series: [sn, line("A N", "n", COLORS.a, undefined, 0), line("A ESS", "n", COLORS.a2, [5, 3], 1)],
     axes: [xAxis, { ...AXIS, scale: "n", label: "count", labelSize: 14, size: 44,
                     splits: (u, ax, lo, hi) => decades(lo, hi), values: (u, vs) => vs.map(kilo) }],
-    scales: { x: { time: false }, n: { distr: 3, log: 10 } },
+    scales: { x: X_SCALE, n: { distr: 3, log: 10,
+      range: (u, lo, hi) => (lo === null || !Number.isFinite(lo) || lo <= 0 ? [1, 10000] : uPlot.rangeLog(lo, hi, 10, true)) } },
     cols: (r) => [r.n > 0 ? r.n : null, r.ess > 0 ? r.ess : null],
   };
   const ent = {
     key: "entropy", title: "weight entropy (nats)",
     series: [sn, line("A entropy (nats)", "h", COLORS.a, undefined, 2)],
     axes: [xAxis, { ...AXIS, scale: "h", label: "entropy (nats)", labelSize: 14, size: 44 }],
-    scales: { x: { time: false }, h: { range: (u, lo, hi) => [0, Math.max(hi * 1.1, 0.5)] } },
+    scales: { x: X_SCALE, h: { range: (u, lo, hi) => [0, Math.max(hi * 1.1, 0.5)] } },
     cols: (r) => [r.entropy],
   };
   if (hasB) {
@@ -413,16 +417,17 @@ function updatePlots() {
     const xs = rs.map((r) => r.i);
     const cols = spec.series.slice(1).map(() => []);
     const na = (spec.series.length - 1) / (S.hasB ? 2 : 1);
+    const m = (v) => (v === null || v === undefined || Number.isNaN(v) ? null : v);
     rs.forEach((r, j) => {
       // the errors, N, ESS and entropy are read at each scored frame (update) and at the end
       const sampled = r.phase === "update" || r.phase === "refine" || r.phase === "done";
       const va = spec.cols(r);
-      for (let c = 0; c < na; c++) cols[c].push(sampled ? va[c] : null);
+      for (let c = 0; c < na; c++) cols[c].push(sampled ? m(va[c]) : null);
       if (S.hasB) {
         const rb = b[j];
         const vb = rb ? spec.cols(rb) : [];
         const ok = rb && (rb.phase === "update" || rb.phase === "refine" || rb.phase === "done");
-        for (let c = 0; c < na; c++) cols[na + c].push(ok ? (vb[c] === undefined ? null : vb[c]) : null);
+        for (let c = 0; c < na; c++) cols[na + c].push(ok ? m(vb[c]) : null);
       }
     });
     if (xs.length === 1) { xs.push(xs[0] + 1); cols.forEach((c) => c.push(null)); }
@@ -607,4 +612,5 @@ setupSplitters();
 setupHover();
 buildPlots(false);
 connect().catch((e) => showError(e.message));
+S.refresh = refresh;
 window.__sg2locPage = S;  // for tests and the tour

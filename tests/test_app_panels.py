@@ -290,6 +290,9 @@ def test_view_toggles(viewer, session):
     assert tuple(mesh.color) != inst
     viewer.color_mode.value = "RGB"
     assert tuple(mesh.color) == (150, 90, 40)
+    assert not any(n.visible for n in viewer.map.nodes) and not viewer.map.edges.visible  # off by default
+    viewer.show_graph.value = True
+    assert all(n.visible for n in viewer.map.nodes) and viewer.map.edges.visible
     viewer.show_graph.value = False
     assert not any(n.visible for n in viewer.map.nodes) and not viewer.map.edges.visible
     viewer.walls.value = "hidden"

@@ -131,10 +131,11 @@ def close_webgl_toast(page):
 
 @pytest.fixture(scope="module")
 def viewer(browser_ctx, srv, api):
-    """The explorer opened from the landing page's "Open tiny/walk in the explorer" button."""
+    """viser's own page opened from the landing page's "3D only" button of tiny/walk (the
+    explorer page around it: test_browser_page.py)."""
     p = Page(browser_ctx.new_page())
     p.page.goto(srv.url + "/")
-    p.page.locator(".card[data-scene='tiny'] a", has_text="in the explorer").first.click()
+    p.page.locator(".card[data-scene='tiny'] a[data-layout='panels']").first.click()
     p.page.wait_for_url(re.compile(r"/viewer/o/"), timeout=30_000)
     sid = wait_viewer_ready(p.page, srv)
     close_webgl_toast(p.page)
@@ -151,7 +152,9 @@ def test_landing_page_lists_scenes(browser_ctx, srv):
         card.wait_for(timeout=20_000)
         assert "walk · 6 frames" in card.inner_text()
         link = card.get_by_role("link", name="Open tiny/walk in the explorer")  # each button names its window
-        assert link.get_attribute("href") == "/viewer/?scene=tiny&sequence=walk"
+        assert link.get_attribute("href") == "/explore/?scene=tiny&sequence=walk"  # the explorer page
+        only3d = card.get_by_role("link", name="3D only")  # viser's own page, every panel in its columns
+        assert only3d.get_attribute("href") == "/viewer/?scene=tiny&sequence=walk"
         p.page.wait_for_function("() => document.querySelector('.card img').naturalWidth > 0", timeout=20_000)
         assert p.page.get_by_role("link", name=re.compile("OpenAPI")).get_attribute("href") == "/docs"
         assert p.errors() == [], p.errors()
