@@ -68,7 +68,7 @@ class Server:
         self.log = tempfile.TemporaryFile()
         self.proc = subprocess.Popen(cmd, env=dict(os.environ), stdout=self.log, stderr=subprocess.STDOUT)
         t0 = time.time()
-        while time.time() - t0 < 120:
+        while time.time() - t0 < 300:  # a loaded 2-vCPU machine takes minutes to import and start
             if self.proc.poll() is not None:
                 self.log.seek(0)
                 raise RuntimeError(f"sg2loc serve exited ({self.proc.returncode}): {self.log.read()[-2000:]!r}")
@@ -78,7 +78,7 @@ class Server:
             except OSError:
                 time.sleep(0.3)
         self.__exit__(None, None, None)
-        raise RuntimeError("sg2loc serve did not answer within 120 s")
+        raise RuntimeError("sg2loc serve did not answer within 300 s")
 
     def __exit__(self, *exc):
         if self.proc is not None and self.proc.poll() is None:

@@ -329,7 +329,7 @@ function decades(lo, hi) {
 // at least 8 snapshots wide, so the first screen's axes already have ticks
 const X_SCALE = { time: false, range: (u, lo, hi) => (lo === null || !Number.isFinite(lo) ? [0, 8] : [lo, Math.max(hi, lo + 8)]) };
 
-function kilo(v) { return v >= 1000 ? (v / 1000) + "k" : String(v); }
+function kilo(v) { return v === null || v === undefined ? "" : v >= 1000 ? (v / 1000) + "k" : String(v); }
 
 function plotSpecs(hasB) {
   const sn = { label: "snapshot", value: (u, v) => (v === null || v === undefined ? "–" : String(Math.round(v))) };
@@ -450,6 +450,9 @@ function loadImages(i, r) {
   const base = "/api/sessions/" + S.sid + "/images/";
   const frameKey = `${r.frame}`;
   const q = $("img[data-img=query]");
+  if (!q.onload) {  // the views take the query's aspect ratio (placeholders before their first image)
+    q.onload = () => document.documentElement.style.setProperty("--aspect", `${q.naturalWidth} / ${q.naturalHeight}`);
+  }
   if (q.dataset.frame !== frameKey || !q.src) { q.dataset.frame = frameKey; q.src = base + "query.png?k=" + i; }
   const dp = $("img[data-img=depth]");
   if (dp.dataset.frame !== frameKey || !dp.src) { dp.dataset.frame = frameKey; dp.src = base + "depth.png?k=" + i; }
