@@ -1,7 +1,7 @@
 """How much a map's colours look like the query photos: the map rendered at each frame's
 ground-truth pose against the photo, at the learned encoder's input size and normalisation.
 
-Per frame ``sg2loc.learned.views.photo_difference``: the photo area-resampled to ``--size``
+Per frame ``sg2loc.experiments.map_photo.photo_difference``: the photo area-resampled to ``--size``
 (as ``train.prepare_input`` sees it) and the map cast at the GT pose with the same camera,
 both grey-world normalised; the mean absolute difference (0-255 grey levels) over the pixels
 the map covers. The GT pose is read here only to measure the map; no encoder uses it.
@@ -27,7 +27,7 @@ import numpy as np  # noqa: E402
 
 from sg2loc.experiments.evaluate import pairings  # noqa: E402
 from sg2loc.io.datasets.native import SampleRoot  # noqa: E402
-from sg2loc.learned.views import photo_difference  # noqa: E402
+from sg2loc.experiments.map_photo import photo_difference  # noqa: E402
 
 
 def agreement(dataset: str, sequences: list[str] | None, size: tuple[int, int]) -> dict:

@@ -105,7 +105,7 @@ def test_rescan_hull_colours_look_like_the_photos(real_import):
     GT pose (64 x 48, grey-world, as the learned encoder sees it) the map differs from the
     photos by ~30 grey levels on seq00 (29 on the frames here); importer 1.0 gave 38
     (docs/datasets.md, "Hull-piece colours")."""
-    from sg2loc.learned.views import photo_difference
+    from sg2loc.experiments.map_photo import photo_difference
 
     out, _ = real_import
     root = SampleRoot(out)

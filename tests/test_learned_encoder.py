@@ -391,7 +391,8 @@ def test_every_sample_map_ships_both_networks_of_the_default(root):
 
 
 def test_photo_difference_is_zero_for_the_map_itself_blind_to_colour_casts_and_nan_off_the_map(root, scene, camera):
-    from sg2loc.learned.views import photo_difference, render_views
+    from sg2loc.experiments.map_photo import photo_difference
+    from sg2loc.learned.views import render_views
 
     f = _frame(root)
     pose = f.world_from_cam_gt  # symmetric's queries are localised against its own map

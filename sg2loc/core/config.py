@@ -409,45 +409,71 @@ def preset(name: str) -> LocalizerConfig:
     return PRESETS[name]()
 
 
-def _coerce(value: Any, typ: Any, key: str) -> Any:
-    origin = getattr(typ, "__origin__", None)
+def coerce_setting(value: Any, typ: Any, key: str) -> Any:
+    """One setting's value (text from ``--set`` / the REST API, or a JSON value) as its field's
+    type ``typ``: bool (1/true/yes/on, 0/false/no/off; only for a bool), int, float, str,
+    ``X | None`` ("none"), non-empty tuples ("20,8", "[20, 8]" or "(20, 8)"). Numbers are JSON
+    or Python literals (``.5``, ``1e-3``); an int may be written ``12.0``; a float must be
+    finite. The one coercer of the library: the localizer's dotted overrides
+    (:func:`with_overrides`) and the learned encoder's (sg2loc.learned.choice.learned_config)
+    both go through it. -> the value, or a one-line ConfigError naming ``key``."""
     try:
+        return _coerce(value, typ)
+    except (ValueError, TypeError, OverflowError):
+        raise ConfigError(f"bad value {value!r} for {key} (expected {getattr(typ, '__name__', typ)})") from None
+
+
+def _coerce(value: Any, typ: Any) -> Any:
+    if getattr(typ, "__origin__", None) is tuple:
         if isinstance(value, str):
             text = value.strip()
-            if typ is bool:
-                if text.lower() in ("1", "true", "yes", "on"):
-                    return True
-                if text.lower() in ("0", "false", "no", "off"):
-                    return False
-                raise ValueError(text)
-            if text.lower() == "none" and "None" in str(typ):
-                return None
-            if origin is tuple or text.startswith(("[", "(")):
-                value = json.loads(text.replace("(", "[").replace(")", "]"))
-            elif typ is str:
-                return text
-            else:
-                value = json.loads(text)
-        if origin is tuple:
-            inner = typ.__args__[0]
-            return tuple(inner(v) for v in (value if isinstance(value, (list, tuple)) else [value]))
-        if value is None:
-            if "None" in str(typ):
-                return None
-            raise ValueError("None")
-        if typ in (int, float, str, bool):
-            if typ is int and isinstance(value, float) and not value.is_integer():
-                raise ValueError(value)
-            if typ is bool and not isinstance(value, bool):
-                raise ValueError(value)
-            return typ(value)
-        if "float" in str(typ):
-            return float(value)
-        if "int" in str(typ):
-            return int(value)
+            text = text[1:-1] if text[:1] + text[-1:] in ("[]", "()") else text
+            value = [_number(part) for part in text.split(",")] if text.strip() else []
+        items = value if isinstance(value, (list, tuple)) else [value]
+        if not items:
+            raise ValueError("empty")
+        return tuple(_coerce(v, typ.__args__[0]) for v in items)
+    if isinstance(value, str):
+        text = value.strip()
+        if typ is bool:
+            if text.lower() in ("1", "true", "yes", "on"):
+                return True
+            if text.lower() in ("0", "false", "no", "off"):
+                return False
+            raise ValueError(text)
+        if text.lower() == "none" and "None" in str(typ):
+            return None
+        if typ is str:
+            return text
+        value = _number(text)
+    if value is None:
+        if "None" in str(typ):
+            return None
+        raise ValueError("None")
+    if typ is str:
+        return str(value)
+    if typ is bool:
+        if not isinstance(value, bool):
+            raise ValueError(value)
         return value
-    except (ValueError, TypeError, json.JSONDecodeError):
-        raise ConfigError(f"bad value {value!r} for {key} (expected {getattr(typ, '__name__', typ)})") from None
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ValueError(value)  # a number field takes a number, not true/false or a list
+    if typ is int or (typ is not float and "int" in str(typ) and "float" not in str(typ)):
+        if isinstance(value, float) and not value.is_integer():
+            raise ValueError(value)
+        return int(value)
+    v = float(value)
+    if v != v or v in (float("inf"), float("-inf")):
+        raise ValueError(v)
+    return v
+
+
+def _number(text: str) -> Any:
+    # JSON first (what the REST API and the docs write), then a Python float literal (".5").
+    try:
+        return json.loads(text.strip())
+    except json.JSONDecodeError:
+        return float(text)
 
 
 def with_overrides(cfg: LocalizerConfig, overrides: dict[str, Any] | None) -> LocalizerConfig:
@@ -467,10 +493,7 @@ def _set(obj: Any, path: list[str], value: Any, key: str) -> Any:
     if len(path) == 1:
         if is_dataclass(cur):
             raise ConfigError(f"{key!r} is a group; set one of its fields, e.g. {key}.{fields(cur)[0].name}")
-        typ = hints[path[0]]
-        if isinstance(value, str) and getattr(typ, "__origin__", None) is tuple and not value.strip().startswith(("[", "(")):
-            value = "[" + value + "]"
-        return replace(obj, **{path[0]: _coerce(value, typ, key)})
+        return replace(obj, **{path[0]: coerce_setting(value, hints[path[0]], key)})
     if not is_dataclass(cur):
         raise ConfigError(f"{key!r}: {path[0]} has no sub-settings")
     return replace(obj, **{path[0]: _set(cur, path[1:], value, key)})

@@ -25,9 +25,11 @@ import json
 import time
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
-from typing import Callable
+from typing import Callable, get_type_hints
 
 import numpy as np
+
+from sg2loc.core.config import ConfigError, coerce_setting
 
 ENCODER_KINDS = ("learned", "simulated", "precomputed")  #: the first is every path's default
 DEFAULT_ENCODER = "learned"  #: localization from pixels: CLI, REST sessions, explorer, library
@@ -72,32 +74,15 @@ def shipped_dir(map_folder: str | Path) -> Path:
 # Configuration
 
 
-def _coerce(name: str, text: str, default):
-    """A --set value for field ``name``, typed like its default; a one-line ValueError."""
-    t = str(text).strip()
+def _coerce(name: str, text: str, typ):
+    """A --set value for field ``name`` of type ``typ`` (sg2loc.core.config.coerce_setting, the
+    localizer's coercer too); a one-line ValueError in the learned encoder's words."""
     try:
-        if isinstance(default, bool):
-            if t.lower() in ("1", "true", "yes", "on"):
-                return True
-            if t.lower() in ("0", "false", "no", "off"):
-                return False
-            raise ValueError
-        if isinstance(default, int):
-            return int(t)
-        if isinstance(default, float):
-            v = float(t)
-            if not np.isfinite(v):
-                raise ValueError
-            return v
-        if isinstance(default, tuple):
-            vals = tuple(float(x) for x in t.strip("()[]").split(",") if x.strip())
-            if not vals or not all(np.isfinite(vals)):
-                raise ValueError
-            return vals
-        return t
-    except ValueError:
-        kind = {bool: "true or false", int: "an integer", float: "a number",
-                tuple: "comma-separated numbers"}.get(type(default), "a value")
+        return coerce_setting(text, typ, name)
+    except ConfigError:
+        kind = {bool: "true or false", int: "an integer", float: "a number"}.get(typ, "a value")
+        if getattr(typ, "__origin__", None) is tuple:
+            kind = "comma-separated numbers"
         raise ValueError(f"learned encoder config: {name} must be {kind}, got {text!r}") from None
 
 
@@ -110,12 +95,13 @@ def learned_config(preset_name: str = "default", overrides: dict | None = None):
         raise ValueError(f"unknown learned encoder preset {preset_name!r} (use {', '.join(PRESETS)})")
     base = PRESETS[preset_name]
     defaults = {f.name: getattr(base, f.name) for f in fields(base)}
+    types = get_type_hints(type(base))
     vals = {}
     for k, v in (overrides or {}).items():
         k = k[len(LEARNED_PREFIX):] if k.startswith(LEARNED_PREFIX) else k
         if k not in defaults:
             raise ValueError(f"unknown learned encoder setting {k!r} (known: {', '.join(defaults)})")
-        vals[k] = _coerce(k, v, defaults[k]) if isinstance(v, str) else v
+        vals[k] = _coerce(k, v, types[k]) if isinstance(v, str) else v
     return preset(preset_name, **vals)
 
 

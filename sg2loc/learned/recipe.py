@@ -26,11 +26,13 @@ RECIPE_VERSION = 1
 """Version 1: the recipe the shipped sample encoders were trained with (docs/learned-encoder.md)."""
 RECIPE_MODULES = ("model.py", "train.py", "views.py")
 """The modules whose code decides the trained weights (the network, its training, the views)."""
-RECIPE_DIGEST = "52b57c233903df4d10e6"
+RECIPE_DIGEST = "68488706fce2f77d64d8"
 """recipe_digest() of RECIPE_VERSION's code. Recorded anew (weights unchanged) for the open-map
 views of views.make_views: they start only where version 1 stopped with an error, so every map
 version 1 trained gets the same views, byte for byte (checked on the tiny room, office and
-symmetric against version 1's code, 2026-12-25)."""
+symmetric against version 1's code, 2026-12-25). Recorded anew once more (weights unchanged: a
+diagnostic moved out) when photo_difference and grey_world, which no training path calls, left
+views.py for sg2loc/experiments/map_photo.py."""
 
 
 def _strip_docstrings(tree: ast.AST) -> ast.AST:
