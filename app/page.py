@@ -193,8 +193,11 @@ def patches_out(session, snap) -> dict:
     s = session
     names = {int(o.instance_id): o.label for o in s.graph.objects}
     pred = snap.predicted_labels
-    if pred is None:
-        raise SessionError(f"snapshot {snap.step} has no predicted labels", 404)
+    if pred is None:  # 200, not 404: a browser logs every 4xx as a console error
+        return {"grid": None, "frame": int(snap.frame), "names": {}, "colors": {}, "predicted": None,
+                "rendered_mle": None, "rendered_gt": None, "top3": None, "confidence": None,
+                "encoder": encoder_title((s.snapshot_encoder(snap) or {}).get("kind") or s.encoder_wanted),
+                "none": f"snapshot {snap.step} has no predicted labels"}
     pred = np.asarray(pred)
     rows_, cols = pred.shape
     top3 = None
@@ -226,7 +229,7 @@ def patches_out(session, snap) -> dict:
         return None if a is None else np.asarray(a).astype(int).ravel().tolist()
 
     used = set(int(v) for v in pred.ravel()) | set(names)
-    return {"grid": [int(cols), int(rows_)], "frame": int(snap.frame),
+    return {"none": None, "grid": [int(cols), int(rows_)], "frame": int(snap.frame),
             "names": {str(i): f"{names.get(i, 'nothing')} #{i}" for i in sorted(used) if i > 0},
             "colors": {str(i): list(instance_color(i, names.get(i))) for i in sorted(used) if i > 0},
             "predicted": ids(pred), "rendered_mle": ids(snap.rendered_labels_mle) if est else None,

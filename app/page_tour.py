@@ -66,7 +66,13 @@ class Run:
     def frame(self):
         if self.layout == "panels":
             return self.page
-        return next(f for f in self.page.frames if "/viewer/o/" in f.url)
+        t0 = time.time()
+        while time.time() - t0 < 120:
+            f = next((f for f in self.page.frames if "/viewer/o/" in f.url), None)
+            if f is not None:
+                return f
+            time.sleep(0.1)
+        raise RuntimeError("the page's 3D view (iframe) did not open")
 
     def wait_for(self, js: str, arg=None, timeout_ms: int = 30_000, where=None) -> bool:
         try:
@@ -160,14 +166,14 @@ class Run:
 
     def open_url(self, query: str):
         path = "/viewer/?" if self.layout == "panels" else "/explore/?"
-        self.page.goto(self.srv.url + path + query)
+        self.page.goto(self.srv.url + path + query, wait_until="domcontentloaded")
         self.ready()
 
 
 # ---- the measured steps -------------------------------------------------------------------------
 def visitor(r: Run):
     p = r.page
-    p.goto(r.srv.url + "/")
+    p.goto(r.srv.url + "/", wait_until="domcontentloaded")
     p.wait_for_selector(".card a[data-scene='studio_rescan']", timeout=60_000)
     link = p.locator(f".card a[data-scene='studio_rescan'][data-sequence='seq0'][data-layout='{r.layout}']").first
     t0 = time.perf_counter()
@@ -287,11 +293,11 @@ def researcher(r: Run):
 
 def teacher(r: Run):
     p = r.page
-    p.goto(r.srv.url + "/")
+    p.goto(r.srv.url + "/", wait_until="domcontentloaded")
     p.wait_for_selector(f"a[data-lesson='{LESSON}']", timeout=60_000)
     lesson = p.locator(f"a[data-lesson='{LESSON}']").first
     if r.layout == "panels":  # the lesson link opens the explorer page: viser's own page at the same window
-        p.goto(r.srv.url + lesson.get_attribute("href").replace("/explore/", "/viewer/"))
+        p.goto(r.srv.url + lesson.get_attribute("href").replace("/explore/", "/viewer/"), wait_until="domcontentloaded")
     else:
         lesson.click()
     r.ready()
@@ -337,13 +343,37 @@ def tour(layouts, prefix, users) -> dict:
     return out
 
 
+def table(paths) -> str:
+    """A markdown table of the tours' timings (seconds), a column per layout and size."""
+    cols: dict[str, dict] = {}
+    for p in paths:
+        for key, t in json.loads(Path(p).read_text())["timings"].items():
+            cols[key] = t
+    names: list[str] = []
+    for t in cols.values():
+        names += [n for n in t if n not in names]
+    keys = list(cols)
+    out = ["| click → visible change (s) | " + " | ".join(keys) + " |", "|---|" + "---|" * len(keys)]
+    for n in names:
+        cells = []
+        for k in keys:
+            v = cols[k].get(n, "—")
+            cells.append("—" if v == "—" else "no change" if v is None else f"{v / 1000:.1f}")
+        out.append(f"| {n} | " + " | ".join(cells) + " |")
+    return "\n".join(out)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--layouts", nargs="+", default=["panels", "page"], choices=["panels", "page"])
     ap.add_argument("--users", nargs="+", default=list(JOURNEYS), choices=list(JOURNEYS))
     ap.add_argument("--out-prefix", default=None, help="screenshots: <prefix>_<layout>_<user>_<W>x<H>.png")
     ap.add_argument("--json", default=None)
+    ap.add_argument("--table", nargs="+", default=None, help="print a markdown table of these tours' JSON files")
     a = ap.parse_args(argv)
+    if a.table:
+        print(table(a.table))
+        return 0
     if not Path(CHROMIUM).exists():
         print(f"page_tour: error: {CHROMIUM} is missing (apt-get install chromium)", file=sys.stderr)
         return 2

@@ -474,6 +474,7 @@ async function loadPatches(i) {
 }
 
 function drawLegend(p) {
+  if (!p.predicted) { $("[data-role=legend]").textContent = p.none || ""; return; }
   const counts = new Map();
   for (const id of p.predicted) if (id > 0) counts.set(id, (counts.get(id) || 0) + 1);
   const top = [...counts.entries()].sort((a, b) => b[1] - a[1]).slice(0, 12);
@@ -491,7 +492,7 @@ function drawOverlay(i) {
   cv.width = w; cv.height = h;
   const g = cv.getContext("2d");
   g.clearRect(0, 0, w, h);
-  if (!S.overlay || !p) return;
+  if (!S.overlay || !p || !p.predicted) return;
   const [cols, rs] = p.grid;
   for (let y = 0; y < rs; y++) for (let x = 0; x < cols; x++) {
     const id = p.predicted[y * cols + x];
@@ -514,7 +515,7 @@ function setupHover() {
   const onMove = (ev, which) => {
     const p = S.patches.get(currentIndex());
     const el = ev.currentTarget;
-    if (!p) { tip.hidden = true; return; }
+    if (!p || !p.predicted) { tip.hidden = true; return; }
     const rect = el.getBoundingClientRect();
     const [cols, rs] = p.grid;
     const cx = Math.min(cols - 1, Math.max(0, Math.floor((ev.clientX - rect.left) / rect.width * cols)));

@@ -345,6 +345,7 @@ def test_status_and_history_text(session):
 def test_view_from_camera_and_back(viewer, session):
     from types import SimpleNamespace
 
+    viewer.show_graph.value = True  # off by default: on, to see it hidden and brought back
     cam = SimpleNamespace(position=None, wxyz=None, fov=None, look_at=None, up_direction=None)
     client = SimpleNamespace(camera=cam, atomic=contextlib.nullcontext)
     viewer._view_from(SimpleNamespace(client=client), "gt")

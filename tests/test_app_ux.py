@@ -342,17 +342,20 @@ def test_top_down_map_mode_and_follow_the_estimate(viewer, session):
     c = (np.asarray(g.bounds_min[:2]) + np.asarray(g.bounds_max[:2])) / 2
     pos, look = np.asarray(cam.position), np.asarray(cam.look_at)
     ext = np.asarray(g.bounds_max[:2]) - np.asarray(g.bounds_min[:2])
-    # above the room (the target east of its centre: the control panel covers the canvas' right)
-    assert look[1] == pytest.approx(c[1]) and c[0] < look[0] < c[0] + ext[0] / 2 and pos[2] > g.bounds_max[2]
+    # above the room's centre (the panels are docked beside the canvas: nothing covers it)
+    assert look[1] == pytest.approx(c[1]) and look[0] == pytest.approx(c[0]) and pos[2] > g.bounds_max[2]
     down = (look - pos) / np.linalg.norm(look - pos)
     assert down[2] < -0.999  # ... looking straight down
     assert tuple(cam.up_direction) == (0.0, 0.0, 1.0)
     half_h = (pos[2] - look[2]) * np.tan(cam.fov / 2)
-    assert ext[1] / 2 <= half_h and ext[0] <= 2 * half_h * cam.aspect * (1 - 0.28)  # the room fits ...
-    assert min(half_h / (ext[1] / 2), 2 * half_h * cam.aspect * 0.72 / ext[0]) < 1.4  # ... and fills the view
+    assert ext[1] / 2 <= half_h and ext[0] <= 2 * half_h * cam.aspect  # the room fits ...
+    assert min(half_h / (ext[1] / 2), 2 * half_h * cam.aspect / ext[0]) < 1.4  # ... and fills the view
     m = viewer.map
     assert not any(h.visible for h in [*m.nodes, *m.labels]) and not m.edges.visible
     assert viewer.particles.cloud.visible
+    viewer._overview(NS(client=client))
+    assert not any(h.visible for h in m.nodes)  # the scene graph stays as its toggle says: off by default
+    viewer.show_graph.value = True
     viewer._overview(NS(client=client))
     assert all(h.visible for h in m.nodes) and m.edges.visible
 
