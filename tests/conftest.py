@@ -5,14 +5,12 @@ Helpers that tests call with their own arguments are imported from here
 import contextlib
 import functools
 import io
-import json
 import os
 import time
 from pathlib import Path
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 import trimesh  # noqa: E402
@@ -65,8 +63,7 @@ def tiny_scene() -> SceneGraph:
 def build_tiny_root(root: Path, n_frames: int = 6) -> Path:
     """Write scene ``tiny`` (map + sequence ``walk`` of ``n_frames``) under ``root``, in the
     native layout, so ``SampleRoot`` reads it as it reads ``sample_scenes/``."""
-    from render_fixture import INTR, render_frames
-    from sg2loc.io.datasets.native import write_pose_file
+    from render_fixture import render_frames, write_sequence
 
     root = Path(root)
     scene = make_tiny_scene()
@@ -75,18 +72,7 @@ def build_tiny_root(root: Path, n_frames: int = 6) -> Path:
     xyz = np.column_stack([xs, np.linspace(1.0, 1.7, n_frames), np.full(n_frames, 1.6)])
     yaw = np.linspace(-0.2, 0.4, n_frames)
     frames = render_frames(scene, xyz, yaw)
-    seq = root / "tiny" / "sequences" / "walk"
-    for sub in ("rgb", "depth", "labels"):
-        (seq / sub).mkdir(parents=True, exist_ok=True)
-    (seq / "intrinsics.json").write_text(json.dumps(
-        {"rgb": INTR.to_dict(), "depth": INTR.to_dict(), "depth_scale": 1000.0}))
-    ids = [f.frame_id for f in frames]
-    write_pose_file(seq / "poses_gt.txt", ids, np.stack([f.world_from_cam_gt for f in frames]))
-    write_pose_file(seq / "odometry.txt", ids, np.stack([f.odom_from_cam for f in frames]))
-    for f in frames:
-        cv2.imwrite(str(seq / "rgb" / f"{f.frame_id}.jpg"), f.rgb[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, 95])
-        cv2.imwrite(str(seq / "depth" / f"{f.frame_id}.png"), np.round(f.depth * 1000).astype(np.uint16))
-        cv2.imwrite(str(seq / "labels" / f"{f.frame_id}.png"), f.labels.astype(np.uint16))
+    write_sequence(root / "tiny" / "sequences" / "walk", frames)
     return root
 
 

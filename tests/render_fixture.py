@@ -81,3 +81,27 @@ def assert_same_snapshots(a, b):
         if sa.score_semantic is not None:
             assert np.array_equal(sb.score_semantic, sa.score_semantic)
             assert np.array_equal(sb.score_rgb, sa.score_rgb) and np.array_equal(sb.weight, sa.weight)
+
+
+def write_sequence(seq, frames, labels=None) -> None:
+    """Write ``frames`` as a native sequence folder ``seq`` (intrinsics INTR, GT poses,
+    odometry, JPEG RGB, 16-bit depth in mm and label PNGs); ``labels(frame)`` -> the label
+    image to store (default: the frame's own)."""
+    import json
+
+    import cv2
+
+    from sg2loc.io.datasets.native import write_pose_file
+
+    for sub in ("rgb", "depth", "labels"):
+        (seq / sub).mkdir(parents=True, exist_ok=True)
+    (seq / "intrinsics.json").write_text(json.dumps(
+        {"rgb": INTR.to_dict(), "depth": INTR.to_dict(), "depth_scale": 1000.0}))
+    ids = [f.frame_id for f in frames]
+    write_pose_file(seq / "poses_gt.txt", ids, np.stack([f.world_from_cam_gt for f in frames]))
+    write_pose_file(seq / "odometry.txt", ids, np.stack([f.odom_from_cam for f in frames]))
+    for f in frames:
+        lab = f.labels if labels is None else labels(f)
+        cv2.imwrite(str(seq / "rgb" / f"{f.frame_id}.jpg"), f.rgb[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, 95])
+        cv2.imwrite(str(seq / "depth" / f"{f.frame_id}.png"), np.round(f.depth * 1000).astype(np.uint16))
+        cv2.imwrite(str(seq / "labels" / f"{f.frame_id}.png"), lab.astype(np.uint16))

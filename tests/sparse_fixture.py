@@ -2,10 +2,8 @@
 furniture boxes, no ceiling (``make_sparse_scene``), and a native root whose query sequence is
 rendered from the complete room around it (all four walls, a ceiling, a shelf the map lacks),
 as a real space is seen around its sparse map (``build_sparse_root``)."""
-import json
 from pathlib import Path
 
-import cv2
 import numpy as np
 import trimesh
 
@@ -76,25 +74,13 @@ def sparse_walk(n: int) -> tuple[np.ndarray, np.ndarray]:
 def build_sparse_root(root: Path, n_frames: int = 10) -> Path:
     """Write scene ``sparse`` (the sparse map + sequence ``walk`` rendered in the complete room)
     under ``root`` in the native layout; ground-truth labels name the map's ids (0 elsewhere)."""
-    from render_fixture import INTR, render_frames
-    from sg2loc.io.datasets.native import write_pose_file
+    from render_fixture import render_frames, write_sequence
 
     root = Path(root)
     sparse = make_sparse_scene()
     sparse.save(root / "sparse" / "map")
     frames = render_frames(make_sparse_scene(complete=True), *sparse_walk(n_frames))
-    seq = root / "sparse" / "sequences" / "walk"
-    for sub in ("rgb", "depth", "labels"):
-        (seq / sub).mkdir(parents=True, exist_ok=True)
-    (seq / "intrinsics.json").write_text(json.dumps(
-        {"rgb": INTR.to_dict(), "depth": INTR.to_dict(), "depth_scale": 1000.0}))
-    ids = [f.frame_id for f in frames]
-    write_pose_file(seq / "poses_gt.txt", ids, np.stack([f.world_from_cam_gt for f in frames]))
-    write_pose_file(seq / "odometry.txt", ids, np.stack([f.odom_from_cam for f in frames]))
-    kept = set(sparse.instance_ids.tolist())
-    for f in frames:
-        lab = np.where(np.isin(f.labels, list(kept)), f.labels, 0)
-        cv2.imwrite(str(seq / "rgb" / f"{f.frame_id}.jpg"), f.rgb[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, 95])
-        cv2.imwrite(str(seq / "depth" / f"{f.frame_id}.png"), np.round(f.depth * 1000).astype(np.uint16))
-        cv2.imwrite(str(seq / "labels" / f"{f.frame_id}.png"), lab.astype(np.uint16))
+    kept = list(set(sparse.instance_ids.tolist()))
+    write_sequence(root / "sparse" / "sequences" / "walk", frames,
+                   labels=lambda f: np.where(np.isin(f.labels, kept), f.labels, 0))
     return root

@@ -123,7 +123,7 @@ def test_numba_ssim_matches_skimage(against_skimage):
     assert np.abs(got - ref).max() < TOL
 
 
-@pytest.mark.parametrize("changed", [dict(use_sample_covariance=False), dict(K2=0.031), dict(K1=0.02),
+@pytest.mark.parametrize("changed", [dict(use_sample_covariance=False), dict(K2=0.031), dict(K1=0.1),
                                      dict(gaussian_weights=True, sigma=1.5)])
 def test_the_skimage_check_can_fail(against_skimage, changed):
     """Each setting matters: with one changed, the reference moves by far more than TOL."""

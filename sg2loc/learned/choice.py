@@ -224,6 +224,19 @@ def learned_encoder(scene, map_folder: str | Path | None, grid, camera, config=N
                               depth_networks=int(cfg.use_depth))
 
 
+def load_or_train(scene, grid, config=None, cache_dir: str | Path | None = None,
+                  progress: Callable[[str, int, int], None] | None = None, camera=None):
+    """The encoder for ``scene`` and ``grid`` from the cache, or trained and cached: the one
+    lookup (:func:`learned_encoder`) without a map folder, so no shipped file is looked for.
+
+    ``camera``: the query camera (its field of view and aspect are used for the training
+    views; any resolution), else a ``config.hfov_deg`` pinhole with the grid's aspect.
+    ``cache_dir``: default :func:`~sg2loc.learned.encoder.default_cache_dir`;
+    ``progress(stage, done, total)``. -> LearnedEncoder (its ``report`` says cached or trained).
+    """
+    return learned_encoder(scene, None, grid, camera, config, cache_dir, progress)[0]
+
+
 # ------------------------------------------------------------------------------------------
 # Per-window encoders for the evaluation
 

@@ -321,34 +321,3 @@ def train_encoder(scene: SceneGraph, grid: tuple[int, int], cfg: LearnedEncoderC
     report = TrainReport(loaded=False, seconds=time.perf_counter() - t0, render_seconds=t1 - t0,
                          train_seconds=stats["train_seconds"], held_out_accuracy=acc, path=None)
     return LearnedEncoder(scene, grid, net, cfg, intr, report)
-
-
-def load_or_train(scene: SceneGraph, grid: tuple[int, int], config: LearnedEncoderConfig | None = None,
-                  cache_dir: str | Path | None = None, progress: Progress | None = None,
-                  camera: Intrinsics | None = None) -> LearnedEncoder:
-    """The encoder for ``scene`` and ``grid`` from the cache, or trained and cached.
-
-    ``camera``: the query camera (its field of view and aspect are used for the training
-    views; any resolution), else a ``config.hfov_deg`` pinhole with the grid's aspect.
-    ``cache_dir``: default :func:`default_cache_dir`; ``progress(stage, done, total)``.
-    """
-    t0 = time.perf_counter()
-    cfg = (config or LearnedEncoderConfig()).validate()
-    if cfg.ensemble > 1:  # each member trained and cached as a single network
-        members = [load_or_train(scene, grid, m, cache_dir, mp, camera)
-                   for m, mp in members_with_progress(cfg, progress)]
-        return LearnedEncoder.ensemble_of(members, cfg, time.perf_counter() - t0)
-    grid = _check_grid(grid)
-    intr = training_camera(grid, cfg, camera)
-    key = cache_key(scene, grid, cfg, intr)
-    path = cache_path(Path(cache_dir) if cache_dir is not None else default_cache_dir(), scene, key)
-    if path.is_file():
-        enc = LearnedEncoder.load(path, scene, cfg)
-        enc.report = TrainReport(True, time.perf_counter() - t0, 0.0, 0.0, enc.report.held_out_accuracy, path)
-        return enc
-    enc = train_encoder(scene, grid, cfg, camera, progress)
-    enc.save(path, key)
-    r = enc.report
-    enc.report = TrainReport(False, time.perf_counter() - t0, r.render_seconds, r.train_seconds,
-                             r.held_out_accuracy, path)
-    return enc

@@ -4,7 +4,7 @@ query sequences and the native writer, one module a concern:
 
 - common.py: :class:`DatasetError` (one-line messages), IMPORTER_VERSION, :func:`say`.
 - mesh_readers.py: :func:`read_ply` (ASCII and binary PLY, any vertex properties,
-  triangle/polygon faces), :func:`read_obj` (Wavefront OBJ with UVs, its mtl texture),
+  triangle/polygon faces; trimesh parses it), :func:`read_obj` (Wavefront OBJ with UVs, its mtl texture; by hand: see its docstring),
   :func:`texture_vertex_colors`.
 - text_readers.py: :func:`read_matrix`, :func:`pose_is_valid`, :func:`orthonormalize`,
   :func:`read_label_tsv` (ScanNet's label table).
@@ -40,7 +40,7 @@ from .depth_registration import register_depth
 from .label_projection import LabelProjector
 from .mesh_ops import (ObjectPart, check_hull_options, face_majority, hull_pieces, simplify_mesh,
                        split_by_instance, transform_points)
-from .mesh_readers import ObjMesh, PlyData, PlyElement, read_obj, read_ply, texture_vertex_colors
+from .mesh_readers import ObjMesh, PlyData, read_obj, read_ply, texture_vertex_colors
 from .scene_assembly import build_scene_graph, floor_and_bounds, update_index, write_scene_map
 from .sequences import (JPEG_QUALITY, ODOMETRY_NOTE, FrameRecord, SequenceSpec, native_frame_id,
                         simulated_odometry, split_sequences, write_sequence)
@@ -49,7 +49,7 @@ from .text_readers import orthonormalize, pose_is_valid, read_label_tsv, read_ma
 __all__ = [
     "NYU40_CATCH_ALL", "NYU40_NAMES", "nyu40_name", "IMPORTER_VERSION", "DatasetError", "say",
     "register_depth", "LabelProjector", "ObjectPart", "check_hull_options", "face_majority", "hull_pieces",
-    "simplify_mesh", "split_by_instance", "transform_points", "ObjMesh", "PlyData", "PlyElement", "read_obj", "read_ply",
+    "simplify_mesh", "split_by_instance", "transform_points", "ObjMesh", "PlyData", "read_obj", "read_ply",
     "texture_vertex_colors", "build_scene_graph", "floor_and_bounds", "update_index", "write_scene_map",
     "JPEG_QUALITY", "ODOMETRY_NOTE", "FrameRecord", "SequenceSpec", "native_frame_id",
     "simulated_odometry", "split_sequences", "write_sequence", "orthonormalize", "pose_is_valid",

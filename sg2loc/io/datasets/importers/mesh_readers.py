@@ -1,6 +1,20 @@
 """Mesh file readers: :func:`read_ply` (ASCII and binary PLY, any vertex properties,
-triangle/polygon faces), :func:`read_obj` (Wavefront OBJ with UVs, its mtl texture) and
-:func:`texture_vertex_colors`.
+triangle/polygon faces; parsed by trimesh), :func:`read_obj` (Wavefront OBJ with UVs, its mtl
+texture) and :func:`texture_vertex_colors`.
+
+PLY is trimesh's (``trimesh.exchange.ply.load_ply``, its raw elements keep every vertex
+property): the same arrays as the hand-written reader it replaced, bit for bit, on ScanNet's
+scene0000_00 ``vh_clean_2.ply`` and ``.labels.ply`` (81,369 vertices, 153,587 faces, binary)
+and ASCII files with custom properties and mixed polygons; it is slower (0.27 s against 0.03 s
+for the labels file, best of 5, 2026-12-25, a loaded 2-vCPU machine), once per scan in an import
+of minutes.
+
+OBJ stays hand-written, for a measured reason: trimesh keeps one UV per vertex. At a UV seam
+(a vertex whose faces give it different ``vt``) ``trimesh.load(..., process=False)`` splits the
+vertex (a 4-vertex, 2-face test mesh with one seam comes back with 6 vertices), which breaks
+the vertex-for-vertex match between 3RScan's refined OBJ and its annotated PLY that scan3r.py
+checks, and ``maintain_order=True`` keeps 4 vertices but one UV each, losing the other face
+corners' texels that :func:`texture_vertex_colors` averages.
 """
 
 from __future__ import annotations
@@ -14,25 +28,12 @@ import numpy as np
 from .common import DatasetError
 
 
-_PLY_TYPES = {
-    "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2",
-    "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
-    "float": "f4", "float32": "f4", "double": "f8", "float64": "f8",
-}
-
-
-@dataclass
-class PlyElement:
-    name: str
-    count: int
-    props: list  #: [(name, dtype str)] scalars or [(name, (count dtype, item dtype))] lists
-
-
 @dataclass
 class PlyData:
-    """A parsed PLY: ``vertex`` structured array, ``faces`` (F, 3) int64 (triangulated) or None,
-    ``elements`` every element's structured array (list properties as object arrays),
-    ``format`` and the header ``comments``."""
+    """A parsed PLY: ``vertex`` structured array (every vertex property, in the header's
+    order), ``faces`` (F, 3) int64 (polygons fanned from their first corner) or None,
+    ``elements`` every element's properties as trimesh parsed them ({name: {property:
+    array}}), ``format`` and the header ``comments``."""
 
     vertex: np.ndarray
     faces: np.ndarray | None
@@ -53,39 +54,27 @@ class PlyData:
         return np.stack([v["red"], v["green"], v["blue"]], axis=1).astype(np.uint8)
 
 
-def _parse_ply_header(f, path) -> tuple[str, list, list, int]:
-    magic = f.readline().strip()
-    if magic != b"ply":
+def _ply_header(f, path) -> tuple[str, list]:
+    """The format and comments of a PLY header (trimesh reads the rest)."""
+    if f.readline().strip() != b"ply":
         raise DatasetError(f"{path}: not a PLY file")
-    fmt, elements, comments = None, [], []
-    while True:
-        line = f.readline()
-        if not line:
-            raise DatasetError(f"{path}: PLY header has no end_header")
+    fmt, comments = None, []
+    for line in f:
         t = line.decode("ascii", "replace").split()
-        if not t:
-            continue
-        if t[0] == "format":
+        if t and t[0] == "format":
             fmt = t[1]
-        elif t[0] in ("comment", "obj_info"):
+        elif t and t[0] in ("comment", "obj_info"):
             comments.append(" ".join(t[1:]))
-        elif t[0] == "element":
-            elements.append(PlyElement(t[1], int(t[2]), []))
-        elif t[0] == "property":
-            if not elements:
-                raise DatasetError(f"{path}: PLY property before any element")
-            if t[1] == "list":
-                elements[-1].props.append((t[4], (_PLY_TYPES[t[2]], _PLY_TYPES[t[3]])))
-            else:
-                elements[-1].props.append((t[2], _PLY_TYPES[t[1]]))
-        elif t[0] == "end_header":
+        elif t and t[0] == "end_header":
             break
+    else:
+        raise DatasetError(f"{path}: PLY header has no end_header")
     if fmt not in ("ascii", "binary_little_endian", "binary_big_endian"):
         raise DatasetError(f"{path}: unsupported PLY format {fmt!r}")
-    return fmt, elements, comments, f.tell()
+    return fmt, comments
 
 
-def _triangulate(polys: list) -> np.ndarray:
+def _triangulate(polys) -> np.ndarray:
     tris = []
     for p in polys:
         p = np.asarray(p, np.int64)
@@ -94,104 +83,56 @@ def _triangulate(polys: list) -> np.ndarray:
     return np.asarray(tris, np.int64).reshape(-1, 3)
 
 
+def _columns(data) -> dict:
+    # trimesh gives an element's properties as a structured array (binary) or a dict (ASCII)
+    if isinstance(data, np.ndarray) and data.dtype.names:
+        return {n: data[n] for n in data.dtype.names}
+    out = {}
+    for n, a in data.items():
+        if isinstance(a, np.ndarray) and a.ndim == 2 and a.shape[1] == 1:
+            a = a[:, 0]  # a scalar property read as one column
+        out[n] = a
+    return out
+
+
 def read_ply(path: str | Path) -> PlyData:
-    """Read an ASCII or binary PLY with any scalar vertex properties and list faces."""
+    """Read an ASCII or binary PLY with any scalar vertex properties and list faces
+    (trimesh.exchange.ply parses it; its raw elements keep every property)."""
+    import trimesh
+
     path = Path(path)
     if not path.is_file():
         raise DatasetError(f"{path}: no such file")
     with open(path, "rb") as f:
-        fmt, elements, comments, start = _parse_ply_header(f, path)
-        data = f.read()
-    out: dict = {}
-    faces = None
-    if fmt == "ascii":
-        lines = data.decode("ascii", "replace").split("\n")
-        pos = 0
-        for el in elements:
-            block = [ln for ln in lines[pos:pos + el.count]]
-            pos += el.count
-            if len(block) < el.count:
-                raise DatasetError(f"{path}: PLY element {el.name} has {len(block)} of {el.count} rows")
-            if all(not isinstance(t, tuple) for _, t in el.props):
-                vals = np.array(" ".join(block).split(), dtype=np.float64)
-                if vals.size != el.count * len(el.props):
-                    raise DatasetError(f"{path}: PLY element {el.name}: expected {len(el.props)} values per row")
-                vals = vals.reshape(el.count, len(el.props))
-                arr = np.empty(el.count, dtype=[(n, t) for n, t in el.props])
-                for k, (n, t) in enumerate(el.props):
-                    arr[n] = vals[:, k].astype(t)
-                out[el.name] = arr
-            else:
-                rows = []
-                for ln in block:
-                    tok = ln.split()
-                    row, i = [], 0
-                    for n, t in el.props:
-                        if isinstance(t, tuple):
-                            c = int(tok[i])
-                            row.append([int(x) for x in tok[i + 1:i + 1 + c]])
-                            i += 1 + c
-                        else:
-                            row.append(float(tok[i]))
-                            i += 1
-                    rows.append(row)
-                out[el.name] = rows
-    else:
-        end = "<" if fmt == "binary_little_endian" else ">"
-        off = 0
-        for el in elements:
-            lists = [n for n, t in el.props if isinstance(t, tuple)]
-            if not lists:
-                dt = np.dtype([(n, end + t) for n, t in el.props])
-                arr = np.frombuffer(data, dtype=dt, count=el.count, offset=off)
-                off += dt.itemsize * el.count
-                out[el.name] = arr.astype(dt.newbyteorder("="))
-                continue
-            # fast path: one list property whose count is always 3 (triangles)
-            fields = []
-            for n, t in el.props:
-                if isinstance(t, tuple):
-                    fields += [(n + "__n", end + t[0]), (n, end + t[1], (3,))]
-                else:
-                    fields.append((n, end + t))
-            dt = np.dtype(fields)
-            ok = False
-            if len(lists) == 1 and off + dt.itemsize * el.count <= len(data):
-                arr = np.frombuffer(data, dtype=dt, count=el.count, offset=off)
-                if np.all(arr[lists[0] + "__n"] == 3):
-                    ok = True
-                    off += dt.itemsize * el.count
-                    out[el.name] = arr
-            if not ok:  # general path: variable-length lists
-                rows = []
-                for _ in range(el.count):
-                    row = []
-                    for n, t in el.props:
-                        if isinstance(t, tuple):
-                            cdt, idt = np.dtype(end + t[0]), np.dtype(end + t[1])
-                            c = int(np.frombuffer(data, cdt, 1, off)[0])
-                            off += cdt.itemsize
-                            row.append(np.frombuffer(data, idt, c, off).tolist())
-                            off += idt.itemsize * c
-                        else:
-                            sdt = np.dtype(end + t)
-                            row.append(float(np.frombuffer(data, sdt, 1, off)[0]))
-                            off += sdt.itemsize
-                    rows.append(row)
-                out[el.name] = rows
-    if "vertex" not in out:
+        fmt, comments = _ply_header(f, path)
+        f.seek(0)
+        try:
+            raw = trimesh.exchange.ply.load_ply(f, fix_texture=False, skip_materials=True)["metadata"]["_ply_raw"]
+        except Exception as e:  # noqa: BLE001 - trimesh raises many kinds on a malformed body
+            raise DatasetError(f"{path}: unreadable PLY ({type(e).__name__}: {e})") from None
+    if "vertex" not in raw:
         raise DatasetError(f"{path}: PLY has no vertex element")
-    if "face" in out:
-        fel = next(e for e in elements if e.name == "face")
-        fi = [k for k, (n, t) in enumerate(fel.props) if isinstance(t, tuple)]
-        if fi:
-            name = fel.props[fi[0]][0]
-            fa = out["face"]
-            if isinstance(fa, np.ndarray):
-                faces = np.asarray(fa[name], np.int64).reshape(-1, 3)
+    cols = _columns(raw["vertex"]["data"])
+    vertex = np.empty(raw["vertex"]["length"], dtype=[(n, a.dtype.newbyteorder("=")) for n, a in cols.items()])
+    for n, a in cols.items():
+        if len(a) != len(vertex):
+            raise DatasetError(f"{path}: PLY element vertex has {len(a)} of {len(vertex)} rows")
+        vertex[n] = a
+    faces = None
+    if "face" in raw:
+        lists = [n for n, t in raw["face"]["properties"].items() if "list" in str(t) or "$LIST" in str(t)]
+        fcols = _columns(raw["face"]["data"])
+        name = lists[0] if lists else next(iter(fcols), None)
+        if name is not None:
+            fa = fcols[name]
+            if isinstance(fa, np.ndarray) and fa.dtype.names:  # binary: (count, indices) per face
+                count, idx = fa[fa.dtype.names[0]], fa[fa.dtype.names[1]]
+                fa = idx if np.all(count == idx.shape[1]) else [r[:c] for r, c in zip(idx, count)]
+            if isinstance(fa, np.ndarray) and fa.dtype != object and fa.ndim == 2 and fa.shape[1] == 3:
+                faces = fa.astype(np.int64)
             else:
-                faces = _triangulate([r[fi[0]] for r in fa])
-    return PlyData(vertex=out["vertex"], faces=faces, elements=out, format=fmt, comments=comments)
+                faces = _triangulate(fa)
+    return PlyData(vertex=vertex, faces=faces, elements=raw, format=fmt, comments=comments)
 
 
 @dataclass
