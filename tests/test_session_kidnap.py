@@ -12,16 +12,7 @@ from sg2loc.core.geometry import relative_motion
 from sg2loc.experiments.windows import make_window
 
 from conftest import on_worker
-
-
-@pytest.fixture(scope="module")
-def root(tiny_sample_root):
-    return tiny_sample_root
-
-
-@pytest.fixture
-def session(tiny_session):
-    return tiny_session
+from session_aliases import root, session  # noqa: F401
 
 
 def test_a_teleported_window_keeps_the_true_poses_and_hides_the_jump(session, root):

@@ -10,16 +10,7 @@ from app.session import Session, SessionError, SessionSpec
 from sg2loc.io.recording import read_recording
 
 from conftest import TINY_SPEC as SPEC, on_worker, tiny_learned_options, wait_for
-
-
-@pytest.fixture(scope="module")
-def root(tiny_sample_root):
-    return tiny_sample_root
-
-
-@pytest.fixture
-def session(tiny_session):
-    return tiny_session
+from session_aliases import root, session  # noqa: F401
 
 
 def same(a, b) -> bool:
