@@ -213,7 +213,7 @@ def test_hovering_the_query_image_names_an_object_of_the_map(opened, api):
     p = opened
     page = p.page
     objects = {o["label"] for o in api.get(f"/api/scenes/{api.get(f'/api/sessions/{p.sid}/state').json()['map_scene']}")
-               .json()["objects"]}
+               .json()["object_list"]}
     q = box(page, "[data-role=query-image]")
     page.wait_for_function("() => window.__sg2locPage.patches.size > 0", timeout=30_000)
     tip = page.locator("[data-role=tooltip]")
