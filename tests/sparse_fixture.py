@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
+from conftest import _obj  # the tiny room's object builder
 from sg2loc.core.scene import SceneGraph, compute_edges
 
 ROOM = (6.0, 5.0, 2.6)
@@ -15,13 +16,6 @@ BOXES = (("table", 7, (1.2, 0.8, 0.75), (2.5, 2.0), (150, 90, 40)),
          ("chair", 5, (0.5, 0.5, 0.9), (4.5, 1.0), (40, 60, 160)),
          ("cabinet", 3, (0.6, 1.2, 1.1), (5.4, 3.8), (90, 160, 90)),
          ("sofa", 9, (2.0, 0.9, 0.45), (1.2, 4.2), (160, 60, 60)))
-
-
-def _obj(iid, label, cls, mesh, color, emb):
-    from sg2loc.core.scene import SceneObject
-    return SceneObject(instance_id=iid, label=label, semantic_class=cls, embedding=emb,
-                       vertices=mesh.vertices.astype(np.float32), faces=mesh.faces.astype(np.int32),
-                       colors=np.tile(np.asarray(color, np.uint8), (len(mesh.vertices), 1)))
 
 
 def _box(ext, centre):
